@@ -290,3 +290,41 @@ def test_gradient_flows_to_eps_and_is_nonzero_when_active():
 def test_instance_scale_helper_is_positive():
     inst, _ = CORPUS[0]
     assert instance_scale(inst.A, inst.u_min, inst.u_max) > 0
+
+
+def test_batched_rule_equals_one_at_a_time_and_keeps_gradients():
+    """vmap goes through the compacting batching rule; answers equal unbatched solves, and
+    reverse-mode gradients through a vmapped batch (as tuning needs) match per-instance ones."""
+    idx = list(range(0, 200, 7))  # a mix of every kind, infeasible included
+    insts = [CORPUS[r][0] for r in idx]
+    n = max(i.A.shape[0] for i in insts)
+    A = jnp.stack([jnp.zeros((n, 2)).at[: i.A.shape[0]].set(i.A) for i in insts])
+    b = jnp.stack([jnp.zeros(n).at[: i.A.shape[0]].set(i.b) for i in insts])
+    mask = jnp.stack([jnp.arange(n) < i.A.shape[0] for i in insts])
+    u_nom = jnp.stack([i.u_nom for i in insts])
+    eps = jnp.asarray([i.eps for i in insts])
+    lo = jnp.stack([jnp.asarray(i.u_min) for i in insts])
+    hi = jnp.stack([jnp.asarray(i.u_max) for i in insts])
+
+    def one(A, b, u, e, lo, hi, m):
+        return cvar_qp.solve(A, b, u, e, lo, hi, sample_mask=m)
+
+    batched = jax.jit(jax.vmap(one))(A, b, u_nom, eps, lo, hi, mask)
+    single = jax.jit(one)
+    for r in range(len(insts)):
+        s = single(A[r], b[r], u_nom[r], eps[r], lo[r], hi[r], mask[r])
+        np.testing.assert_allclose(batched.u[r], s.u, atol=1e-12)
+        assert bool(batched.feasible[r]) == bool(s.feasible)
+    assert not batched.feasible.all() and batched.feasible.any()
+
+    def loss(b):
+        return jnp.sum(jax.vmap(one)(A, b, u_nom, eps, lo, hi, mask).u ** 2)
+
+    grad_b = jax.jit(jax.grad(loss))(b)
+
+    def loss_one(br, r):
+        return jnp.sum(one(A[r], br, u_nom[r], eps[r], lo[r], hi[r], mask[r]).u ** 2)
+
+    for r in range(0, len(insts), 5):
+        np.testing.assert_allclose(grad_b[r], jax.grad(loss_one)(b[r], r), atol=1e-10)
+    assert np.all(np.isfinite(grad_b))

@@ -376,6 +376,172 @@ def _tolerances(A, b, u_min, u_max, rtol):
     return rtol * u_scale, jax.lax.stop_gradient(rtol * c_scale)
 
 
+class _Problem(NamedTuple):
+    A: Array
+    b: Array
+    u_nom: Array
+    eps: Array
+    n: Array
+    u_min: Array
+    u_max: Array
+    warm: Array
+    tol_u: Array
+    tol_c: Array
+
+
+def _add_cut(prob: _Problem, cuts: _Cuts, slot, u, options: SolverOptions, keep=True):
+    """Write the cut tight at ``u`` into slot ``slot % K``; also return its value ``CVaR(u)``."""
+    codes = _tail_codes(prob.A @ u + prob.b, prob.eps, options.var_steps, prob.n)[0]
+    w = _weights_from_codes(codes, prob.eps, prob.A.dtype, prob.n)
+    g, h = w @ prob.A, w @ prob.b
+    i = slot % options.cuts
+    new = _Cuts(
+        cuts.codes.at[i].set(jnp.where(keep, codes, cuts.codes[i])),
+        cuts.g.at[i].set(jnp.where(keep, g, cuts.g[i])),
+        cuts.h.at[i].set(jnp.where(keep, h, cuts.h[i])),
+        cuts.used.at[i].set(cuts.used[i] | keep),
+    )
+    return new, g @ u + h
+
+
+def _involved_codes(cuts: _Cuts, meta: Array, k: int) -> Array:
+    return cuts.codes[jnp.clip(meta[jnp.array([1, 2, 4, 5])], 0, k - 1)]
+
+
+def _initial_state(prob: _Problem, options: SolverOptions, with_warm: bool) -> _LoopState:
+    k, dtype = options.cuts, prob.A.dtype
+    cuts = _Cuts(
+        jnp.zeros((k, prob.A.shape[0]), jnp.int8),
+        jnp.zeros((k, 2), dtype),
+        jnp.zeros((k,), dtype),
+        jnp.zeros((k,), bool),
+    )
+    starts = [jnp.clip(prob.u_nom, prob.u_min, prob.u_max)] + ([prob.warm] if with_warm else [])
+    for slot, u0 in enumerate(starts):
+        cuts, _ = _add_cut(prob, cuts, slot, u0, options)
+    meta0 = jnp.asarray(_projection_table(k))[0]
+    false = jnp.array(False)
+    return _LoopState(
+        cuts, jnp.array(len(starts)), jnp.array(0), false, false, starts[0], meta0,
+        _involved_codes(cuts, meta0, k),
+    )  # fmt: skip
+
+
+def _project_phase(
+    prob: _Problem, state: _LoopState, options: SolverOptions, limit: int | None = None
+) -> _LoopState:
+    """Cutting planes toward the projection, until certified, empty, or ``limit`` steps."""
+    k = options.cuts
+    table = jnp.asarray(_projection_table(k))
+    limit = options.max_iters if limit is None else limit
+
+    def running(st):
+        return (st.it < limit) & ~st.done & ~st.empty
+
+    def step(st):
+        c = st.cuts
+        u_k, found, best = _project(
+            prob.u_nom, c.g, c.h, c.used, prob.u_min, prob.u_max, prob.tol_u
+        )
+        cuts, cvar_k = _add_cut(prob, c, st.slot, u_k, options, keep=found)
+        return _LoopState(
+            cuts, st.slot + found, st.it + 1, found & (cvar_k >= -prob.tol_c), ~found,
+            jnp.where(found, u_k, st.u), jnp.where(found, table[best], st.meta),
+            jnp.where(found, _involved_codes(c, table[best], k), st.codes4),
+        )  # fmt: skip
+
+    return jax.lax.while_loop(running, step, state)
+
+
+def _maximize_phase(prob: _Problem, state: _LoopState, options: SolverOptions) -> _LoopState:
+    """For an empty model (infeasible problem): cutting planes toward the CVaR's box maximiser."""
+    k = options.cuts
+    table = jnp.asarray(_maximize_table(k))
+
+    def running(st):
+        return (st.it < 2 * options.max_iters) & ~st.done & st.empty
+
+    def step(st):
+        c = st.cuts
+        u_k, best = _maximize_model(
+            prob.u_nom, c.g, c.h, c.used, prob.u_min, prob.u_max, prob.tol_c
+        )
+        model_k = _model_value(u_k, c.g, c.h, c.used)
+        cuts, cvar_k = _add_cut(prob, c, st.slot, u_k, options)
+        return _LoopState(
+            cuts, st.slot + 1, st.it + 1, model_k - cvar_k <= prob.tol_c, st.empty, u_k,
+            table[best], _involved_codes(c, table[best], k),
+        )  # fmt: skip
+
+    return jax.lax.while_loop(running, step, state)
+
+
+def _search(prob: _Problem, options: SolverOptions, with_warm: bool) -> _LoopState:
+    state = _project_phase(prob, _initial_state(prob, options, with_warm), options)
+    return _maximize_phase(prob, state, options)
+
+
+@functools.cache
+def _searcher(options: SolverOptions, with_warm: bool):
+    """The search for one problem, with a batching rule that compacts the infeasible ones.
+
+    Under ``vmap`` a ``while_loop`` runs until every batch member is done, so one slow or
+    infeasible instance would make the whole batch pay for its steps. The rule runs two
+    projection steps on the whole batch, then the remaining projection steps and the
+    least-violation phase only on the (gathered) instances that still need them, in chunks of
+    ``ceil(B / 16)``. Results are identical to the plain vmap; only the cost changes.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def search(prob):
+        return _search(prob, options, with_warm)
+
+    @search.def_vmap
+    def _batched(axis_size, in_batched, prob):
+        (batched,) = in_batched
+        prob = jax.tree.map(
+            lambda x, bt: x if bt else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+            prob, batched,
+        )  # fmt: skip
+        state = jax.vmap(lambda p: _initial_state(p, options, with_warm))(prob)
+        head = min(2, options.max_iters)  # most instances are certified within two steps
+        state = jax.vmap(lambda p, s: _project_phase(p, s, options, head))(prob, state)
+        projecting = ~state.done & ~state.empty & (state.it < options.max_iters)
+        state = _compacted(_project_phase, prob, state, projecting, options, axis_size)
+        maximizing = state.empty & ~state.done
+        state = _compacted(_maximize_phase, prob, state, maximizing, options, axis_size)
+        return state, jax.tree.map(lambda _: True, state)
+
+    return search
+
+
+def _compacted(phase, prob, state, pending, options: SolverOptions, batch: int):
+    """Run ``phase`` only on the batch members where ``pending``, gathered in chunks."""
+    chunk = max(1, -(-batch // 16))
+
+    def more(carry):
+        return jnp.any(carry[1])
+
+    def run_chunk(carry):
+        state, pending = carry
+        idx = jnp.nonzero(pending, size=chunk, fill_value=0)[0]
+        real = jnp.arange(chunk) < jnp.sum(pending)
+        sub_prob = jax.tree.map(lambda x: x[idx], prob)
+        sub_state = jax.tree.map(lambda x: x[idx], state)
+        sub_state = jax.vmap(lambda p, s: phase(p, s, options))(sub_prob, sub_state)
+
+        def put(full, sub):
+            keep = real.reshape((chunk,) + (1,) * (full.ndim - 1))
+            return full.at[idx].set(jnp.where(keep, sub, full[idx]))
+
+        state = jax.tree.map(put, state, sub_state)
+        pending = pending.at[idx].set(pending[idx] & ~real)
+        return state, pending
+
+    state, _ = jax.lax.while_loop(more, run_chunk, (state, pending))
+    return state
+
+
 def solve(
     A: Array,
     b: Array,
@@ -423,98 +589,15 @@ def solve(
         u_abs = jnp.max(jnp.abs(jnp.stack([u_min, u_max])))
         reach = jnp.abs(b_real) + jnp.sum(jnp.abs(A), axis=1) * u_abs
         b = jnp.where(sample_mask, b, _above(reach, sample_mask))
-    n_rows = A.shape[0]
 
-    # ---- the cutting-plane loops, without gradients ------------------------------------
-    sA, sb, su, seps, sn = (jax.lax.stop_gradient(x) for x in (A, b, u_nom, eps, n))
-    slo, shi = jax.lax.stop_gradient(u_min), jax.lax.stop_gradient(u_max)
-    k = options.cuts
-    proj_table = jnp.asarray(_projection_table(k))
-    max_table = jnp.asarray(_maximize_table(k))
-
-    def cut_at(u):
-        codes = _tail_codes(sA @ u + sb, seps, options.var_steps, sn)[0]
-        w = _weights_from_codes(codes, seps, dtype, sn)
-        return codes, w @ sA, w @ sb
-
-    def add_cut(cuts, slot, u, keep=True):
-        codes, g, h = cut_at(u)
-        i = slot % k
-        return _Cuts(
-            cuts.codes.at[i].set(jnp.where(keep, codes, cuts.codes[i])),
-            cuts.g.at[i].set(jnp.where(keep, g, cuts.g[i])),
-            cuts.h.at[i].set(jnp.where(keep, h, cuts.h[i])),
-            cuts.used.at[i].set(cuts.used[i] | keep),
-        ), g @ u + h  # the new cut is tight at u: its value there is CVaR(u)
-
-    def involved_codes(cuts, meta):
-        return cuts.codes[jnp.clip(meta[jnp.array([1, 2, 4, 5])], 0, k - 1)]
-
-    cuts = _Cuts(
-        jnp.zeros((k, n_rows), jnp.int8),
-        jnp.zeros((k, 2), dtype),
-        jnp.zeros((k,), dtype),
-        jnp.zeros((k,), bool),
-    )
-    starts = [jnp.clip(su, slo, shi)]
-    if warm_u is not None:
-        starts.append(jnp.clip(jax.lax.stop_gradient(jnp.asarray(warm_u, dtype)), slo, shi))
-    for slot, u0 in enumerate(starts):
-        cuts, _ = add_cut(cuts, slot, u0)
-    meta0 = proj_table[0]
-    state = _LoopState(
-        cuts,
-        jnp.array(len(starts)),
-        jnp.array(0),
-        jnp.array(False),
-        jnp.array(False),
-        starts[0],
-        meta0,
-        involved_codes(cuts, meta0),
-    )
-
-    def projecting(st):
-        return (st.it < options.max_iters) & ~st.done & ~st.empty
-
-    def project_step(st):
-        u_k, found, best = _project(su, st.cuts.g, st.cuts.h, st.cuts.used, slo, shi, tol_u)
-        cuts, cvar_k = add_cut(st.cuts, st.slot, u_k, keep=found)
-        meta = jnp.where(found, proj_table[best], st.meta)
-        return _LoopState(
-            cuts,
-            st.slot + found,
-            st.it + 1,
-            found & (cvar_k >= -tol_c),
-            ~found,
-            jnp.where(found, u_k, st.u),
-            meta,
-            jnp.where(found, involved_codes(st.cuts, proj_table[best]), st.codes4),
-        )
-
-    def maximizing(st):
-        return (st.it < 2 * options.max_iters) & ~st.done & st.empty
-
-    def maximize_step(st):
-        u_k, best = _maximize_model(su, st.cuts.g, st.cuts.h, st.cuts.used, slo, shi, tol_c)
-        model_k = _model_value(u_k, st.cuts.g, st.cuts.h, st.cuts.used)
-        cuts, cvar_k = add_cut(st.cuts, st.slot, u_k)
-        meta = max_table[best]
-        return _LoopState(
-            cuts,
-            st.slot + 1,
-            st.it + 1,
-            model_k - cvar_k <= tol_c,
-            st.empty,
-            u_k,
-            meta,
-            involved_codes(st.cuts, meta),
-        )
-
-    state = jax.lax.while_loop(projecting, project_step, state)
-    state = jax.lax.while_loop(maximizing, maximize_step, state)
+    # ---- the cutting-plane search, without gradients ----------------------------------
+    stop = jax.lax.stop_gradient
+    warm = jnp.clip(u_nom if warm_u is None else jnp.asarray(warm_u, dtype), u_min, u_max)
+    prob = _Problem(*(stop(x) for x in (A, b, u_nom, eps, n, u_min, u_max, warm, tol_u, tol_c)))
+    state = _searcher(options, warm_u is not None)(prob)
 
     # ---- the answer, rebuilt from its active constraints with gradients -----------------
-    u = _rebuild(state.meta, state.codes4, A, b, eps, n, u_nom, u_min, u_max, k)
+    u = _rebuild(state.meta, state.codes4, A, b, eps, n, u_nom, u_min, u_max, options.cuts)
     u = jnp.where(jnp.all(jnp.isfinite(u)), u, state.u)  # guard: degenerate rebuild
     u = u + jax.lax.stop_gradient(jnp.clip(u, u_min, u_max) - u)  # in the box, to rounding
     value, gamma = cvar(A @ u + b, eps, options.var_steps, sample_mask)
