@@ -1,0 +1,50 @@
+"""Smoke test of bench/qp.py: a tiny run end to end, and the keys of the JSON it writes.
+
+Runs the script in a subprocess (as a user would) into a temporary folder, without IPOPT or
+float64 and at batch 100, so the two XLA compilations dominate; XLA's backend optimisation is
+turned down to keep them short (this checks the plumbing, not the speed). About 10-15 s.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "qp.py"
+
+
+def test_qp_bench_quick_writes_all_keys(tmp_path: Path) -> None:
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true",
+        "JAX_PLATFORMS": "cpu",
+    }
+    cmd = [sys.executable, str(BENCH), "--quick", "--no-ipopt", "--no-f64", "--batches", "100"]
+    cmd += ["--rt-steps", "50", "--out", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "solves/s" in done.stdout
+
+    result = json.loads((tmp_path / "qp.json").read_text())
+    for key in ("command", "load_average_start", "load_average_end", "machine", "config"):
+        assert key in result
+    for key in ("platform", "cpu_count", "jax", "osqp", "casadi"):
+        assert key in result["machine"]
+    assert set(result["one_at_a_time"]) == {"cuts", "osqp", "osqp_raw"}
+    rows = result["jax"]
+    assert {(r["mix"], r["start"]) for r in rows} == {
+        (mix, start)
+        for mix in ("closed_loop", "feasible", "infeasible20", "feasible+1inf")
+        for start in ("cold", "warm")
+    }
+    for r in rows:
+        assert r["dtype"] == "float32" and r["batch"] == 100
+        assert len(r["times_s"]) >= 5 and r["solves_per_s"] > 0
+        assert sum(r["iters_hist"].values()) == 100
+        assert r["feasible_flag_mismatches"] == 0
+        assert r["max_du_feasible"] < 1e-2  # float32 answers near the exact reference
+    shares = next(r["shares"] for r in rows if r["mix"] == "infeasible20")
+    assert abs(shares["infeasible"] - 0.2) < 1e-9
