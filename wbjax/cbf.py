@@ -20,25 +20,12 @@ which makes ``CBC(u) = a_row . u + b`` affine in ``u`` as the QP needs.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 
+from wbjax.rt.cbf import BarrierParams  # one definition, shared with the vehicle path
+
 Array = jax.Array
-
-
-class BarrierParams(NamedTuple):
-    """Barrier geometry and class-K gains (all traced: sweeping them does not recompile).
-
-    Attributes:
-      clearance: D = R_v + R_o + d_s in metres (paper: 1.8 + 1.0 + 3.0).
-      alpha1, alpha2: linear class-K gains of the second-order CBF, in 1/s.
-    """
-
-    clearance: float = 5.8
-    alpha1: float = 1.0
-    alpha2: float = 1.0
 
 
 def barrier(p: Array, o: Array, clearance: Array) -> Array:

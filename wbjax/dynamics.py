@@ -22,6 +22,10 @@ import jax.numpy as jnp
 from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
+# Parameters are plain NamedTuples (pytrees here, so any field may be traced), defined once and
+# shared with the vehicle path.
+from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams
+
 Array = jax.Array
 
 SUBSTEPS = 2
@@ -46,26 +50,6 @@ class VehicleState(NamedTuple):
     y: Array
     psi: Array
     v: Array
-
-
-class BicycleParams(NamedTuple):
-    """Vehicle parameters; a pytree, so any field may be traced.
-
-    Attributes:
-        wheelbase: L, metres.
-        a_min, a_max: acceleration box, m/s^2.
-        delta_min, delta_max: steering box, rad.
-    """
-
-    wheelbase: float = 2.7
-    a_min: float = -6.0
-    a_max: float = 3.0
-    delta_min: float = -0.5
-    delta_max: float = 0.5
-
-
-DEFAULT_PARAMS = BicycleParams()
-"""The DESIGN.md defaults: L = 2.7 m, a in [-6, 3] m/s^2, delta in [-0.5, 0.5] rad."""
 
 
 class ObstacleTrack(NamedTuple):

@@ -25,44 +25,25 @@ construction. IPOPT prints nothing.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import casadi as ca
 import numpy as np
 
-from wbjax.rt.cvar_qp import check_inputs
+from wbjax.rt.cvar_qp import QPSolution, check_inputs, cvar
 
 __all__ = ["ReferenceSolution", "solve_ipopt", "cvar_sorted"]
 
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
-class ReferenceSolution(NamedTuple):
-    """IPOPT's answer.
+ReferenceSolution = QPSolution
+"""IPOPT's answer, in the vehicle path's result type. Fields: u (box-clipped); gamma (IPOPT's);
+cvar (exact, at u); feasible (``cvar >= -tol_abs``); converged (IPOPT reported success on the
+problem returned); iters (IPOPT iterations, all solves); residual (``max(0, -cvar)``); status
+(IPOPT's ``return_status`` of the last solve, prefixed ``"least-violation: "`` for that problem).
+"""
 
-    Attributes:
-      u: (m,) solution (box-clipped); gamma: IPOPT's gamma; cvar: ``cvar_sorted(A u + b, eps)``;
-      feasible: ``cvar >= -tol_abs``; converged: IPOPT reported success on the problem returned;
-      iters: IPOPT iterations (all solves); residual: ``max(0, -cvar)``; status: IPOPT's
-      ``return_status`` of the last solve, prefixed ``"least-violation: "`` for that problem.
-    """
-
-    u: np.ndarray
-    gamma: float
-    cvar: float
-    feasible: bool
-    converged: bool
-    iters: int
-    residual: float
-    status: str
-
-
-def cvar_sorted(c: np.ndarray, eps: float) -> float:
-    """Lower-tail CVaR by a full sort: ``(sum_{i<k} c_(i) + (N eps - k) c_(k)) / (N eps)``."""
-    c = np.sort(np.asarray(c, dtype=float))
-    ne = c.size * eps
-    k = min(int(np.floor(ne)), c.size - 1)
-    return float((c[:k].sum() + (ne - k) * c[k]) / ne)
+cvar_sorted = cvar
+"""Exact lower-tail CVaR of samples (the vehicle path's; re-exported for compatibility)."""
 
 
 _SOLVERS: dict[tuple[int, int, float, str], ca.Function] = {}

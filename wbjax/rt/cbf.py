@@ -27,7 +27,7 @@ _TINY = np.finfo(np.float64).tiny ** 0.5
 
 
 class BarrierParams(NamedTuple):
-    """Barrier geometry and class-K gains; fields and defaults as in ``wbjax.cbf``.
+    """Barrier geometry and class-K gains (shared by ``wbjax.cbf``; all traced there).
 
     Attributes:
       clearance: D = R_v + R_o + d_s in metres (paper: 1.8 + 1.0 + 3.0).

@@ -25,7 +25,9 @@ class VehicleState(NamedTuple):
 
 
 class BicycleParams(NamedTuple):
-    """Wheelbase (m) and the actuator box (m/s^2, rad); defaults as in ``wbjax.dynamics``."""
+    """Wheelbase L (m) and the actuator box: a in [a_min, a_max] m/s^2, delta in [delta_min,
+    delta_max] rad. Shared by ``wbjax.dynamics``, where it is a pytree (any field may be traced).
+    """
 
     wheelbase: float = 2.7
     a_min: float = -6.0
