@@ -416,7 +416,9 @@ def _initial_state(prob: _Problem, options: SolverOptions, with_warm: bool) -> _
         jnp.zeros((k,), dtype),
         jnp.zeros((k,), bool),
     )
-    starts = [jnp.clip(prob.u_nom, prob.u_min, prob.u_max)] + ([prob.warm] if with_warm else [])
+    # One initial cut: at the warm start if given (its cut is usually the active one), else at
+    # u_nom (whose cut certifies it in one step when it is safe).
+    starts = [prob.warm] if with_warm else [jnp.clip(prob.u_nom, prob.u_min, prob.u_max)]
     for slot, u0 in enumerate(starts):
         cuts, _ = _add_cut(prob, cuts, slot, u0, options)
     meta0 = jnp.asarray(_projection_table(k))[0]
@@ -562,8 +564,8 @@ def solve(
       u_nom: (2,) nominal command.
       eps: risk level in (0, 1); traced (no shape depends on it).
       u_min, u_max: (2,) actuator box.
-      warm_u: optional (2,) warm start (e.g. the previous control step's answer): an initial
-        cut is placed there.
+      warm_u: optional (2,) warm start (e.g. the previous control step's answer): the first
+        cut is placed there instead of at ``u_nom``.
       sample_mask: optional (N,) bool; only the True rows are samples (N_eff of them), so
         instances of different sizes can share one compiled shape.
       options: static :class:`SolverOptions`.
@@ -600,8 +602,13 @@ def solve(
     u = _rebuild(state.meta, state.codes4, A, b, eps, n, u_nom, u_min, u_max, options.cuts)
     u = jnp.where(jnp.all(jnp.isfinite(u)), u, state.u)  # guard: degenerate rebuild
     u = u + jax.lax.stop_gradient(jnp.clip(u, u_min, u_max) - u)  # in the box, to rounding
-    value, gamma = cvar(A @ u + b, eps, options.var_steps, sample_mask)
+    # The newest cut was taken at state.u (= u up to rounding): its tail pattern gives the CVaR.
     cuts = state.cuts
+    last = cuts.codes[(state.slot - 1) % options.cuts]
+    c = A @ u + b
+    value = _weights_from_codes(last, eps, dtype, n) @ c
+    on_boundary = last == _BOUNDARY
+    gamma = jnp.sum(jnp.where(on_boundary, c, 0.0)) / jnp.maximum(jnp.sum(on_boundary), 1)
     model_gap = _model_value(jax.lax.stop_gradient(u), cuts.g, cuts.h, cuts.used) - value
     feasible = ~state.empty & (value >= -tol_c)
     residual = jnp.where(
