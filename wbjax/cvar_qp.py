@@ -63,7 +63,7 @@ class SolverOptions(NamedTuple):
     """
 
     max_iters: int = 10
-    cuts: int = 8
+    cuts: int = 6
     var_steps: int = 30
     rtol: float | None = None
 
