@@ -328,3 +328,36 @@ def test_batched_rule_equals_one_at_a_time_and_keeps_gradients():
     for r in range(0, len(insts), 5):
         np.testing.assert_allclose(grad_b[r], jax.grad(loss_one)(b[r], r), atol=1e-10)
     assert np.all(np.isfinite(grad_b))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(A=np.ones((3, 3)), u_nom=np.zeros(3), u_min=-np.ones(3), u_max=np.ones(3)), r"R\^2"),
+        (dict(b=np.ones(4)), "b must have shape"),
+        (dict(eps=1.5), "eps"),
+        (dict(u_nom=np.array([np.nan, 0.0])), "finite"),
+        (dict(u_min=np.array([4.0, -0.5])), "u_min must be <= u_max"),
+    ],
+)
+def test_validate_rejects_bad_input_with_a_clear_message(change, message):
+    args = dict(
+        A=np.ones((3, 2)),
+        b=np.zeros(3),
+        u_nom=np.zeros(2),
+        eps=0.1,
+        u_min=np.array([-6.0, -0.5]),
+        u_max=np.array([3.0, 0.5]),
+    )
+    args.update(change)
+    with pytest.raises(ValueError, match=message):
+        cvar_qp.validate(**args)
+    good = dict(
+        A=np.ones((3, 2)),
+        b=np.zeros(3),
+        u_nom=np.zeros(2),
+        eps=0.1,
+        u_min=np.array([-6.0, -0.5]),
+        u_max=np.array([3.0, 0.5]),
+    )
+    cvar_qp.validate(**good)

@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wbjax.rt.cvar_qp import check_inputs
+
 Array = jax.Array
 
 # Tail-pattern codes stored per cut: 2 = strictly in the tail (weight 1/(N eps)),
@@ -628,21 +630,10 @@ def solve_halfspace(a: Array, b: Array, u_nom: Array, u_min: Array, u_max: Array
 
 
 def validate(A, b, u_nom, eps, u_min, u_max) -> None:
-    """Check one problem's inputs at the edge (outside jit); raise ``ValueError`` on bad input."""
-    A, b, u_nom = np.asarray(A), np.asarray(b), np.asarray(u_nom)
-    u_min, u_max = np.asarray(u_min), np.asarray(u_max)
-    if A.ndim != 2 or A.shape[1] != 2 or A.shape[0] < 1:
-        raise ValueError(f"A must have shape (N, 2) with N >= 1, got {A.shape}")
-    if b.shape != (A.shape[0],):
-        raise ValueError(f"b must have shape ({A.shape[0]},) to match A {A.shape}, got {b.shape}")
-    for name, x in (("u_nom", u_nom), ("u_min", u_min), ("u_max", u_max)):
-        if x.shape != (2,):
-            raise ValueError(f"{name} must have shape (2,), got {x.shape}")
-    for name, x in (("A", A), ("b", b), ("u_nom", u_nom), ("u_min", u_min), ("u_max", u_max)):
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"{name} has non-finite entries: {x}")
-    eps_arr = np.asarray(eps)
-    if eps_arr.shape != () or not (0.0 < float(eps_arr) < 1.0):
-        raise ValueError(f"eps must be a scalar risk level in (0, 1), got {eps!r}")
-    if np.any(u_min > u_max):
-        raise ValueError(f"u_min must be <= u_max componentwise, got u_min={u_min}, u_max={u_max}")
+    """Check one problem's inputs at the edge (outside jit); raise ``ValueError`` on bad input.
+
+    The vehicle path's checks (shapes, finiteness, eps in (0, 1), ordered box), plus m = 2.
+    """
+    A = check_inputs(A, b, u_nom, eps, u_min, u_max)[0]
+    if A.shape[1] != 2:
+        raise ValueError(f"this solver is for u in R^2 (acceleration, steering); A is {A.shape}")
