@@ -341,17 +341,6 @@ def test_batched_rule_equals_one_at_a_time_and_keeps_gradients():
     ],
 )
 def test_validate_rejects_bad_input_with_a_clear_message(change, message):
-    args = dict(
-        A=np.ones((3, 2)),
-        b=np.zeros(3),
-        u_nom=np.zeros(2),
-        eps=0.1,
-        u_min=np.array([-6.0, -0.5]),
-        u_max=np.array([3.0, 0.5]),
-    )
-    args.update(change)
-    with pytest.raises(ValueError, match=message):
-        cvar_qp.validate(**args)
     good = dict(
         A=np.ones((3, 2)),
         b=np.zeros(3),
@@ -361,3 +350,5 @@ def test_validate_rejects_bad_input_with_a_clear_message(change, message):
         u_max=np.array([3.0, 0.5]),
     )
     cvar_qp.validate(**good)
+    with pytest.raises(ValueError, match=message):
+        cvar_qp.validate(**{**good, **change})
