@@ -1,0 +1,144 @@
+"""Nominal MPC (JAX, projected Newton) against IPOPT on the same NLP; warm start; compiles; loop.
+
+Tolerances: u0 to 1e-3 (the brief's) and cost to 1e-6 relative; both solvers reach ~1e-7 in u
+(IPOPT at tol 1e-12, JAX after 20 iterations), so the margins are wide.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbjax import mpc
+from wbjax.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
+from wbjax.reference.mpc import solve_mpc_ipopt
+
+P = DEFAULT_PARAMS
+CFG = mpc.MPCConfig()
+W = mpc.MPCWeights()
+H = CFG.horizon
+REF = mpc.straight_lane(8.0, 0.0, H)
+LO = np.array([P.a_min, P.delta_min])
+HI = np.array([P.a_max, P.delta_max])
+
+
+def _cases(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    states = np.stack(
+        [
+            rng.uniform(-5, 5, n),
+            rng.uniform(-3, 3, n),
+            rng.uniform(-0.3, 0.3, n),
+            rng.uniform(2, 12, n),
+        ],
+        axis=1,
+    )
+    u_prev = rng.uniform(LO, HI, (n, 2))
+    return states, u_prev
+
+
+@jax.jit
+def _batch_cold(states, u_prev):
+    def one(s, u):
+        return mpc.solve_mpc(VehicleState(*s), REF, jnp.zeros((H, 2)), u, W, P, CFG)
+
+    return jax.vmap(one)(states, u_prev)
+
+
+@pytest.fixture(scope="module")
+def agreement():
+    states, u_prev = _cases(200)
+    sol = _batch_cold(jnp.asarray(states), jnp.asarray(u_prev))
+    ref = [solve_mpc_ipopt(s, REF, u, W, P, CFG) for s, u in zip(states, u_prev, strict=True)]
+    return states, u_prev, sol, ref
+
+
+def test_matches_ipopt(agreement):
+    _, _, sol, ref = agreement
+    assert all(status == "Solve_Succeeded" for _, _, status in ref)  # also: v > 0 on horizon
+    U_ip = np.stack([U for U, _, _ in ref])
+    cost_ip = np.array([c for _, c, _ in ref])
+    du0 = np.abs(np.asarray(sol.u0) - U_ip[:, 0]).max()
+    assert du0 < 1e-3, du0
+    rel = (np.asarray(sol.cost) - cost_ip) / cost_ip
+    assert rel.max() < 1e-6, rel.max()
+    assert np.asarray(sol.grad_norm).max() < 1e-4
+
+
+def test_box_respected(agreement):
+    _, _, sol, _ = agreement
+    U = np.asarray(sol.U)
+    assert np.all(U >= LO) and np.all(U <= HI)
+    assert np.any(U == LO) or np.any(U == HI)  # the box is active somewhere in the set
+
+
+def test_cost_non_increasing():
+    states, u_prev = _cases(8, seed=1)
+    costs = []
+    for k in (0, 1, 2, 4, 8, 16):
+        f = jax.vmap(
+            lambda s, u, k=k: (
+                mpc.solve_mpc(
+                    VehicleState(*s), REF, jnp.zeros((H, 2)), u, W, P, CFG, iterations=k
+                ).cost
+            )
+        )
+        costs.append(np.asarray(jax.jit(f)(jnp.asarray(states), jnp.asarray(u_prev))))
+    costs = np.stack(costs)
+    assert np.all(np.diff(costs, axis=0) <= 1e-12 * costs[:-1])
+
+
+def test_warm_start_fewer_iterations():
+    states, u_prev = _cases(20, seed=2)
+    sol = _batch_cold(jnp.asarray(states), jnp.asarray(u_prev))
+
+    def next_problem(s, u0):
+        return jnp.stack(bicycle_step(VehicleState(*s), u0, CFG.dt, P, CFG.substeps))
+
+    nxt = jax.vmap(next_problem)(jnp.asarray(states), sol.u0)
+    target = _batch_cold(nxt, sol.u0)
+
+    def solve(s, U0, up, k):
+        return mpc.solve_mpc(VehicleState(*s), REF, U0, up, W, P, CFG, iterations=k)
+
+    k = 4
+    warm = jax.vmap(lambda s, U, up: solve(s, mpc.shift_warm_start(U), up, k))(nxt, sol.U, sol.u0)
+    cold = jax.vmap(lambda s, up: solve(s, jnp.zeros((H, 2)), up, k))(nxt, sol.u0)
+    err_warm = np.abs(np.asarray(warm.U - target.U)).max()
+    err_cold = np.abs(np.asarray(cold.U - target.U)).max()
+    assert err_warm < 1e-6, err_warm
+    assert err_cold > 1e2 * err_warm
+
+
+def test_shift_warm_start():
+    U = jnp.arange(6.0).reshape(3, 2)
+    np.testing.assert_array_equal(mpc.shift_warm_start(U), [[2, 3], [4, 5], [4, 5]])
+
+
+def test_no_recompile_on_weights_or_reference():
+    @jax.jit
+    def f(state, v_ref, weights):
+        ref = mpc.straight_lane(v_ref, 0.0, H)
+        return mpc.solve_mpc(state, ref, jnp.zeros((H, 2)), jnp.zeros(2), weights, P, CFG)
+
+    s = VehicleState(*map(jnp.asarray, (0.0, 1.0, 0.1, 6.0)))
+    for v_ref, q_y in [(8.0, 1.0), (6.0, 2.0), (10.0, 0.5)]:
+        w = mpc.MPCWeights(*[jnp.asarray(x, float) for x in W])._replace(q_y=jnp.asarray(q_y))
+        f(s, jnp.asarray(v_ref), w).u0.block_until_ready()
+    assert f._cache_size() == 1
+
+
+def test_closed_loop_converges_to_lane():
+    ref = mpc.straight_lane(8.0, 0.0, H)
+
+    def step(carry, _):
+        s, U, u_prev = carry
+        sol = mpc.solve_mpc(s, ref, mpc.shift_warm_start(U), u_prev, W, P, CFG, iterations=10)
+        return (bicycle_step(s, sol.u0, CFG.dt, P, CFG.substeps), sol.U, sol.u0), sol.u0
+
+    s0 = VehicleState(*map(jnp.asarray, (0.0, 2.5, -0.2, 5.0)))
+    (s, _, _), us = jax.jit(
+        lambda s0: jax.lax.scan(step, (s0, jnp.zeros((H, 2)), jnp.zeros(2)), None, length=100)
+    )(s0)
+    assert abs(float(s.y)) < 0.05 and abs(float(s.v) - 8.0) < 0.05
+    assert np.all(np.asarray(us) >= LO) and np.all(np.asarray(us) <= HI)
