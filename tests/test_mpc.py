@@ -72,42 +72,44 @@ def test_box_respected(agreement):
     assert np.any(U == LO) or np.any(U == HI)  # the box is active somewhere in the set
 
 
-def test_cost_non_increasing():
-    states, u_prev = _cases(8, seed=1)
+@jax.jit
+def _batch_iters(states, U0, u_prev, k=4):
+    """``k`` iterations from U0; the iteration carries only U, so k calls of 1 == 1 call of k."""
+
+    def one(s, U, u):
+        return mpc.solve_mpc(VehicleState(*s), REF, U, u, W, P, CFG, iterations=k)
+
+    return jax.vmap(one)(states, U0, u_prev)
+
+
+def test_cost_non_increasing(agreement):
+    states, u_prev, sol, _ = agreement
+    states, u_prev = jnp.asarray(states), jnp.asarray(u_prev)
+    U = jnp.zeros((states.shape[0], H, 2))
     costs = []
-    for k in (0, 1, 2, 4, 8, 16):
-        f = jax.vmap(
-            lambda s, u, k=k: (
-                mpc.solve_mpc(
-                    VehicleState(*s), REF, jnp.zeros((H, 2)), u, W, P, CFG, iterations=k
-                ).cost
-            )
-        )
-        costs.append(np.asarray(jax.jit(f)(jnp.asarray(states), jnp.asarray(u_prev))))
+    for _ in range(5):  # 0, 4, ..., 16 iterations
+        out = _batch_iters(states, U, u_prev)
+        U = out.U
+        costs.append(np.asarray(out.cost))
     costs = np.stack(costs)
     assert np.all(np.diff(costs, axis=0) <= 1e-12 * costs[:-1])
+    assert np.all(costs[-1] <= np.asarray(sol.cost) * (1 + 1e-9))
 
 
-def test_warm_start_fewer_iterations():
-    states, u_prev = _cases(20, seed=2)
-    sol = _batch_cold(jnp.asarray(states), jnp.asarray(u_prev))
+def test_warm_start_fewer_iterations(agreement):
+    states, _, sol, _ = agreement
 
     def next_problem(s, u0):
         return jnp.stack(bicycle_step(VehicleState(*s), u0, CFG.dt, P, CFG.substeps))
 
     nxt = jax.vmap(next_problem)(jnp.asarray(states), sol.u0)
-    target = _batch_cold(nxt, sol.u0)
-
-    def solve(s, U0, up, k):
-        return mpc.solve_mpc(VehicleState(*s), REF, U0, up, W, P, CFG, iterations=k)
-
-    k = 4
-    warm = jax.vmap(lambda s, U, up: solve(s, mpc.shift_warm_start(U), up, k))(nxt, sol.U, sol.u0)
-    cold = jax.vmap(lambda s, up: solve(s, jnp.zeros((H, 2)), up, k))(nxt, sol.u0)
+    target = _batch_cold(nxt, sol.u0)  # 20 iterations from U = 0
+    warm = _batch_iters(nxt, jax.vmap(mpc.shift_warm_start)(sol.U), sol.u0)
+    cold = _batch_iters(nxt, jnp.zeros_like(sol.U), sol.u0)
     err_warm = np.abs(np.asarray(warm.U - target.U)).max()
     err_cold = np.abs(np.asarray(cold.U - target.U)).max()
     assert err_warm < 1e-6, err_warm
-    assert err_cold > 1e2 * err_warm
+    assert err_cold > 1e2 * err_warm, (err_cold, err_warm)
 
 
 def test_shift_warm_start():
