@@ -198,13 +198,11 @@ def _newton_direction(g: Array, Hm: Array, free: Array, damping: Array) -> Array
     bound with the gradient pushing outward) get the scaled gradient ``g_i / max(H_ii, damping)``.
     """
     Fm = free[:, None] & free[None, :]
-    eye = jnp.eye(g.shape[0], dtype=g.dtype)
     H_ff = jnp.where(Fm, Hm, 0.0)
     lam, V = jnp.linalg.eigh(H_ff)
     lam = jnp.maximum(jnp.abs(lam), damping) + _LM * jnp.linalg.norm(jnp.where(free, g, 0.0))
     d_free = V @ ((V.T @ jnp.where(free, g, 0.0)) / lam)
     d_act = g / jnp.maximum(jnp.diag(Hm), damping)
-    del eye
     return jnp.where(free, d_free, d_act)
 
 
