@@ -314,3 +314,18 @@ def test_rt_twin_matches_jax():
 def test_rt_dynamics_imports_without_jax():
     code = "import sys; sys.modules['jax'] = None; import wbjax.rt.dynamics"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_saturation_passes_gradient_at_its_bounds():
+    """An input exactly on a bound has full derivative (jnp.clip would give 1/2)."""
+    DEFAULT_PARAMS, VehicleState = dyn.DEFAULT_PARAMS, dyn.VehicleState
+    bicycle_step, clip_input = dyn.bicycle_step, dyn.clip_input
+
+    u_on_bound = jnp.array([DEFAULT_PARAMS.a_min, DEFAULT_PARAMS.delta_max])
+    jac = jax.jacfwd(lambda u: clip_input(u, DEFAULT_PARAMS))(u_on_bound)
+    np.testing.assert_array_equal(jac, np.eye(2))
+    outside = jax.jacfwd(lambda u: clip_input(u, DEFAULT_PARAMS))(u_on_bound * 2)
+    np.testing.assert_array_equal(outside, np.zeros((2, 2)))
+    state = VehicleState(*jnp.array([0.0, 0.0, 0.0, 8.0]))
+    dv = jax.grad(lambda u: bicycle_step(state, u, 0.05, DEFAULT_PARAMS).v)(u_on_bound)
+    np.testing.assert_allclose(dv[0], 0.05, rtol=1e-12)  # v' = a over one step

@@ -75,10 +75,15 @@ def input_box(params: BicycleParams, dtype: DTypeLike | None = None) -> tuple[Ar
 
 
 def clip_input(u: ArrayLike, params: BicycleParams) -> Array:
-    """Projects ``u = (a, delta)`` onto the actuator box (saturation), dtype of ``u``."""
+    """Projects ``u = (a, delta)`` onto the actuator box (saturation), dtype of ``u``.
+
+    Derivative 1 inside the box and on its boundary, 0 outside (``jnp.clip`` gives 1/2 at a
+    tie, which would halve gradients of inputs sitting exactly on a bound, as filtered
+    commands often do).
+    """
     u = jnp.asarray(u)
     u_min, u_max = input_box(params, u.dtype)
-    return jnp.clip(u, u_min, u_max)
+    return jnp.where(u < u_min, u_min, jnp.where(u > u_max, u_max, u))
 
 
 # ----------------------------------------------------------------------------- vehicle

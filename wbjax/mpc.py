@@ -146,17 +146,9 @@ def rollout(
 ) -> VehicleState:
     """States ``x_1 .. x_H`` (leaves of shape (H,)) of the bicycle driven by U (H, 2).
 
-    U must lie in the box (the solver projects onto it). ``bicycle_step`` saturates its input,
-    and ``jnp.clip`` has derivative 1/2 at a tie, which would halve the gradient and corrupt the
-    Hessian of inputs sitting on a bound; the rollout widens the box by 1 on every side so that
-    the saturation is the identity (same dynamics) and its derivative is 1.
+    U must lie in the box (the solver projects onto it); ``bicycle_step``'s saturation then is
+    the identity with derivative 1, also for inputs sitting on a bound.
     """
-    params = params._replace(
-        a_min=params.a_min - 1.0,
-        a_max=params.a_max + 1.0,
-        delta_min=params.delta_min - 1.0,
-        delta_max=params.delta_max + 1.0,
-    )
 
     def step(s: VehicleState, u: Array) -> tuple[VehicleState, VehicleState]:
         s_next = bicycle_step(s, u, dt, params, substeps)
