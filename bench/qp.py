@@ -143,10 +143,10 @@ def histogram(iters: np.ndarray) -> dict[str, int]:
 
 
 def batched_solver(warm: bool):
-    """``jit(vmap(solve))`` over (A, b, u_nom, u_warm); eps and the box shared by the batch."""
+    """``jit(vmap(solve))`` over (A, b, u_nom, warm_u); eps and the box shared by the batch."""
 
-    def one(A, b, u_nom, u_warm, eps, u_min, u_max):
-        return cvar_qp.solve(A, b, u_nom, eps, u_min, u_max, warm_u=u_warm if warm else None)
+    def one(A, b, u_nom, warm_u, eps, u_min, u_max):
+        return cvar_qp.solve(A, b, u_nom, eps, u_min, u_max, warm_u=warm_u if warm else None)
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None)))
 

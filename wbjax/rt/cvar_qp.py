@@ -289,7 +289,7 @@ def solve_cuts(
     u_min: np.ndarray,
     u_max: np.ndarray,
     *,
-    u_warm: np.ndarray | None = None,
+    warm_u: np.ndarray | None = None,
     tol: float = 1e-8,
     max_cuts: int = 60,
 ) -> QPSolution:
@@ -299,7 +299,7 @@ def solve_cuts(
       A, b: barrier rows (N, 2) and offsets (N,).
       u_nom: (2,) nominal input; u_min, u_max: (2,) box.
       eps: risk level in (0, 1).
-      u_warm: optional point (e.g. the previous step's solution) whose cut is added first.
+      warm_u: optional point (e.g. the previous step's solution) whose cut is added first.
       tol: relative tolerance; its unit is ``scale = 1 + max_n |CBC_n(v0)| + |g0| . max(|lo|,
         |hi|)`` (v0 = clip(u_nom), g0 the first cut's slope), a bound on the CBC values' size.
         ``feasible`` iff the exact CVaR at the result is >= -tol * scale. The cut loop stops at a
@@ -343,8 +343,8 @@ def solve_cuts(
 
     add(gc)
     iters = 1
-    if u_warm is not None:
-        add(_cut(A, AB, b, ne, np.minimum(np.maximum(u_warm, lo), hi))[2])
+    if warm_u is not None:
+        add(_cut(A, AB, b, ne, np.minimum(np.maximum(warm_u, lo), hi))[2])
         iters += 1
 
     # Phase 1: project u_nom onto the box and the cuts; stop once the projection is in C.
@@ -406,7 +406,7 @@ class CvarCuts:
             eps,
             self.u_min if u_min is None else u_min,
             self.u_max if u_max is None else u_max,
-            u_warm=self.u_prev,
+            warm_u=self.u_prev,
             tol=self.tol,
             max_cuts=self.max_cuts,
         )
@@ -606,7 +606,7 @@ class CvarQP:
         self.last_osqp = (u, status, iters)
         self._u_prev = u
         if self.refine and m == 2:
-            fine = solve_cuts(A, b, u_nom, eps, lo, hi, u_warm=u, tol=self.tol)
+            fine = solve_cuts(A, b, u_nom, eps, lo, hi, warm_u=u, tol=self.tol)
             if fine.converged:
                 self._u_prev = fine.u
                 return fine._replace(converged=True, iters=iters, status=status + "+refined")
