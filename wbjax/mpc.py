@@ -33,8 +33,14 @@ import jax.numpy as jnp
 from jax import lax
 from jax.typing import ArrayLike
 
-from wbjax.dynamics import SUBSTEPS, VehicleState, bicycle_step, input_box
-from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams
+from wbjax.dynamics import (
+    DEFAULT_PARAMS,
+    SUBSTEPS,
+    BicycleParams,
+    VehicleState,
+    input_box,
+    rollout_open_loop,
+)
 
 Array = jax.Array
 
@@ -149,13 +155,8 @@ def rollout(
     U must lie in the box (the solver projects onto it); ``bicycle_step``'s saturation then is
     the identity with derivative 1, also for inputs sitting on a bound.
     """
-
-    def step(s: VehicleState, u: Array) -> tuple[VehicleState, VehicleState]:
-        s_next = bicycle_step(s, u, dt, params, substeps)
-        return s_next, s_next
-
-    _, states = lax.scan(step, state, U)
-    return states
+    states = rollout_open_loop(state, U, dt, params, substeps)
+    return jax.tree.map(lambda x: x[1:], states)
 
 
 def mpc_cost(
