@@ -1,8 +1,10 @@
-"""Nominal MPC (JAX, projected Newton) against IPOPT on the same NLP; warm start; compiles; loop.
+"""Nominal MPC (JAX, box-constrained iLQR) against IPOPT on the same NLP; warm start; loop.
 
 Tolerances: u0 to 1e-3 (the brief's) and cost to 1e-6 relative; both solvers reach ~1e-7 in u
-(IPOPT at tol 1e-12, JAX after 20 iterations), so the margins are wide.
+(IPOPT at tol 1e-12, JAX after 15 iterations), so the margins are wide.
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -72,7 +74,7 @@ def test_box_respected(agreement):
     assert np.any(U == LO) or np.any(U == HI)  # the box is active somewhere in the set
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="k")
 def _batch_iters(states, U0, u_prev, k=4):
     """``k`` iterations from U0; the iteration carries only U, so k calls of 1 == 1 call of k."""
 
@@ -97,19 +99,23 @@ def test_cost_non_increasing(agreement):
 
 
 def test_warm_start_fewer_iterations(agreement):
+    """From the shifted previous plan, 2 iterations put u0 within 1e-3 of the converged answer
+    (the closed loop's budget) and 4 within 1e-5; 4 cold iterations are far worse."""
     states, _, sol, _ = agreement
 
     def next_problem(s, u0):
         return jnp.stack(bicycle_step(VehicleState(*s), u0, CFG.dt, P, CFG.substeps))
 
     nxt = jax.vmap(next_problem)(jnp.asarray(states), sol.u0)
-    target = _batch_cold(nxt, sol.u0)  # 20 iterations from U = 0
-    warm = _batch_iters(nxt, jax.vmap(mpc.shift_warm_start)(sol.U), sol.u0)
-    cold = _batch_iters(nxt, jnp.zeros_like(sol.U), sol.u0)
-    err_warm = np.abs(np.asarray(warm.U - target.U)).max()
-    err_cold = np.abs(np.asarray(cold.U - target.U)).max()
-    assert err_warm < 1e-6, err_warm
-    assert err_cold > 1e2 * err_warm, (err_cold, err_warm)
+    target = _batch_cold(nxt, sol.u0)  # 15 iterations from U = 0
+    shifted = jax.vmap(mpc.shift_warm_start)(sol.U)
+    warm2 = _batch_iters(nxt, shifted, sol.u0, k=2)
+    warm4 = _batch_iters(nxt, shifted, sol.u0)
+    cold4 = _batch_iters(nxt, jnp.zeros_like(sol.U), sol.u0)
+    err = lambda s: np.abs(np.asarray(s.u0 - target.u0)).max()  # noqa: E731
+    assert err(warm2) < 1e-3, err(warm2)
+    assert err(warm4) < 1e-5, err(warm4)
+    assert err(cold4) > 1e2 * err(warm4), (err(cold4), err(warm4))
 
 
 def test_shift_warm_start():

@@ -17,13 +17,13 @@ with ``c_k = 1`` for k < H - 1 and ``c_{H-1} = terminal`` (the terminal weight m
 last state's tracking cost). On the straight lane (psi_ref = 0) ``e_y = y - y_ref`` and x_ref does
 not enter. The NLP is ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` (the actuator box).
 
-Solver: projected Newton (Bertsekas 1982) with a fixed iteration count, a Levenberg-regularised
-exact Hessian (``jax.hessian`` of J through the ``lax.scan`` rollout) and a projection-arc search
-over a fixed set of step lengths evaluated together (so the cost never increases). The brief's
-first choice, projected gradient / projected Nesterov with a diagonal per-channel step, was tried
-and measured: the steering block's curvature spans ~1e3 (the delta -> psi -> y chain, growing
-like v^4) and max |du0| vs IPOPT stayed 0.2-0.3 after 200 iterations, so it could not meet 1e-3
-on a modest budget. See ``solve_mpc``.
+Solver: box-constrained iLQR (control-limited DDP, Gauss-Newton model) with a fixed iteration
+count, warm-started from the shifted previous solution; see ``solve_mpc``. Two other schemes were
+tried and measured first: projected gradient / projected Nesterov with a diagonal per-channel step
+(the steering block's curvature spans ~1e3, the delta -> psi -> y chain growing like v^4; max
+|du0| vs IPOPT stayed 0.2-0.3 after 200 iterations), and projected Newton on the condensed
+problem with the exact Hessian (accurate, but ~11 ms per solve in a vmapped batch, ~100x too slow
+for the Monte Carlo study). iLQR's stage-wise Riccati sweep costs O(H) small matrix products.
 """
 
 from typing import NamedTuple
@@ -38,6 +38,7 @@ from wbjax.dynamics import (
     SUBSTEPS,
     BicycleParams,
     VehicleState,
+    bicycle_step,
     input_box,
     rollout_open_loop,
 )
@@ -62,24 +63,25 @@ class MPCConfig(NamedTuple):
     """Static MPC settings (hashable; pass as a static argument).
 
     Attributes:
-        horizon: H control steps. 20 at dt = 0.05 s looks 1 s (8 m at 8 m/s) ahead: DESIGN.md asks
-            for 1-2 s; 1 s is enough to settle a 3 m offset in closed loop with the default
-            weights, and a shorter horizon keeps the single-shooting problem better conditioned
-            (the lateral chain delta -> psi -> y grows like H^2 in the Hessian).
-        dt: control period, s.
-        iterations: fixed number of projected-Newton iterations (20: cold starts reach IPOPT's
-            solution to ~1e-7 in 15 on the test set; warm starts need fewer).
-        substeps: RK4 sub-steps of the rollout (as ``bicycle_step``).
+        horizon: H steps of the MPC's own grid. 10 steps of 0.1 s look 1 s (8 m at 8 m/s)
+            ahead: DESIGN.md asks for 1-2 s; 1 s is enough to settle a 3 m offset in closed loop
+            with the default weights, and a short horizon keeps the solve cheap.
+        dt: the MPC's step, s (zero-order hold of each input over dt). The closed loop replans
+            every ``dt`` (10 Hz) while the safety filter runs at the control rate (20 Hz); the
+            nominal input is the plan's current entry.
+        iterations: fixed number of iLQR iterations for a cold start (15: from U = 0 the test
+            states reach IPOPT's solution to ~1e-7 in 10-15). Warm starts pass fewer.
+        substeps: RK4 sub-steps per MPC step (2: h = 0.05 s, the plant's integration step).
     """
 
-    horizon: int = 20
-    dt: float = 0.05
-    iterations: int = 20
+    horizon: int = 10
+    dt: float = 0.1
+    iterations: int = 15
     substeps: int = SUBSTEPS
 
 
 DEFAULT_CONFIG = MPCConfig()
-"""H = 20 (1 s at dt = 0.05 s), 20 iterations, 2 RK4 sub-steps."""
+"""H = 10 steps of 0.1 s (1 s), 15 iterations, 2 RK4 sub-steps."""
 
 
 class MPCWeights(NamedTuple):
@@ -183,20 +185,67 @@ def mpc_cost(
     return jnp.sum(c * track) + jnp.sum(inputs) + jnp.sum(rates)
 
 
-def _newton_direction(g: Array, Hm: Array, free: Array, damping: Array) -> Array:
-    """Projected-Newton direction (Bertsekas 1982) on the flattened inputs.
+def _mm(a: Array, b: Array) -> Array:
+    """``a @ b`` for small matrices as an unrolled sum of broadcast products.
 
-    Free variables get ``(H_FF + damping I)^-1 g_F`` with H_FF the Hessian block on them, made
-    positive definite by clipping its eigenvalues from below at ``damping``; active ones (at a
-    bound with the gradient pushing outward) get the scaled gradient ``g_i / max(H_ii, damping)``.
+    Under ``vmap`` this stays one elementwise fusion over the batch; XLA:CPU's batched ``dot``
+    on 6x6 operands is ~20x slower (measured in the closed-loop rollout).
     """
-    Fm = free[:, None] & free[None, :]
-    H_ff = jnp.where(Fm, Hm, 0.0)
-    lam, V = jnp.linalg.eigh(H_ff)
-    lam = jnp.maximum(jnp.abs(lam), damping) + _LM * jnp.linalg.norm(jnp.where(free, g, 0.0))
-    d_free = V @ ((V.T @ jnp.where(free, g, 0.0)) / lam)
-    d_act = g / jnp.maximum(jnp.diag(Hm), damping)
-    return jnp.where(free, d_free, d_act)
+    return sum(a[:, k, None] * b[None, k, :] for k in range(a.shape[1]))
+
+
+def _mv(a: Array, x: Array) -> Array:
+    """``a @ x`` for a small matrix and vector (see ``_mm``)."""
+    return sum(a[:, k] * x[k] for k in range(a.shape[1]))
+
+
+def _mtm(a: Array, b: Array) -> Array:
+    """``a.T @ b`` (see ``_mm``)."""
+    return sum(a[k, :, None] * b[None, k, :] for k in range(a.shape[0]))
+
+
+def _mtv(a: Array, x: Array) -> Array:
+    """``a.T @ x`` (see ``_mm``)."""
+    return sum(a[k, :] * x[k] for k in range(a.shape[0]))
+
+
+def _box_qp2(P: Array, q: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
+    """``argmin 1/2 d^T P d + q^T d`` over the box ``lo <= d <= hi`` (2-D, P positive definite).
+
+    Exact by enumeration: the minimiser is the unconstrained one if it lies in the box, else the
+    1-D minimiser (clamped) along one of the four edges. Returns ``(d, free)`` with ``free`` (2,)
+    True for the components not at a bound.
+    """
+    det = P[0, 0] * P[1, 1] - P[0, 1] * P[1, 0]
+    inner = -jnp.stack([P[1, 1] * q[0] - P[0, 1] * q[1], P[0, 0] * q[1] - P[1, 0] * q[0]]) / det
+    inner_ok = jnp.all((inner >= lo) & (inner <= hi))
+    cands, frees = [inner], [jnp.array([True, True])]
+    for fixed in (0, 1):
+        other = 1 - fixed
+        for bound in (lo[fixed], hi[fixed]):
+            raw = -(q[other] + P[other, fixed] * bound) / P[other, other]
+            val = jnp.clip(raw, lo[other], hi[other])
+            d = jnp.zeros(2, P.dtype).at[fixed].set(bound).at[other].set(val)
+            free = jnp.zeros(2, bool).at[other].set((raw > lo[other]) & (raw < hi[other]))
+            cands.append(d)
+            frees.append(free)
+    cands, frees = jnp.stack(cands), jnp.stack(frees)
+    Pc = cands[:, 0, None] * P[0][None, :] + cands[:, 1, None] * P[1][None, :]  # (P d)^T
+    obj = jnp.sum((0.5 * Pc + q[None, :]) * cands, axis=1)
+    obj = obj.at[0].set(jnp.where(inner_ok, obj[0], jnp.inf))
+    best = jnp.argmin(obj)
+    return cands[best], frees[best]
+
+
+def _gains(Quu: Array, Quz: Array, free: Array) -> Array:
+    """Feedback ``K`` (2, nz) of the clamped stage QP: ``-Quu_FF^-1 Quz_F`` on the free rows."""
+    both = free[0] & free[1]
+    det = Quu[0, 0] * Quu[1, 1] - Quu[0, 1] * Quu[1, 0]
+    inv = jnp.stack([jnp.stack([Quu[1, 1], -Quu[0, 1]]), jnp.stack([-Quu[1, 0], Quu[0, 0]])])
+    K_both = -_mm(inv / det, Quz)
+    K_one = -Quz / jnp.diag(Quu)[:, None]  # row i alone free
+    K = jnp.where(both, K_both, jnp.where(free[:, None], K_one, 0.0))
+    return K
 
 
 def solve_mpc(
@@ -209,20 +258,26 @@ def solve_mpc(
     config: MPCConfig = DEFAULT_CONFIG,
     iterations: int | None = None,
 ) -> MPCSolution:
-    """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by projected Newton.
+    """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by box-constrained iLQR.
 
-    On the flattened inputs u (2H,), with ``P = clip`` to the box, g = grad J(u), Hm = the exact
-    Hessian, per iteration (a fixed number, ``lax.fori_loop``, so a vmapped batch runs evenly)::
+    Control-limited DDP with the Gauss-Newton model (Tassa, Mansard & Todorov 2014). The state
+    is augmented with the previous input, ``z = (x, y, psi, v, a_prev, delta_prev)``, so the
+    rate terms are stage costs; the costs are quadratic in z and u, the dynamics are linearised
+    along the current trajectory (``F_z, F_u`` by forward-mode autodiff, all stages at once).
+    Per iteration (a fixed number, ``lax.fori_loop``, so a vmapped batch runs evenly):
 
-        A = {i : u_i at a bound (within 1e-6 of the range) and g_i pushes outward}
-        d_F = V diag(1 / (max(|l|, 1e-6) + 0.1 ||g_F||)) V^T g_F,  V diag(l) V^T = Hm_FF
-        d_A = g_A / max(Hm_ii, 1e-6)
-        u <- argmin_{alpha in {0, 1, .5, .25, .1, .03, .01, .001}} J(P(u - alpha d)).
+    * backward: ``Q_uu = l_uu + F_u^T V_zz F_u`` (positive definite: r, s > 0), ``Q_u``,
+      ``Q_uz``; the stage QP ``min_d 1/2 d^T Q_uu d + Q_u^T d`` over the box shifted by ``u_k``
+      is solved exactly (``_box_qp2``), ``K = -Q_uu,FF^-1 Q_uz,F`` on its free components
+      (zero on the clamped ones), and V is propagated with the clamped policy;
+    * forward: ``u_k = clip(u_k + alpha d_k + K_k (z_k - zbar_k))`` for alpha in
+      {1, 1/2, 1/4, 1/10, 0}, rolled out together; the cheapest is kept (alpha = 0 keeps U, so
+      the cost never increases).
 
-    ``|l|`` (saddle-free) and the Levenberg term proportional to ||g_F|| keep d a descent
-    direction far from the solution and vanish near it (local superlinear rate); alpha = 0 in the
-    search makes the cost non-increasing. Near the solution alpha = 1 is taken and the active set
-    settles, so 10-15 iterations reach IPOPT's answer to ~1e-7 from the neutral start U = 0.
+    Near the solution alpha = 1 and the active set settles; the rate is fast linear to
+    quadratic (the cost is quadratic, only the dynamics are nonlinear). From U = 0 about 10
+    iterations reach IPOPT's answer to ~1e-7; warm-started from the shifted previous solution
+    in closed loop, 1-2 iterations are enough (see ``MPCConfig``).
 
     Args:
         state: current VehicleState (scalar leaves).
@@ -240,39 +295,107 @@ def solve_mpc(
     n_iter = config.iterations if iterations is None else iterations
     U0 = jnp.asarray(U_warm)
     dtype = U0.dtype
-    u_prev = jnp.asarray(u_prev, dtype)
+    H = U0.shape[0]
     u_min, u_max = input_box(params, dtype)
+    U0 = jnp.clip(U0, u_min, u_max)
+    u_prev = jnp.asarray(u_prev, dtype)
+    s0 = jnp.stack([jnp.asarray(c, dtype) for c in state])
+    refs = jnp.stack([jnp.broadcast_to(jnp.asarray(r, dtype), (H,)) for r in reference], axis=1)
+    c = jnp.ones((H,), dtype).at[-1].set(jnp.asarray(weights.terminal, dtype))
+    w = weights
+    R = jnp.stack([jnp.asarray(w.r_a, dtype), jnp.asarray(w.r_delta, dtype)])
+    S = jnp.stack([jnp.asarray(w.s_a, dtype), jnp.asarray(w.s_delta, dtype)])
+
+    def vehicle(s: Array, u: Array) -> Array:
+        return jnp.stack(bicycle_step(VehicleState(*s), u, config.dt, params, config.substeps))
+
+    def track(s: Array, r: Array, ck: Array) -> Array:
+        e_y = -jnp.sin(r[2]) * (s[0] - r[0]) + jnp.cos(r[2]) * (s[1] - r[1])
+        return ck * (w.q_y * e_y**2 + w.q_psi * (s[2] - r[2]) ** 2 + w.q_v * (s[3] - r[3]) ** 2)
+
+    def total(X: Array, U: Array) -> Array:
+        # X: (H + 1, 4) vehicle states s_0..s_H
+        P = jnp.concatenate([u_prev[None], U[:-1]])
+        inputs = jnp.sum(R * U**2 + S * (U - P) ** 2)
+        return jnp.sum(jax.vmap(track)(X[1:], refs, c)) + inputs
+
+    def rollout_x(U: Array) -> Array:
+        _, Xn = lax.scan(lambda s, u: (vehicle(s, u),) * 2, s0, U)
+        return jnp.concatenate([s0[None], Xn])
+
+    def forward(U_bar, X_bar, d, K, alpha):
+        P_bar = jnp.concatenate([u_prev[None], U_bar[:-1]])
+
+        def body(carry, xs):
+            s, p = carry
+            u_bar, s_bar, p_bar, d_k, K_k = xs
+            dz = jnp.concatenate([s - s_bar, p - p_bar])
+            u = jnp.clip(u_bar + alpha * d_k + _mv(K_k, dz), u_min, u_max)
+            s_next = vehicle(s, u)
+            return (s_next, u), (s_next, u)
+
+        _, (Xn, U) = lax.scan(body, (s0, u_prev), (U_bar, X_bar[:-1], P_bar, d, K))
+        X = jnp.concatenate([s0[None], Xn])
+        return X, U, total(X, U)
+
+    track_grad = jax.vmap(jax.grad(track))
+    track_hess = jax.vmap(jax.hessian(track))
+    jac = jax.vmap(jax.jacfwd(vehicle, argnums=(0, 1)))
+    alphas = jnp.asarray(_ALPHAS, dtype)
+    I2 = jnp.eye(2, dtype=dtype)
+
+    def backward(V, xs):
+        """One DDP stage on z = (s, p): s' = f(s, u) (A, B), p' = u; see the docstring."""
+        vs, vp, Vss, Vsp, Vpp = V
+        A, B, ls, lss, u_k, p_k = xs
+        lu = 2 * R * u_k + 2 * S * (u_k - p_k)
+        Qs = ls + _mtv(A, vs)
+        Qp = -2 * S * (u_k - p_k)
+        Qu = lu + _mtv(B, vs) + vp
+        VssA, VssB = _mm(Vss, A), _mm(Vss, B)
+        Qss = lss + _mtm(A, VssA)
+        Qus = _mtm(B, VssA) + _mtm(Vsp, A)
+        Qup = -2 * S[:, None] * I2
+        Qpp = 2 * S[:, None] * I2
+        BVsp = _mtm(B, Vsp)
+        Quu = 2 * (R + S)[:, None] * I2 + _mtm(B, VssB) + BVsp + BVsp.T + Vpp
+        d, free = _box_qp2(Quu, Qu, u_min - u_k, u_max - u_k)
+        K = _gains(Quu, jnp.concatenate([Qus, Qup], axis=1), free)
+        Ks, Kp = K[:, :4], K[:, 4:]
+        g = _mv(Quu, d) + Qu
+        QuuKs, QuuKp = _mm(Quu, Ks), _mm(Quu, Kp)
+        vs = Qs + _mtv(Ks, g) + _mtv(Qus, d)
+        vp = Qp + _mtv(Kp, g) + _mtv(Qup, d)
+        Vss = Qss + _mtm(Ks, QuuKs) + _mtm(Ks, Qus) + _mtm(Qus, Ks)
+        Vsp = _mtm(Ks, QuuKp) + _mtm(Ks, Qup) + _mtm(Qus, Kp)
+        Vpp = Qpp + _mtm(Kp, QuuKp) + _mtm(Kp, Qup) + _mtm(Qup, Kp)
+        return (vs, vp, 0.5 * (Vss + Vss.T), Vsp, 0.5 * (Vpp + Vpp.T)), (d, K)
+
+    def iteration(_, carry):
+        U, X, J = carry
+        A, B = jac(X[:-1], U)  # (H, 4, 4), (H, 4, 2)
+        ls_t = track_grad(X[1:], refs, c)  # (H, 4): tracking cost of s_1..s_H
+        lss_t = track_hess(X[1:], refs, c)
+        # stage k carries the tracking cost of s_k (none for s_0); s_H's is the terminal V
+        ls = jnp.concatenate([jnp.zeros((1, 4), dtype), ls_t[:-1]])
+        lss = jnp.concatenate([jnp.zeros((1, 4, 4), dtype), lss_t[:-1]])
+        P = jnp.concatenate([u_prev[None], U[:-1]])
+        z2, z42 = jnp.zeros((2,), dtype), jnp.zeros((4, 2), dtype)
+        V_H = (ls_t[-1], z2, lss_t[-1], z42, jnp.zeros((2, 2), dtype))
+        _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P), reverse=True)
+        Xs, Us, Js = jax.vmap(lambda a: forward(U, X, d, K, a))(alphas)
+        best = jnp.argmin(Js)
+        return Us[best], Xs[best], Js[best]
+
+    X0 = rollout_x(U0)
+    U, _, J = lax.fori_loop(0, n_iter, iteration, (U0, X0, total(X0, U0)))
 
     def cost(U: Array) -> Array:
         return mpc_cost(U, state, reference, u_prev, weights, params, config)
 
-    grad = jax.grad(cost)
-    project = lambda U: jnp.clip(U, u_min, u_max)  # noqa: E731
-    U0 = project(U0)
-    hess = jax.hessian(lambda u: cost(u.reshape(U0.shape)))
-    lo = jnp.broadcast_to(u_min, U0.shape).ravel()
-    hi = jnp.broadcast_to(u_max, U0.shape).ravel()
-
-    def body(_, u):
-        g = grad(u.reshape(U0.shape)).ravel()
-        Hm = hess(u)
-        near = _ACTIVE_TOL * (hi - lo)
-        active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
-        d = _newton_direction(g, Hm, ~active, _DAMPING * jnp.ones((), dtype))
-        # projection-arc search over fixed trial steps, evaluated together; alpha = 0 keeps u,
-        # so the cost never increases
-        alphas = jnp.asarray(_ALPHAS, dtype)
-        trials = jnp.clip(u[None] - alphas[:, None] * d[None], lo, hi)
-        costs = jax.vmap(lambda v: cost(v.reshape(U0.shape)))(trials)
-        return trials[jnp.argmin(costs)]
-
-    U = lax.fori_loop(0, n_iter, body, U0.ravel()).reshape(U0.shape)
-    g = grad(U)
-    residual = U - project(U - g)
-    return MPCSolution(u0=U[0], U=U, cost=cost(U), grad_norm=jnp.linalg.norm(residual))
+    g = jax.grad(cost)(U)
+    residual = U - jnp.clip(U - g, u_min, u_max)
+    return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=jnp.linalg.norm(residual))
 
 
-_ACTIVE_TOL = 1e-6
-_DAMPING = 1e-6
-_ALPHAS = (0.0, 1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.001)
-_LM = 0.1
+_ALPHAS = (1.0, 0.5, 0.2, 0.0)
