@@ -1,0 +1,450 @@
+"""Nominal MPC for the vehicle path: the NLP of :mod:`wbjax.mpc`, one solve per call (no JAX).
+
+The same problem as the batch path (and as ``wbjax.reference.mpc``, IPOPT): single shooting on
+``U = (u_0, ..., u_{H-1})``, ``u_k = (a_k, delta_k)``, through the kinematic bicycle of
+``wbjax.rt.dynamics.bicycle_step`` (zero-order hold, RK4 on ``substeps`` sub-steps, no reversing),
+with ``u_{-1} = u_prev`` and the reference ``r_k`` for the state ``x_{k+1}``::
+
+    J(U) = sum_k c_k [ q_y e_y^2 + q_psi (psi - psi_ref)^2 + q_v (v - v_ref)^2 ](x_{k+1}, r_k)
+         + sum_k [ r_a a_k^2 + r_delta delta_k^2 + s_a (a_k - a_{k-1})^2
+                   + s_delta (delta_k - delta_{k-1})^2 ],
+    e_y = -sin(psi_ref) (x - x_ref) + cos(psi_ref) (y - y_ref),
+
+``c_k = 1`` for k < H - 1 and ``c_{H-1} = terminal``; ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max``.
+
+Solver: projected Gauss-Newton (Bertsekas' projected Newton with the Gauss-Newton Hessian). J is a
+sum of squares ``||r(U)||^2`` (every term above is a weighted square), so with ``Jr = dr/dU``
+(state sensitivities ``G_{k+1} = A_k G_k + B_k E_k`` from the RK4 step's exact Jacobians) the
+gradient ``g = 2 Jr^T r`` is exact and ``2 Jr^T Jr`` is a positive-definite Hessian model (the
+input terms alone make it PD). Per iteration, on the flattened inputs::
+
+    A   = {i : u_i at a bound (within 1e-9 of the range) and g_i pushes outward}
+    d_F = (2 Jr^T Jr)_FF^-1 g_F,   d_A = g_A / (2 Jr^T Jr)_ii
+    u  <- P(u - alpha d), alpha = 1, 1/2, 1/4, ... the first with Armijo decrease (1e-4).
+
+A fixed point is a KKT point of the box-constrained NLP (the gradient is exact), so the answer is
+IPOPT's up to the stopping tolerance (tested: first input to 1e-3 and better). Why not the
+control-limited DDP the brief suggests: the same Gauss-Newton model, but the dense 2H x 2H
+system (40 x 40) is cheaper in numpy than H Python-level Riccati steps, and the active set is
+handled exactly as in the JAX solver. Rollouts are scalar Python (``math``), the Jacobians one
+vectorised numpy pass over the horizon. The no-reverse stop is in the rollout (the JAX path's
+cost); its Jacobian holds the stopping time fixed (a Gauss-Newton approximation, exact elsewhere).
+
+:class:`MPCConfig` and :class:`MPCWeights` repeat ``wbjax.mpc``'s fields and defaults (a test
+checks they are equal), so that this module imports no JAX.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from wbjax.rt.dynamics import DEFAULT_PARAMS, SUBSTEPS, BicycleParams
+
+__all__ = [
+    "DEFAULT_CONFIG",
+    "DEFAULT_WEIGHTS",
+    "MPC",
+    "MPCConfig",
+    "MPCSolution",
+    "MPCWeights",
+    "Reference",
+    "mpc_cost",
+    "rollout",
+    "shift_warm_start",
+    "solve_mpc",
+    "straight_lane",
+]
+
+
+class MPCConfig(NamedTuple):
+    """Static MPC settings, the fields and defaults of ``wbjax.mpc.MPCConfig``.
+
+    Attributes:
+      horizon: H steps of the MPC's own grid (10 steps of 0.1 s: 1 s ahead).
+      dt: the MPC's step, s (each input held over dt). The controller replans every dt and
+        applies the plan's current entry in between (the filter runs at the control rate).
+      iterations: iteration cap here (the solver stops on its tolerance, usually far earlier).
+      substeps: RK4 sub-steps per MPC step.
+    """
+
+    horizon: int = 10
+    dt: float = 0.1
+    iterations: int = 15
+    substeps: int = SUBSTEPS
+
+
+DEFAULT_CONFIG = MPCConfig()
+"""H = 10 steps of 0.1 s (1 s), at most 15 iterations, 2 RK4 sub-steps."""
+
+
+class MPCWeights(NamedTuple):
+    """Cost weights (non-negative), as ``wbjax.mpc.MPCWeights``; see the module docstring."""
+
+    q_y: float = 1.0
+    q_psi: float = 1.0
+    q_v: float = 1.0
+    r_a: float = 0.05
+    r_delta: float = 0.5
+    s_a: float = 0.05
+    s_delta: float = 2.0
+    terminal: float = 10.0
+
+
+DEFAULT_WEIGHTS = MPCWeights()
+
+
+class Reference(NamedTuple):
+    """Reference over the horizon, (H,) arrays; entry k is the target for ``x_{k+1}``."""
+
+    x: np.ndarray
+    y: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray
+
+
+class MPCSolution(NamedTuple):
+    """MPC result.
+
+    Attributes:
+      u0: (2,) first input (a, delta).
+      U: (H, 2) the input sequence (``shift_warm_start`` it for the next step).
+      cost: J(U).
+      grad_norm: projected-gradient residual ``||U - clip(U - grad J)||`` (0 at a KKT point).
+      iters: iterations taken.
+      converged: stopped on the tolerance, not on the iteration cap.
+    """
+
+    u0: np.ndarray
+    U: np.ndarray
+    cost: float
+    grad_norm: float
+    iters: int
+    converged: bool
+
+
+def straight_lane(v_ref: float, y_ref: float, horizon: int) -> Reference:
+    """Straight east-bound lane ``y = y_ref``, ``psi_ref = 0``, speed ``v_ref``."""
+    ones = np.ones(horizon)
+    return Reference(x=0.0 * ones, y=float(y_ref) * ones, psi=0.0 * ones, v=float(v_ref) * ones)
+
+
+def shift_warm_start(U: ArrayLike) -> np.ndarray:
+    """``(u_1, ..., u_{H-1}, u_{H-1})``."""
+    U = np.asarray(U, dtype=float)
+    return np.concatenate([U[1:], U[-1:]], axis=0)
+
+
+# ----------------------------------------------------------------------------- rollout
+
+
+def _step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
+    """One ``bicycle_step`` in scalar floats (input already in the box)."""
+    x, y, psi, v = s
+    stops = False
+    tau = dt
+    if a < 0.0:
+        t_s = -v / a
+        if t_s < dt:
+            stops, tau = True, max(t_s, 0.0)
+    h = tau / substeps
+    w = math.tan(d) * inv_l
+    for _ in range(substeps):
+        c1, s1 = math.cos(psi), math.sin(psi)
+        v2 = v + 0.5 * h * a
+        p2 = psi + 0.5 * h * v * w
+        c2, s2 = math.cos(p2), math.sin(p2)
+        p3 = psi + 0.5 * h * v2 * w
+        c3, s3 = math.cos(p3), math.sin(p3)
+        v4 = v + h * a
+        p4 = psi + h * v2 * w
+        c4, s4 = math.cos(p4), math.sin(p4)
+        x += h / 6.0 * (v * c1 + 2.0 * v2 * c2 + 2.0 * v2 * c3 + v4 * c4)
+        y += h / 6.0 * (v * s1 + 2.0 * v2 * s2 + 2.0 * v2 * s3 + v4 * s4)
+        psi += h / 6.0 * w * (v + 4.0 * v2 + v4)
+        v = v4
+    return (x, y, psi, 0.0 if stops else v)
+
+
+def rollout(
+    state: ArrayLike, U: ArrayLike, dt: float, params: BicycleParams, substeps: int
+) -> np.ndarray:
+    """States ``x_0 .. x_H`` (H + 1, 4) of the bicycle driven by U (H, 2), U in the box."""
+    s = tuple(float(c) for c in state)
+    inv_l = 1.0 / params.wheelbase
+    out = [s]
+    for a, d in np.asarray(U, dtype=float).tolist():
+        s = _step(s, a, d, dt, inv_l, substeps)
+        out.append(s)
+    return np.array(out)
+
+
+def _jacobians(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
+    """``A_k = dx_{k+1}/dx_k`` (H, 4, 4) and ``B_k = dx_{k+1}/du_k`` (H, 4, 2), vectorised.
+
+    Forward-mode through the RK4 stages. Only heading and speed feed back into the derivative,
+    so the tangents carried are those of (x, y, psi, v) with respect to z = (psi_k, v_k, a_k,
+    delta_k), rows (4, H, 4); the x_k, y_k columns of A are the identity. The speed is affine in
+    time, so its tangent is closed form. A stopping step integrates over the fixed ``tau`` and
+    zeroes the speed row.
+    """
+    n = U.shape[0]
+    a, d = U[:, 0], U[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_s = np.where(a < 0, -X[:, 3] / np.where(a < 0, a, -1.0), np.inf)
+    stops = t_s < dt
+    h = np.where(stops, np.maximum(t_s, 0.0), dt) / substeps
+    w = np.tan(d) / wheelbase
+    dw = (1.0 + np.tan(d) ** 2) / wheelbase  # d w / d delta
+    x, y, psi, v = X[:, 0].copy(), X[:, 1].copy(), X[:, 2].copy(), X[:, 3].copy()
+    zero, one = np.zeros(n), np.ones(n)
+    tx = np.zeros((4, n))  # d x / d z, columns (psi_k, v_k, a_k, delta_k) as rows here
+    ty = np.zeros((4, n))
+    tp = np.stack([one, zero, zero, zero])
+    tv = np.stack([zero, one, zero, zero])
+    e_d = np.stack([zero, zero, zero, dw])  # d w / d z
+
+    def f(p, vv, tpp, tvv):
+        c, sn = np.cos(p), np.sin(p)
+        return (
+            vv * c,
+            vv * sn,
+            vv * w,
+            c * tvv - (vv * sn) * tpp,
+            sn * tvv + (vv * c) * tpp,
+            w * tvv + vv * e_d,
+        )
+
+    ta = np.stack([zero, zero, one, zero])  # d a / d z
+    for _ in range(substeps):
+        k1 = f(psi, v, tp, tv)
+        v2, tv2 = v + 0.5 * h * a, tv + 0.5 * h * ta
+        k2 = f(psi + 0.5 * h * k1[2], v2, tp + 0.5 * h * k1[5], tv2)
+        k3 = f(psi + 0.5 * h * k2[2], v2, tp + 0.5 * h * k2[5], tv2)
+        v4, tv4 = v + h * a, tv + h * ta
+        k4 = f(psi + h * k3[2], v4, tp + h * k3[5], tv4)
+        h6 = h / 6.0
+        x = x + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        y = y + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        psi = psi + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        tx = tx + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        ty = ty + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+        tp = tp + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+        v, tv = v4, tv4
+    T = np.stack([tx, ty, tp, tv]).transpose(2, 0, 1)  # (H, 4 rows, 4 z-columns)
+    T[stops, 3, :] = 0.0
+    A = np.zeros((n, 4, 4))
+    A[:, 0, 0] = 1.0
+    A[:, 1, 1] = 1.0
+    A[:, :, 2:] = T[:, :, :2]
+    return A, T[:, :, 2:]
+
+
+# ----------------------------------------------------------------------------- cost
+
+
+def _check_weights(weights: MPCWeights) -> np.ndarray:
+    w = np.asarray([float(x) for x in weights])
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError(f"MPC weights must be finite and >= 0, got {weights}")
+    if weights.r_a <= 0 or weights.r_delta <= 0:
+        raise ValueError("MPC weights r_a and r_delta must be > 0 (they make the Hessian PD)")
+    return w
+
+
+def _input_residual_matrix(weights: MPCWeights, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """``r_u = D u - E u_prev`` over the flat inputs (2H,): input and rate terms."""
+    H = horizon
+    eye = np.eye(2 * H)
+    diff = eye - np.eye(2 * H, k=-2)
+    sr = np.sqrt(np.tile([weights.r_a, weights.r_delta], H))
+    ss = np.sqrt(np.tile([weights.s_a, weights.s_delta], H))
+    D = np.concatenate([sr[:, None] * eye, ss[:, None] * diff])
+    E = np.zeros((4 * H, 2))
+    E[2 * H, 0] = ss[0]
+    E[2 * H + 1, 1] = ss[1]
+    return D, E
+
+
+def _tracking(X: np.ndarray, reference: Reference, weights: MPCWeights):
+    """Tracking residuals (H, 3) and their state rows C (H, 3, 4), weights included."""
+    H = X.shape[0] - 1
+    c = np.ones(H)
+    c[-1] = weights.terminal
+    sq = np.sqrt(c)[:, None] * np.sqrt([weights.q_y, weights.q_psi, weights.q_v])
+    xs = X[1:]
+    sr, cr = np.sin(reference.psi), np.cos(reference.psi)
+    e_y = -sr * (xs[:, 0] - reference.x) + cr * (xs[:, 1] - reference.y)
+    res = sq * np.stack([e_y, xs[:, 2] - reference.psi, xs[:, 3] - reference.v], axis=1)
+    C = np.zeros((H, 3, 4))
+    C[:, 0, 0], C[:, 0, 1] = -sr, cr
+    C[:, 1, 2] = 1.0
+    C[:, 2, 3] = 1.0
+    return res, sq[:, :, None] * C
+
+
+def mpc_cost(
+    U: ArrayLike,
+    state: ArrayLike,
+    reference: Reference,
+    u_prev: ArrayLike,
+    weights: MPCWeights = DEFAULT_WEIGHTS,
+    params: BicycleParams = DEFAULT_PARAMS,
+    config: MPCConfig = DEFAULT_CONFIG,
+) -> float:
+    """J(U) of the module docstring."""
+    U = np.asarray(U, dtype=float)
+    ref = Reference(*(np.broadcast_to(np.asarray(r, float), (config.horizon,)) for r in reference))
+    X = rollout(state, U, config.dt, params, config.substeps)
+    res, _ = _tracking(X, ref, weights)
+    D, E = _input_residual_matrix(weights, config.horizon)
+    r_u = D @ U.ravel() - E @ np.asarray(u_prev, dtype=float)
+    return float(np.sum(res * res) + r_u @ r_u)
+
+
+# ----------------------------------------------------------------------------- solver
+
+
+class MPC:
+    """The nominal MPC, set up once (weights, vehicle, config), warm-started across calls.
+
+    ``solve(state, reference, u_prev)`` starts from the shifted previous solution (zeros at
+    first; ``reset()`` forgets it) and returns an :class:`MPCSolution`.
+    """
+
+    def __init__(
+        self,
+        weights: MPCWeights = DEFAULT_WEIGHTS,
+        params: BicycleParams = DEFAULT_PARAMS,
+        config: MPCConfig = DEFAULT_CONFIG,
+        *,
+        tol: float = 1e-5,
+        max_iter: int | None = None,
+    ) -> None:
+        _check_weights(weights)
+        if config.horizon < 1 or config.substeps < 1 or not config.dt > 0:
+            raise ValueError(f"MPCConfig needs horizon, substeps >= 1 and dt > 0; got {config}")
+        self.weights, self.params, self.config = weights, params, config
+        self.tol = float(tol)
+        self.max_iter = config.iterations if max_iter is None else int(max_iter)
+        H = config.horizon
+        self._D, self._E = _input_residual_matrix(weights, H)
+        self._HD = 2.0 * self._D.T @ self._D
+        self._lo = np.tile([params.a_min, params.delta_min], H)
+        self._hi = np.tile([params.a_max, params.delta_max], H)
+        self.U_prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.U_prev = None
+
+    def _cost(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray):
+        """(J(u), the states) at the flat inputs u (2H,)."""
+        cfg = self.config
+        X = rollout(state, u.reshape(-1, 2), cfg.dt, self.params, cfg.substeps)
+        res, _ = _tracking(X, ref, self.weights)
+        r_u = self._D @ u - self._E @ u_prev
+        return float(np.sum(res * res) + r_u @ r_u), X
+
+    def _model(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray, X=None):
+        """Cost, exact gradient and Gauss-Newton Hessian at the flat inputs u (2H,)."""
+        cfg, H = self.config, self.config.horizon
+        U = u.reshape(H, 2)
+        if X is None:
+            X = rollout(state, U, cfg.dt, self.params, cfg.substeps)
+        A, B = _jacobians(X[:-1], U, cfg.dt, self.params.wheelbase, cfg.substeps)
+        res, C = _tracking(X, ref, self.weights)
+        Jt = np.empty((H, 3, 2 * H))
+        G = np.zeros((4, 2 * H))
+        for k in range(H):  # G = d x_{k+1} / d u
+            G = A[k] @ G
+            G[:, 2 * k : 2 * k + 2] += B[k]
+            Jt[k] = C[k] @ G
+        Jt = Jt.reshape(3 * H, 2 * H)
+        rt = res.ravel()
+        r_u = self._D @ u - self._E @ u_prev
+        cost = float(rt @ rt + r_u @ r_u)
+        g = 2.0 * (Jt.T @ rt + self._D.T @ r_u)
+        hess = 2.0 * Jt.T @ Jt + self._HD
+        return cost, g, hess
+
+    def solve(
+        self,
+        state: ArrayLike,
+        reference: Reference,
+        u_prev: ArrayLike,
+        U_init: ArrayLike | None = None,
+    ) -> MPCSolution:
+        """Solve the NLP from the warm start; see the module docstring for the method.
+
+        Args:
+          state: (x, y, psi, v) now (a VehicleState or any 4-sequence).
+          reference: :class:`Reference` of (H,) arrays (or scalars, broadcast).
+          u_prev: (2,) the input applied at the previous step.
+          U_init: (H, 2) start; default the shifted previous solution (zeros on the first call).
+        """
+        H = self.config.horizon
+        ref = Reference(*(np.broadcast_to(np.asarray(r, float), (H,)) for r in reference))
+        u_prev = np.asarray(u_prev, dtype=float)
+        state = tuple(float(s) for s in state)
+        if U_init is not None:
+            U0 = np.asarray(U_init, dtype=float).reshape(H, 2)
+        elif self.U_prev is not None:
+            U0 = shift_warm_start(self.U_prev)
+        else:
+            U0 = np.zeros((H, 2))
+        u = np.clip(U0.ravel(), self._lo, self._hi)
+        lo, hi = self._lo, self._hi
+        near = 1e-9 * (hi - lo)
+        converged, it = False, 0
+        cost, g, hess = self._model(u, state, ref, u_prev)
+        while it < self.max_iter:
+            it += 1
+            active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
+            free = ~active
+            d = g / np.maximum(np.diag(hess), 1e-12)
+            if free.any():
+                d[free] = np.linalg.solve(hess[np.ix_(free, free)], g[free])
+            step_ok = False
+            alpha = 1.0
+            for _ in range(30):
+                trial = np.clip(u - alpha * d, lo, hi)
+                du = u - trial
+                decrease = alpha * (g[free] @ d[free]) + g[active] @ du[active]
+                c_trial, X_trial = self._cost(trial, state, ref, u_prev)
+                if c_trial <= cost - 1e-4 * decrease:
+                    step_ok = True
+                    break
+                alpha *= 0.5
+            if not step_ok:
+                converged = True  # no descent left at rounding level
+                break
+            u = trial
+            cost, g, hess = self._model(u, state, ref, u_prev, X_trial)
+            pg = np.max(np.abs(u - np.clip(u - g, lo, hi)))
+            if pg <= self.tol or np.max(np.abs(du)) <= 1e-12:
+                converged = True
+                break
+        U = u.reshape(H, 2)
+        self.U_prev = U
+        grad_norm = float(np.linalg.norm(u - np.clip(u - g, lo, hi)))
+        return MPCSolution(U[0].copy(), U, cost, grad_norm, it, converged)
+
+
+def solve_mpc(
+    state: ArrayLike,
+    reference: Reference,
+    U_warm: ArrayLike | None,
+    u_prev: ArrayLike,
+    weights: MPCWeights = DEFAULT_WEIGHTS,
+    params: BicycleParams = DEFAULT_PARAMS,
+    config: MPCConfig = DEFAULT_CONFIG,
+    **opts,
+) -> MPCSolution:
+    """One stateless solve from ``U_warm`` (H, 2) (None: zeros), as ``wbjax.mpc.solve_mpc``.
+
+    ``U_warm`` is used as given (not shifted). ``opts``: ``tol``, ``max_iter`` of :class:`MPC`.
+    """
+    return MPC(weights, params, config, **opts).solve(state, reference, u_prev, U_warm)
