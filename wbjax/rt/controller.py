@@ -1,0 +1,522 @@
+"""The vehicle path's control step: messages in, one :class:`Command` out (numpy/OSQP, no JAX).
+
+Transport-agnostic: ``Controller(config).step(StepInputs(time, detections, gnss, feedback))``.
+The CAN loop (``wbjax.rt.loop``), a simulator or a ROS 2 node (a timer callback that collects the
+messages its subscriptions received since the last tick, calls ``step`` and publishes the command)
+are thin callers. Per step, in order:
+
+1. **Edge checks.** Every message goes through ``messages.reject_reason``; rejected ones (and
+   stamps in the future by more than ``future_tolerance``) are dropped and counted by reason.
+   The newest valid detection per sensor, GNSS fix and feedback are kept.
+2. **Freshness.** A sensor is present when its newest detection is at most ``max_age`` old; the
+   fusion weights are renormalised over the present ones (``mask`` of ``rt.fusion``). No fresh
+   fix, feedback or heading, or no obstacle sensor at all: a **cautious stop**
+   (``a = -stop_decel``, steering held, ``brake=True``, status ``"stop:<why>"``).
+3. **Fusion.** ``WB-CVaR-CBF`` and ``WB-CBF``: the W2 barycenter ``N(m, S)``; ``CBF``: the plain
+   mean of the present readings (the paper's baseline).
+4. **Track.** Constant-velocity Kalman filter on the barycenter (all methods, so they share the
+   obstacle velocity): state ``(p, v)``, ``F = [[I, dt I], [0, I]]``,
+   ``Q = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]`` with ``q = accel_std^2``, measurement
+   ``z = m`` with noise ``S``; started at ``(m, 0)`` with ``P = diag(S, v0_std^2 I)``; restarted
+   after ``track_timeout`` without a measurement.
+5. **Nominal.** ``rt.mpc.MPC`` from ``(gps, heading, speed)`` on the straight lane
+   ``y = y_ref`` at ``v_ref``, warm-started, ``u_prev`` the last command. It replans when the
+   plan is ``mpc.dt`` old (or there is none); in between ``u_nom`` is the plan's current entry
+   ``U[floor((t - t_plan) / mpc.dt)]``, so at 20 Hz with the MPC's 0.1 s grid every other step
+   solves (as the batch path).
+6. **Rows.** ``WB-CVaR-CBF``: I AV samples ``gps + sigma_gps z`` and J obstacle samples
+   ``m + chol(S) z`` from ``Generator(PCG64([seed, k]))`` (k the step number: a step's draws do not
+   depend on the history, so a log replays step by step), every pair one row of ``rt.cbf``;
+   the one-row methods use (gps, m). ``tan(delta)`` is linearised at the nominal steering.
+7. **Filter.** ``rt.cvar_qp`` (cutting planes, warm-started; OSQP fallback) at risk ``eps``; if
+   infeasible, the least-violation command (status ``"infeasible"``, ``feasible=False``).
+
+Everything a step computed is in ``controller.last`` (:class:`StepRecord`); the state carried
+between steps is ``controller.state`` (:class:`ControllerState`), both plain data for the log.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from wbjax.rt import cbf, fusion
+from wbjax.rt import messages as msgs
+from wbjax.rt.cvar_qp import CvarCuts, QPSolution, solve
+from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams, input_box
+from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
+from wbjax.rt.mpc import MPC, MPCConfig, MPCWeights, straight_lane
+
+__all__ = [
+    "DEFAULT_CONFIG",
+    "METHODS",
+    "ControllerConfig",
+    "ControllerState",
+    "Controller",
+    "StepInputs",
+    "StepRecord",
+    "Track",
+    "config_from_dict",
+    "config_to_dict",
+    "track_update",
+]
+
+METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
+
+
+class ControllerConfig(NamedTuple):
+    """Everything that fixes the controller's behaviour (logged in the header of a run).
+
+    Attributes:
+      method: one of :data:`METHODS`.
+      eps: CVaR risk level in (0, 1).
+      n_av, n_obs: I and J samples (N = I J rows).
+      weights: fusion weights of (lidar, camera, v2x), positive.
+      max_age: a detection older than this (s) is stale.
+      gnss_max_age, feedback_max_age: the same for the fix and the odometry, s.
+      future_tolerance: stamps up to this far ahead of the step's time are accepted, s.
+      sigma_gps: per-axis GNSS std (m) when a fix does not carry one.
+      v_ref, y_ref: the lane's speed (m/s) and lateral position (m); heading east.
+      stop_decel: deceleration of the cautious stop, m/s^2 (> 0).
+      accel_std, v0_std, track_timeout: tracker's white-acceleration std (m/s^2), initial speed
+        std (m/s) and restart timeout (s).
+      seed: seed of the sample draws.
+      barrier, vehicle, mpc, mpc_weights: ``rt.cbf.BarrierParams``, ``rt.dynamics.BicycleParams``,
+        ``rt.mpc.MPCConfig``, ``rt.mpc.MPCWeights``.
+    """
+
+    method: str = "WB-CVaR-CBF"
+    eps: float = 0.05
+    n_av: int = 10
+    n_obs: int = 10
+    weights: tuple[float, float, float] = (0.4, 0.4, 0.2)
+    max_age: float = 0.25
+    gnss_max_age: float = 0.5
+    feedback_max_age: float = 0.25
+    future_tolerance: float = 0.05
+    sigma_gps: float = 0.5
+    v_ref: float = 8.0
+    y_ref: float = 0.0
+    stop_decel: float = 3.0
+    accel_std: float = 2.0
+    v0_std: float = 5.0
+    track_timeout: float = 1.0
+    seed: int = 0
+    barrier: cbf.BarrierParams = cbf.BarrierParams()
+    vehicle: BicycleParams = DEFAULT_PARAMS
+    mpc: MPCConfig = MPCConfig()
+    mpc_weights: MPCWeights = MPCWeights()
+
+
+DEFAULT_CONFIG = ControllerConfig()
+
+_NESTED = {
+    "barrier": cbf.BarrierParams,
+    "vehicle": BicycleParams,
+    "mpc": MPCConfig,
+    "mpc_weights": MPCWeights,
+}
+
+
+def config_to_dict(config: ControllerConfig) -> dict[str, Any]:
+    """Plain dict (JSON/TOML-ready) of a config, nested tuples as tables."""
+    out = {}
+    for k, v in config._asdict().items():
+        out[k] = v._asdict() if k in _NESTED else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def _coerce(where: str, key: str, value: Any, default: Any) -> Any:
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (list, tuple)) and len(value) == len(default)
+        if ok:
+            value = tuple(
+                _coerce(where, f"{key}[{i}]", x, d)
+                for i, (x, d) in enumerate(zip(value, default, strict=True))
+            )
+    else:
+        ok = True
+    if not ok:
+        raise ValueError(
+            f"{where}.{key}: expected {type(default).__name__}"
+            + (f" of length {len(default)}" if isinstance(default, tuple) else "")
+            + f", got {value!r}"
+        )
+    return value
+
+
+def _from_table(cls, table: dict[str, Any], where: str):
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: expected a table, got {table!r}")
+    defaults = cls()
+    unknown = sorted(set(table) - set(cls._fields))
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(cls._fields)})")
+    kw = {}
+    for k, v in table.items():
+        if k in _NESTED and cls is ControllerConfig:
+            kw[k] = _from_table(_NESTED[k], v, f"{where}.{k}")
+        else:
+            kw[k] = _coerce(where, k, v, getattr(defaults, k))
+    return cls(**kw)
+
+
+def config_from_dict(table: dict[str, Any], where: str = "controller") -> ControllerConfig:
+    """Build and check a :class:`ControllerConfig`; errors name the offending key."""
+    c = _from_table(ControllerConfig, table, where)
+    checks = [
+        ("method", c.method in METHODS, f"one of {METHODS}"),
+        ("eps", 0.0 < c.eps < 1.0, "in (0, 1)"),
+        ("n_av", c.n_av >= 1, ">= 1"),
+        ("n_obs", c.n_obs >= 1, ">= 1"),
+        ("weights", all(w > 0 for w in c.weights), "positive"),
+        ("stop_decel", 0.0 < c.stop_decel <= -c.vehicle.a_min, "in (0, -vehicle.a_min]"),
+        ("sigma_gps", c.sigma_gps > 0, "> 0"),
+    ]
+    for key in (
+        "max_age",
+        "gnss_max_age",
+        "feedback_max_age",
+        "track_timeout",
+        "accel_std",
+        "v0_std",
+    ):
+        checks.append((key, getattr(c, key) > 0, "> 0"))
+    checks.append(("future_tolerance", c.future_tolerance >= 0, ">= 0"))
+    for key, ok, what in checks:
+        if not ok:
+            raise ValueError(f"{where}.{key}: must be {what}, got {getattr(c, key)!r}")
+    return c
+
+
+class StepInputs(NamedTuple):
+    """What arrived since the last step, and the time now (s, the controller's clock)."""
+
+    time: float
+    detections: tuple[Detection, ...] = ()
+    gnss: GnssFix | None = None
+    feedback: VehicleFeedback | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "time": self.time,
+            "detections": [msgs.message_to_dict(d) for d in self.detections],
+            "gnss": None if self.gnss is None else msgs.message_to_dict(self.gnss),
+            "feedback": None if self.feedback is None else msgs.message_to_dict(self.feedback),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StepInputs:
+        return cls(
+            time=float(d["time"]),
+            detections=tuple(msgs.message_from_dict(x) for x in d["detections"]),
+            gnss=None if d["gnss"] is None else msgs.message_from_dict(d["gnss"]),
+            feedback=None if d["feedback"] is None else msgs.message_from_dict(d["feedback"]),
+        )
+
+
+class Track(NamedTuple):
+    """Constant-velocity track: ``x = (px, py, vx, vy)``, covariance ``P`` (4, 4), time ``t``."""
+
+    x: np.ndarray
+    P: np.ndarray
+    t: float
+
+
+def track_update(track: Track | None, z, R, t: float, accel_std: float, v0_std: float) -> Track:
+    """Predict ``track`` to ``t`` and update with the position ``z`` (2,), noise ``R`` (2, 2).
+
+    See step 4 of the module docstring; ``track=None`` starts a new one.
+    """
+    z, R = np.asarray(z, float), np.asarray(R, float)
+    if track is None:
+        P = np.zeros((4, 4))
+        P[:2, :2] = R
+        P[2:, 2:] = v0_std**2 * np.eye(2)
+        return Track(np.concatenate([z, [0.0, 0.0]]), P, float(t))
+    dt = max(float(t) - track.t, 0.0)
+    eye = np.eye(2)
+    F = np.block([[eye, dt * eye], [0 * eye, eye]])
+    q = accel_std**2
+    Q = q * np.block([[dt**3 / 3 * eye, dt**2 / 2 * eye], [dt**2 / 2 * eye, dt * eye]])
+    x = F @ track.x
+    P = F @ track.P @ F.T + Q
+    S = P[:2, :2] + R
+    K = np.linalg.solve(S, P[:2, :]).T  # P H^T S^-1 with H = [I 0]  (S symmetric)
+    x = x + K @ (z - x[:2])
+    P = P - K @ P[:2, :]
+    return Track(x, 0.5 * (P + P.T), float(t))
+
+
+class ControllerState(NamedTuple):
+    """What a step carries to the next (besides the MPC's and the filter's warm starts)."""
+
+    k: int
+    detections: dict[str, Detection]
+    gnss: GnssFix | None
+    feedback: VehicleFeedback | None
+    track: Track | None
+    u_prev: tuple[float, float]
+    rejected: dict[str, int]
+    plan: np.ndarray | None = None
+    plan_time: float = -np.inf
+
+
+class StepRecord(NamedTuple):
+    """Everything one step computed (for the log). Arrays are numpy; None where skipped."""
+
+    k: int
+    time: float
+    present: tuple[bool, bool, bool]
+    fused_mean: np.ndarray | None
+    fused_cov: np.ndarray | None
+    obstacle_velocity: np.ndarray | None
+    av_samples: np.ndarray | None
+    obstacle_samples: np.ndarray | None
+    u_nom: np.ndarray | None
+    u_safe: np.ndarray
+    feasible: bool
+    status: str
+    qp: QPSolution | None
+    mpc_iters: int
+    timings_ms: dict[str, float]
+    command: Command
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (arrays as lists)."""
+
+        def conv(v):
+            if isinstance(v, np.ndarray):
+                return v.tolist()
+            return v
+
+        d = {k: conv(v) for k, v in self._asdict().items() if k not in ("qp", "command")}
+        d["present"] = list(self.present)
+        d["qp"] = (
+            None
+            if self.qp is None
+            else {
+                "cvar": self.qp.cvar,
+                "gamma": self.qp.gamma,
+                "iters": self.qp.iters,
+                "status": self.qp.status,
+                "converged": self.qp.converged,
+            }
+        )
+        d["command"] = msgs.message_to_dict(self.command)
+        return d
+
+
+class Controller:
+    """One control step per :meth:`step`; see the module docstring."""
+
+    def __init__(self, config: ControllerConfig = DEFAULT_CONFIG, limits=msgs.LIMITS) -> None:
+        self.config = config_from_dict(config_to_dict(config))  # the same checks as a file
+        self.limits = limits
+        self.u_min, self.u_max = input_box(config.vehicle)
+        self.mpc = MPC(config.mpc_weights, config.vehicle, config.mpc)
+        self.filter = CvarCuts(self.u_min, self.u_max)
+        self.reference = straight_lane(config.v_ref, config.y_ref, config.mpc.horizon)
+        w = np.asarray(config.weights, float)
+        self.weights = w / w.sum()
+        self.state = ControllerState(0, {}, None, None, None, (0.0, 0.0), {})
+        self.last: StepRecord | None = None
+
+    # ------------------------------------------------------------------ stages
+
+    def _absorb(self, inputs: StepInputs) -> ControllerState:
+        """Step 1: keep the newest valid message of each kind; count the rejected."""
+        s, t = self.state, float(inputs.time)
+        dets, gnss, fb = dict(s.detections), s.gnss, s.feedback
+        rejected = dict(s.rejected)
+
+        def ok(m) -> bool:
+            reason = msgs.reject_reason(m, self.limits)
+            if reason is None and m.stamp > t + self.config.future_tolerance:
+                reason = "future_stamp"
+            if reason is not None:
+                key = f"{type(m).__name__}.{reason}"
+                rejected[key] = rejected.get(key, 0) + 1
+            return reason is None
+
+        for d in inputs.detections:
+            if ok(d) and (d.sensor not in dets or d.stamp >= dets[d.sensor].stamp):
+                dets[d.sensor] = d
+        if inputs.gnss is not None and ok(inputs.gnss):
+            if gnss is None or inputs.gnss.stamp >= gnss.stamp:
+                gnss = inputs.gnss
+        if inputs.feedback is not None and ok(inputs.feedback):
+            if fb is None or inputs.feedback.stamp >= fb.stamp:
+                fb = inputs.feedback
+        return s._replace(detections=dets, gnss=gnss, feedback=fb, rejected=rejected)
+
+    def _present(self, s: ControllerState, t: float) -> tuple[bool, bool, bool]:
+        """Step 2: which sensors have a detection at most ``max_age`` old."""
+        return tuple(
+            name in s.detections and t - s.detections[name].stamp <= self.config.max_age
+            for name in msgs.SENSORS
+        )
+
+    def _fuse(self, s: ControllerState, present) -> tuple[fusion.Gaussian, fusion.Gaussian]:
+        """Step 3: (barycenter, the method's obstacle Gaussian)."""
+        means = np.zeros((3, 2))
+        covs = np.tile(np.eye(2), (3, 1, 1))
+        for i, name in enumerate(msgs.SENSORS):
+            if present[i]:
+                means[i] = s.detections[name].position
+                covs[i] = s.detections[name].covariance
+        mask = np.asarray(present)
+        wb = fusion.barycenter(means, covs, self.weights, mask)
+        if self.config.method == "CBF":
+            return wb, fusion.mean_fusion(means, covs, self.weights, mask)
+        return wb, wb
+
+    def _stop(self, why: str) -> Command:
+        c = self.config
+        return Command(
+            stamp=0.0,
+            accel=-c.stop_decel,
+            steer=float(self.state.u_prev[1]),
+            brake=True,
+            enable=True,
+            feasible=True,
+            status=f"stop:{why}",
+        )
+
+    def _samples(self, k: int, gps: np.ndarray, sigma: float, obstacle: fusion.Gaussian):
+        """Step 6's draws (I, 2) and (J, 2), from the step's own generator."""
+        c = self.config
+        rng = np.random.Generator(np.random.PCG64([c.seed, k]))
+        z_av = rng.standard_normal((c.n_av, 2))
+        z_ob = rng.standard_normal((c.n_obs, 2))
+        L = np.linalg.cholesky(obstacle.cov)
+        return gps + sigma * z_av, obstacle.mean + z_ob @ L.T
+
+    # ------------------------------------------------------------------ the step
+
+    def step(self, inputs: StepInputs) -> Command:
+        """One control step; returns the :class:`Command` (see the module docstring)."""
+        c, t = self.config, float(inputs.time)
+        t0 = time.perf_counter()
+        s = self._absorb(inputs)
+        k = s.k
+        present = self._present(s, t)
+        timings: dict[str, float] = {}
+        rec = dict(
+            k=k,
+            time=t,
+            present=present,
+            fused_mean=None,
+            fused_cov=None,
+            obstacle_velocity=None,
+            av_samples=None,
+            obstacle_samples=None,
+            u_nom=None,
+            qp=None,
+            mpc_iters=0,
+        )
+        gnss_ok = s.gnss is not None and t - s.gnss.stamp <= c.gnss_max_age
+        fb_ok = s.feedback is not None and t - s.feedback.stamp <= c.feedback_max_age
+        heading = None
+        if fb_ok and s.feedback.heading is not None:
+            heading = s.feedback.heading
+        elif gnss_ok and s.gnss.heading is not None:
+            heading = s.gnss.heading
+        track = s.track
+        if track is not None and t - track.t > c.track_timeout:
+            track = None
+
+        why = None
+        if not fb_ok:
+            why = "no_feedback"
+        elif not gnss_ok:
+            why = "no_gnss"
+        elif heading is None:
+            why = "no_heading"
+        elif not any(present):
+            why = "no_obstacle_sensor"
+        if why is not None:
+            cmd = self._stop(why)
+            u_safe = np.array([cmd.accel, cmd.steer])
+            feasible, status = True, cmd.status
+            self.mpc.reset()
+            plan, plan_time = None, -np.inf
+        else:
+            t1 = time.perf_counter()
+            wb, obstacle = self._fuse(s, present)
+            track = track_update(track, wb.mean, wb.cov, t, c.accel_std, c.v0_std)
+            v_o = track.x[2:].copy()
+            timings["fusion_ms"] = 1e3 * (time.perf_counter() - t1)
+
+            t1 = time.perf_counter()
+            gps = np.asarray(s.gnss.position, float)
+            plan, plan_time, mpc_iters = s.plan, s.plan_time, 0
+            age = t - plan_time
+            if plan is None or age >= c.mpc.dt * (1.0 - 1e-9) or age < 0:
+                state = (gps[0], gps[1], heading, s.feedback.speed)
+                sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev))
+                plan, plan_time, mpc_iters, age = sol.U, t, sol.iters, 0.0
+            u_nom = plan[min(int(age / c.mpc.dt + 1e-9), len(plan) - 1)].copy()
+            timings["mpc_ms"] = 1e3 * (time.perf_counter() - t1)
+
+            t1 = time.perf_counter()
+            sigma = c.sigma_gps if s.gnss.std is None else s.gnss.std
+            if c.method == "WB-CVaR-CBF":
+                av, ob = self._samples(k, gps, sigma, obstacle)
+            else:
+                av, ob = gps[None], obstacle.mean[None]
+            A, b = cbf.barrier_rows(
+                av,
+                ob,
+                heading,
+                s.feedback.speed,
+                v_o,
+                c.barrier,
+                c.vehicle.wheelbase,
+                delta_lin=float(u_nom[1]),
+            )
+            if c.method == "WB-CVaR-CBF":
+                qp = self.filter.solve(A, b, u_nom, c.eps)
+                if not qp.converged:  # the cut cap: the validated entry point falls back to OSQP
+                    qp = solve(A, b, u_nom, c.eps, self.u_min, self.u_max)
+            else:
+                qp = solve(A, b, u_nom, c.eps, self.u_min, self.u_max)
+            timings["filter_ms"] = 1e3 * (time.perf_counter() - t1)
+            u_safe, feasible = qp.u, qp.feasible
+            status = "ok" if feasible else "infeasible"
+            cmd = Command(0.0, float(u_safe[0]), float(u_safe[1]), False, True, feasible, status)
+            rec.update(
+                fused_mean=obstacle.mean,
+                fused_cov=obstacle.cov,
+                obstacle_velocity=v_o,
+                av_samples=av if c.method == "WB-CVaR-CBF" else None,
+                obstacle_samples=ob if c.method == "WB-CVaR-CBF" else None,
+                u_nom=u_nom,
+                qp=qp,
+                mpc_iters=mpc_iters,
+            )
+        cmd = Command(t, cmd.accel, cmd.steer, cmd.brake, cmd.enable, cmd.feasible, cmd.status)
+        self.state = s._replace(
+            k=k + 1, track=track, u_prev=(cmd.accel, cmd.steer), plan=plan, plan_time=plan_time
+        )
+        timings["step_ms"] = 1e3 * (time.perf_counter() - t0)
+        self.last = StepRecord(
+            u_safe=np.asarray(u_safe, float),
+            feasible=bool(feasible),
+            status=status,
+            timings_ms=timings,
+            command=cmd,
+            **rec,
+        )
+        return cmd
