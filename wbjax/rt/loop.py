@@ -1,0 +1,479 @@
+"""The fixed-rate vehicle loop on a python-can bus, its JSON Lines log, and the replay (no JAX).
+
+``VehicleLoop(config).run(duration)`` ticks at ``rate_hz`` (20 Hz by default) on the interface
+named in ``vehicle.toml``. Each cycle (:meth:`VehicleLoop.cycle`, which an in-process simulator
+may call directly with its own clock):
+
+1. drain the bus: reports become messages through the mapping (unknown IDs, malformed frames,
+   bad checksums ignored and counted by the adapter); add the messages posted in-process
+   (:meth:`VehicleLoop.post`, thread-safe: a ROS 2 bridge or a simulator);
+2. ``Controller.step`` on them at the cycle's start time;
+3. watchdog: the command sent is the newest one computed, unless it is older than
+   ``command_timeout_s`` when the cycle sends (an overrun, or a controller that raised): then a
+   brake (``status="watchdog"``); a command is never repeated past the timeout;
+4. encode and send; a failed send or bus-off stops the loop (nothing more is commanded) and is
+   reported in the result and the log;
+5. log the cycle: inputs, the controller's record (fused estimate, u_nom, u_safe, feasibility,
+   stage timings), the command sent, encode/send and cycle time, the deadline flag.
+
+The log (``*.jsonl``): a ``header`` line (the controller config, rate, mapping), one ``cycle``
+line per cycle, a ``footer`` line (counts, stop reason). :func:`read_log` reads it back;
+:func:`replay` re-runs a fresh controller on the logged inputs and checks that it returns the
+logged commands exactly (the controller is deterministic: its draws come from ``(seed, step)``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import can
+
+from wbjax.rt import messages as msgs
+from wbjax.rt.can import CanAdapter, SendFailed, load_mapping, send_frames
+from wbjax.rt.can.mapping import BUILTIN_MAPPINGS, MappingError
+from wbjax.rt.controller import (
+    Controller,
+    ControllerConfig,
+    StepInputs,
+    config_from_dict,
+    config_to_dict,
+)
+from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
+
+__all__ = [
+    "DEFAULT_VEHICLE_TOML",
+    "ConfigError",
+    "CanConfig",
+    "LoopConfig",
+    "VehicleConfig",
+    "LoopResult",
+    "ReplayResult",
+    "VehicleLoop",
+    "load_vehicle_config",
+    "read_log",
+    "replay",
+]
+
+DEFAULT_VEHICLE_TOML = Path(__file__).parent / "data" / "vehicle.toml"
+
+
+class ConfigError(ValueError):
+    """A bad ``vehicle.toml``; the message names the key."""
+
+
+class CanConfig(NamedTuple):
+    """``[can]``: python-can ``interface`` and ``channel``, optional ``bitrate``, the mapping
+    (a path relative to the config file, or a shipped name), extra ``can.Bus`` ``options``."""
+
+    interface: str = "virtual"
+    channel: str = "wbjax"
+    mapping: str = "wbjax"
+    bitrate: int | None = None
+    options: dict[str, Any] = {}
+
+
+class LoopConfig(NamedTuple):
+    """``[loop]``: rate (Hz), watchdog timeout (s), optional duration (s) and log path."""
+
+    rate_hz: float = 20.0
+    command_timeout_s: float = 0.15
+    duration_s: float | None = None
+    log: str | None = None
+
+
+class VehicleConfig(NamedTuple):
+    """A loaded ``vehicle.toml``."""
+
+    can: CanConfig
+    loop: LoopConfig
+    controller: ControllerConfig
+    base_dir: Path
+
+
+def _table(where: str, table: Any, cls) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table, got {table!r}")
+    for k in table:
+        if k not in cls._fields:
+            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(cls._fields)})")
+    return table
+
+
+def _typed(where: str, value: Any, kinds: tuple, what: str) -> Any:
+    if isinstance(value, bool) or not isinstance(value, kinds):
+        raise ConfigError(f"{where}: expected {what}, got {value!r}")
+    return value
+
+
+def load_vehicle_config(path: str | Path) -> VehicleConfig:
+    """Read and check a ``vehicle.toml`` (see ``wbjax/rt/data/vehicle.toml``).
+
+    Raises:
+      ConfigError: naming the bad key (``can.interface``, ``loop.rate_hz``, ``controller.eps``,
+        ...) and what was expected.
+    """
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    for k in raw:
+        if k not in ("can", "loop", "controller"):
+            raise ConfigError(f"{k}: unknown section (known: can, loop, controller)")
+    c = _table("can", raw.get("can", {}), CanConfig)
+    for k in ("interface", "channel", "mapping"):
+        if k in c:
+            _typed(f"can.{k}", c[k], (str,), "a string")
+    if "bitrate" in c:
+        _typed("can.bitrate", c["bitrate"], (int,), "an integer (bit/s)")
+    if "options" in c and not isinstance(c["options"], dict):
+        raise ConfigError(f"can.options: expected a table, got {c['options']!r}")
+    can_cfg = CanConfig(**c)
+    if can_cfg.interface not in can.VALID_INTERFACES:
+        raise ConfigError(
+            f"can.interface: unknown python-can interface {can_cfg.interface!r} "
+            f"(known: {', '.join(sorted(can.VALID_INTERFACES))})"
+        )
+    lp = _table("loop", raw.get("loop", {}), LoopConfig)
+    for k in ("rate_hz", "command_timeout_s", "duration_s"):
+        if k in lp:
+            v = _typed(f"loop.{k}", lp[k], (int, float), "a number")
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"loop.{k}: must be > 0, got {v!r}")
+            lp[k] = float(v)
+    if "log" in lp:
+        _typed("loop.log", lp["log"], (str,), "a path string")
+    loop_cfg = LoopConfig(**lp)
+    if loop_cfg.command_timeout_s < 1.0 / loop_cfg.rate_hz:
+        raise ConfigError(
+            f"loop.command_timeout_s: must be >= one period (1 / rate_hz = "
+            f"{1.0 / loop_cfg.rate_hz:g} s), got {loop_cfg.command_timeout_s:g}"
+        )
+    try:
+        ctl = config_from_dict(raw.get("controller", {}), "controller")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    cfg = VehicleConfig(can_cfg, loop_cfg, ctl, path.parent)
+    try:
+        load_mapping(_mapping_path(cfg))
+    except MappingError as e:
+        raise ConfigError(f"can.mapping: {e}") from None
+    return cfg
+
+
+def _mapping_path(cfg: VehicleConfig) -> str | Path:
+    m = cfg.can.mapping
+    return m if m in BUILTIN_MAPPINGS else cfg.base_dir / m
+
+
+class LoopResult(NamedTuple):
+    """What a run did: cycles run, deadline overruns, watchdog brakes, missed ticks, the
+    adapter's and the controller's rejection counts, and why it stopped (``"duration"``,
+    ``"cycles"``, ``"send_failed: ..."``, ``"interrupted"``)."""
+
+    cycles: int
+    overruns: int
+    watchdog_brakes: int
+    missed_ticks: int
+    controller_errors: int
+    can_counts: dict[str, int]
+    rejected: dict[str, int]
+    reason: str
+    ok: bool
+
+
+class VehicleLoop:
+    """The loop; see the module docstring.
+
+    Args:
+      config: a :class:`VehicleConfig`.
+      bus: an open python-can bus (default: opened from ``config.can``, closed by :meth:`close`).
+      controller: default ``Controller(config.controller)``.
+      log_path: JSON Lines log (default ``config.loop.log``; None: no log).
+      clock, sleep: time source (s) and sleep; the messages posted must use the same clock.
+    """
+
+    def __init__(
+        self,
+        config: VehicleConfig,
+        *,
+        bus: can.BusABC | None = None,
+        controller: Controller | None = None,
+        log_path: str | Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.config = config
+        self.period = 1.0 / config.loop.rate_hz
+        self.timeout = config.loop.command_timeout_s
+        self.mapping = load_mapping(_mapping_path(config))
+        self.adapter = CanAdapter(self.mapping)
+        self.controller = controller if controller is not None else Controller(config.controller)
+        self._own_bus = bus is None
+        if bus is None:
+            kw = dict(config.can.options)
+            if config.can.bitrate is not None:
+                kw["bitrate"] = config.can.bitrate
+            bus = can.Bus(interface=config.can.interface, channel=config.can.channel, **kw)
+        self.bus = bus
+        self.clock, self.sleep = clock, sleep
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.last_command: Command | None = None
+        self.last_command_time = -math.inf
+        self.k = 0
+        self.stats = dict(overruns=0, watchdog_brakes=0, missed_ticks=0, controller_errors=0)
+        self.stopped: str | None = None
+        log_path = log_path if log_path is not None else config.loop.log
+        self._log = None
+        if log_path is not None:
+            log_path = Path(log_path)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            self._log = log_path.open("w", buffering=1)
+            self._write(
+                {
+                    "type": "header",
+                    "controller": config_to_dict(self.controller.config),
+                    "rate_hz": config.loop.rate_hz,
+                    "command_timeout_s": self.timeout,
+                    "mapping": str(self.mapping.path),
+                    "interface": config.can.interface,
+                    "channel": config.can.channel,
+                }
+            )
+
+    def _write(self, record: dict[str, Any]) -> None:
+        if self._log is not None:
+            self._log.write(json.dumps(record) + "\n")
+
+    def post(self, msg: Detection | GnssFix | VehicleFeedback) -> None:
+        """Hand a message to the next cycle (thread-safe), stamped on the loop's clock."""
+        self.inbox.put(msg)
+
+    def _gather(self, now: float) -> StepInputs:
+        dets, gnss, fb = [], [], []
+        while True:
+            frame = self.bus.recv(timeout=0.0)
+            if frame is None:
+                break
+            out = self.adapter.decode(frame, now)
+            if isinstance(out, Detection):
+                dets.append(out)
+            elif isinstance(out, GnssFix):
+                gnss.append(out)
+        can_fb = self.adapter.feedback()
+        if can_fb is not None:
+            fb.append(can_fb)
+        while True:
+            try:
+                m = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            {Detection: dets, GnssFix: gnss, VehicleFeedback: fb}.get(type(m), dets).append(m)
+
+        def newest(xs):
+            ok = [x for x in xs if msgs.reject_reason(x) is None]
+            return max(ok or xs, key=lambda x: x.stamp) if xs else None
+
+        # several fixes or feedbacks in one cycle: the newest valid one goes in (a rejected
+        # one only when there is nothing else, so the controller still counts it)
+        return StepInputs(now, tuple(dets), newest(gnss), newest(fb))
+
+    def _brake(self, now: float) -> Command:
+        c = self.controller.config
+        steer = 0.0 if self.last_command is None else self.last_command.steer
+        return Command(now, -c.stop_decel, steer, True, True, True, "watchdog")
+
+    def cycle(self, now: float | None = None) -> Command | None:
+        """One cycle at time ``now`` (default: the clock); returns the command sent, or None
+        when sending failed (then :attr:`stopped` says why and nothing more is sent)."""
+        if self.stopped is not None:
+            return None
+        t0 = self.clock() if now is None else now
+        w0 = time.perf_counter()
+        inputs = self._gather(t0)
+        record = error = None
+        try:
+            cmd = self.controller.step(inputs)
+            record = self.controller.last
+            self.last_command, self.last_command_time = cmd, t0
+        except Exception as e:  # a controller bug must not stop the watchdog
+            self.stats["controller_errors"] += 1
+            error = f"{type(e).__name__}: {e}"
+        compute = time.perf_counter() - w0
+        age = (t0 + compute) - self.last_command_time
+        if self.last_command is None or age > self.timeout:
+            sent = self._brake(t0)
+            self.stats["watchdog_brakes"] += 1
+        else:
+            sent = self.last_command
+        overrun = compute > self.period
+        self.stats["overruns"] += int(overrun)
+        w1 = time.perf_counter()
+        fault = None
+        try:
+            send_frames(self.bus, self.adapter.encode(sent, self.period))
+        except SendFailed as e:
+            fault = str(e)
+            self.stopped = f"send_failed: {fault}"
+        encode_send = time.perf_counter() - w1
+        self._write(
+            {
+                "type": "cycle",
+                "k": self.k,
+                "inputs": inputs.to_dict(),
+                "record": None if record is None else record.to_dict(),
+                "controller_error": error,
+                "sent": msgs.message_to_dict(sent),
+                "fault": fault,
+                "overrun": overrun,
+                "timings_ms": {
+                    "step_ms": 1e3 * compute,
+                    "encode_send_ms": 1e3 * encode_send,
+                    "cycle_ms": 1e3 * (time.perf_counter() - w0),
+                },
+            }
+        )
+        self.k += 1
+        return None if fault else sent
+
+    def run(self, duration: float | None = None, cycles: int | None = None) -> LoopResult:
+        """Tick at the configured rate until ``duration`` (s), ``cycles``, a send failure or
+        Ctrl-C; missed ticks (after an overrun) are skipped, not caught up."""
+        duration = self.config.loop.duration_s if duration is None else duration
+        start = self.clock()
+        next_tick = start
+        reason = "interrupted"
+        try:
+            while True:
+                if duration is not None and self.clock() - start >= duration:
+                    reason = "duration"
+                    break
+                if cycles is not None and self.k >= cycles:
+                    reason = "cycles"
+                    break
+                self.cycle()
+                if self.stopped is not None:
+                    reason = self.stopped
+                    break
+                next_tick += self.period
+                late = self.clock() - next_tick
+                if late > 0:
+                    skipped = int(late // self.period) + 1
+                    self.stats["missed_ticks"] += skipped
+                    next_tick += skipped * self.period
+                self.sleep(max(next_tick - self.clock(), 0.0))
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        return self._finish(reason)
+
+    def _finish(self, reason: str) -> LoopResult:
+        res = LoopResult(
+            cycles=self.k,
+            can_counts=dict(self.adapter.counts),
+            rejected=dict(self.controller.state.rejected),
+            reason=reason,
+            ok=not reason.startswith("send_failed"),
+            **self.stats,
+        )
+        self._write({"type": "footer", **res._asdict()})
+        return res
+
+    def close(self) -> None:
+        """Close the log and the bus if this loop opened it."""
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> VehicleLoop:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- log and replay
+
+
+def read_log(path: str | Path) -> tuple[dict, list[dict], dict | None]:
+    """``(header, cycles, footer)`` of a loop log (footer None if the run was cut off)."""
+    header, cycles, footer = None, [], None
+    with Path(path).open() as f:
+        for i, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}:{i}: not a JSON line: {e}") from None
+            kind = rec.get("type")
+            if kind == "header":
+                header = rec
+            elif kind == "cycle":
+                cycles.append(rec)
+            elif kind == "footer":
+                footer = rec
+    if header is None:
+        raise ValueError(f"{path}: no header line (not a wbjax vehicle log)")
+    return header, cycles, footer
+
+
+class ReplayResult(NamedTuple):
+    """Cycles replayed, how many commands differ from the log, the first such cycle."""
+
+    cycles: int
+    mismatches: int
+    first_mismatch: int | None
+
+    @property
+    def identical(self) -> bool:
+        return self.mismatches == 0
+
+
+def replay(log_path: str | Path, out_dir: str | Path | None = None) -> ReplayResult:
+    """Re-run a fresh controller (the header's config) on the logged inputs, cycle by cycle.
+
+    Compares each command with the logged one field by field, exactly (JSON keeps floats
+    exact). Cycles where the logged controller raised are fed again but not compared. With
+    ``out_dir``: ``replay.jsonl`` (per cycle: k, logged and replayed command, equal) and
+    ``replay_summary.json``.
+    """
+    header, cycles, _ = read_log(log_path)
+    ctl = Controller(config_from_dict(header["controller"], "header.controller"))
+    out = None
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        out = (out_dir / "replay.jsonl").open("w")
+    mismatches, first = 0, None
+    try:
+        for rec in cycles:
+            cmd = msgs.message_to_dict(ctl.step(StepInputs.from_dict(rec["inputs"])))
+            logged = None if rec["record"] is None else rec["record"]["command"]
+            equal = logged is None or cmd == logged
+            if not equal:
+                mismatches += 1
+                first = rec["k"] if first is None else first
+            if out is not None:
+                out.write(
+                    json.dumps({"k": rec["k"], "logged": logged, "replayed": cmd, "equal": equal})
+                    + "\n"
+                )
+    finally:
+        if out is not None:
+            out.close()
+    res = ReplayResult(len(cycles), mismatches, first)
+    if out_dir is not None:
+        summary = {**res._asdict(), "identical": res.identical, "log": str(log_path)}
+        (out_dir / "replay_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return res
