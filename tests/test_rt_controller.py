@@ -1,0 +1,240 @@
+"""``wbjax.rt.controller``: one test per fault of issue 8 item 4 that the controller owns, the
+methods, determinism, the tracker and a closed-loop avoidance.
+
+Tolerances: fused estimates are compared with ``rt.fusion`` called directly, exactly (the same
+code on the same numbers); the filter's answer with ``rt.cvar_qp.solve`` on the same rows to
+1e-9 (exact solver, warm start changes only the iteration path).
+"""
+
+import numpy as np
+import pytest
+from rt_world import STDS, World
+
+from wbjax.rt import cbf, fusion
+from wbjax.rt.controller import (
+    Controller,
+    ControllerConfig,
+    StepInputs,
+    config_from_dict,
+    config_to_dict,
+    track_update,
+)
+from wbjax.rt.cvar_qp import solve
+from wbjax.rt.messages import (
+    Detection,
+    GnssFix,
+    InvalidMessage,
+    VehicleFeedback,
+    reject_reason,
+    validate,
+)
+
+
+def _inputs(world: World, sensors=("lidar", "camera", "v2x")) -> StepInputs:
+    return StepInputs(world.t, world.detections(sensors), world.gnss(), world.feedback())
+
+
+def test_stale_sensor_drops_out_and_weights_renormalise():
+    ctl = Controller(ControllerConfig(max_age=0.2))
+    w = World()
+    ctl.step(_inputs(w))  # all three at t = 0
+    first_v2x = ctl.state.detections["v2x"]
+    for _ in range(5):  # v2x silent from now on: stale after 0.2 s
+        w.advance([0.0, 0.0])
+        ctl.step(_inputs(w, ("lidar", "camera")))
+    rec = ctl.last
+    assert rec.present == (True, True, False)
+    assert ctl.state.detections["v2x"] is first_v2x
+    d = ctl.state.detections
+    means = np.array([d["lidar"].position, d["camera"].position])
+    covs = np.array([d["lidar"].covariance, d["camera"].covariance])
+    want = fusion.barycenter(means, covs, np.array([0.5, 0.5]))  # 0.4 : 0.4 renormalised
+    np.testing.assert_array_equal(rec.fused_mean, want.mean)
+    np.testing.assert_array_equal(rec.fused_cov, want.cov)
+    assert rec.status in ("ok", "infeasible")
+
+
+def test_missing_sensor_never_seen():
+    ctl = Controller()
+    w = World()
+    ctl.step(_inputs(w, ("camera",)))
+    rec = ctl.last
+    assert rec.present == (False, True, False)
+    np.testing.assert_array_equal(rec.fused_mean, ctl.state.detections["camera"].position)
+    np.testing.assert_allclose(rec.fused_cov, STDS["camera"] ** 2 * np.eye(2), rtol=1e-12)
+
+
+@pytest.mark.parametrize("stale", [False, True])
+def test_no_obstacle_sensor_is_a_cautious_stop(stale):
+    ctl = Controller(ControllerConfig(stop_decel=2.5))
+    w = World()
+    if stale:
+        ctl.step(_inputs(w))
+        for _ in range(10):  # 0.5 s without detections > max_age 0.25 s
+            w.advance([0.0, 0.0])
+            cmd = ctl.step(StepInputs(w.t, (), w.gnss(), w.feedback()))
+    else:
+        cmd = ctl.step(StepInputs(w.t, (), w.gnss(), w.feedback()))
+    assert cmd.brake and cmd.accel == -2.5 and cmd.status == "stop:no_obstacle_sensor"
+    assert ctl.last.present == (False, False, False)
+
+
+def test_no_localisation_is_a_cautious_stop():
+    w = World()
+    cmd = Controller().step(StepInputs(w.t, w.detections(), None, w.feedback()))
+    assert cmd.brake and cmd.status == "stop:no_gnss"
+    cmd = Controller().step(StepInputs(w.t, w.detections(), w.gnss(), None))
+    assert cmd.brake and cmd.status == "stop:no_feedback"
+    fb = VehicleFeedback(w.t, 8.0, 0.0, None)  # no heading from odometry nor GNSS
+    cmd = Controller().step(StepInputs(w.t, w.detections(), w.gnss(), fb))
+    assert cmd.brake and cmd.status == "stop:no_heading"
+
+
+BAD = [
+    (Detection("lidar", 0.0, (np.nan, 1.0), ((0.01, 0), (0, 0.01))), "non_finite"),
+    (Detection("camera", 0.0, (np.inf, 1.0), ((0.01, 0), (0, 0.01))), "non_finite"),
+    (Detection("v2x", 0.0, (2e5, 1.0), ((1, 0), (0, 1))), "absurd_position"),
+    (Detection("lidar", 0.0, (1.0, 1.0), ((1, 2), (2, 1))), "covariance_not_spd"),
+    (Detection("radar", 0.0, (1.0, 1.0), ((1, 0), (0, 1))), "unknown_sensor"),
+    (GnssFix(0.0, (1e6, 0.0), 0.5), "absurd_position"),
+    (GnssFix(0.0, (0.0, 0.0), -0.5), "absurd_std"),
+    (VehicleFeedback(0.0, 250.0, 0.0, 0.0), "absurd_speed"),
+    (VehicleFeedback(0.0, 8.0, np.nan, 0.0), "non_finite"),
+    (VehicleFeedback(0.0, 8.0, 0.0, 0.0, 1e3), "absurd_yaw_rate"),
+]
+
+
+@pytest.mark.parametrize("msg, reason", BAD)
+def test_bad_message_rejected_with_its_reason(msg, reason):
+    assert reject_reason(msg) == reason
+    with pytest.raises(InvalidMessage, match=reason):
+        validate(msg)
+
+
+def test_bad_messages_are_dropped_and_counted():
+    w = World()
+    good = _inputs(w)
+    ctl = Controller()
+    bad_det = BAD[0][0]
+    cmd = ctl.step(
+        StepInputs(w.t, (*good.detections, bad_det, BAD[2][0]), BAD[5][0], good.feedback)
+    )
+    assert cmd.status == "stop:no_gnss"  # the only fix was absurd
+    cmd = ctl.step(StepInputs(w.t, good.detections, good.gnss, BAD[7][0]))
+    assert ctl.state.feedback == good.feedback  # the absurd one did not replace it
+    assert ctl.state.rejected == {
+        "Detection.non_finite": 1,
+        "Detection.absurd_position": 1,
+        "GnssFix.absurd_position": 1,
+        "VehicleFeedback.absurd_speed": 1,
+    }
+    assert ctl.state.detections["lidar"] == good.detections[0]  # the NaN one did not replace it
+    future = Detection.isotropic("lidar", w.t + 1.0, (1.0, 1.0), 0.1)
+    ctl.step(StepInputs(w.t, (future,), good.gnss, good.feedback))
+    assert ctl.state.rejected["Detection.future_stamp"] == 1
+    assert np.isfinite(cmd.accel) and np.isfinite(cmd.steer)
+
+
+def test_wrong_shapes_raise_at_construction():
+    with pytest.raises(InvalidMessage, match="bad_shape"):
+        Detection("lidar", 0.0, (1.0, 2.0, 3.0), ((1, 0), (0, 1)))
+    with pytest.raises(InvalidMessage, match="bad_type"):
+        GnssFix("soon", (0.0, 0.0))
+
+
+def test_infeasible_filter_gives_the_least_violation_brake():
+    """A VRU standing 6 m ahead in the lane at 12 m/s: no box input keeps the CVaR >= 0."""
+    ctl = Controller()
+    o = (7.0, 0.0)
+    dets = tuple(Detection.isotropic(s, 0.0, o, STDS[s]) for s in STDS)
+    cmd = ctl.step(
+        StepInputs(0.0, dets, GnssFix(0.0, (0.0, 0.0), 0.1), VehicleFeedback(0.0, 12.0, 0.0, 0.0))
+    )
+    rec = ctl.last
+    assert not cmd.feasible and cmd.status == "infeasible" and not rec.feasible
+    assert cmd.accel < -3.0  # it brakes (hard)
+    c = ctl.config
+    A, b = cbf.barrier_rows(
+        rec.av_samples,
+        rec.obstacle_samples,
+        0.0,
+        12.0,
+        rec.obstacle_velocity,
+        c.barrier,
+        c.vehicle.wheelbase,
+        delta_lin=float(rec.u_nom[1]),
+    )
+    ref = solve(A, b, rec.u_nom, c.eps, ctl.u_min, ctl.u_max)
+    assert not ref.feasible
+    np.testing.assert_allclose([cmd.accel, cmd.steer], ref.u, atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["CBF", "WB-CBF", "WB-CVaR-CBF"])
+def test_methods_rows_and_estimates(method):
+    ctl = Controller(ControllerConfig(method=method))
+    w = World()
+    inp = _inputs(w)
+    ctl.step(inp)
+    rec = ctl.last
+    means = np.array([d.position for d in inp.detections])
+    covs = np.array([d.covariance for d in inp.detections])
+    if method == "CBF":
+        np.testing.assert_allclose(rec.fused_mean, means.mean(axis=0), rtol=1e-15)
+    else:
+        want = fusion.barycenter(means, covs, np.array([0.4, 0.4, 0.2]))
+        np.testing.assert_array_equal(rec.fused_mean, want.mean)
+    if method == "WB-CVaR-CBF":
+        assert rec.av_samples.shape == (10, 2) and rec.obstacle_samples.shape == (10, 2)
+    else:
+        assert rec.av_samples is None
+
+
+def test_reproducible_and_seeded():
+    def run(seed):
+        ctl = Controller(ControllerConfig(seed=seed))
+        w = World(seed=5)
+        out = []
+        for _ in range(8):
+            cmd = ctl.step(_inputs(w))
+            out.append((cmd, ctl.last.av_samples.copy()))
+            w.advance([cmd.accel, cmd.steer])
+        return out
+
+    a, b, c = run(0), run(0), run(1)
+    assert [x[0] for x in a] == [x[0] for x in b]
+    assert all(np.array_equal(x[1], y[1]) for x, y in zip(a, b, strict=True))
+    assert not np.array_equal(a[0][1], c[0][1])
+
+
+def test_tracker_recovers_a_constant_velocity():
+    track, v = None, np.array([0.3, -4.5])
+    R = 0.01 * np.eye(2)
+    for k in range(41):
+        t = 0.05 * k
+        track = track_update(track, np.array([20.0, 10.0]) + v * t, R, t, 2.0, 5.0)
+    np.testing.assert_allclose(track.x[2:], v, atol=0.05)  # 2 s of exact positions
+
+
+def test_avoids_the_crossing_vru_in_closed_loop():
+    ctl = Controller()
+    w = World(seed=2)
+    dmin, steer = np.inf, 0.0
+    for _ in range(100):  # 5 s: the VRU crosses at t = 3 s
+        cmd = ctl.step(StepInputs(w.t, w.detections(), w.gnss(), w.feedback(steer)))
+        steer = cmd.steer
+        w.advance([cmd.accel, cmd.steer])
+        dmin = min(dmin, w.distance())
+    assert dmin > 2.8, dmin  # the paper's success criterion
+
+
+def test_config_round_trip_and_errors_name_the_key():
+    cfg = ControllerConfig(method="WB-CBF", weights=(0.5, 0.3, 0.2))
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match=r"controller\.eps"):
+        config_from_dict({"eps": 1.5})
+    with pytest.raises(ValueError, match=r"controller\.methd: unknown key"):
+        config_from_dict({"methd": "CBF"})
+    with pytest.raises(ValueError, match=r"controller\.barrier\.alpha3: unknown key"):
+        config_from_dict({"barrier": {"alpha3": 1.0}})
+    with pytest.raises(ValueError, match=r"controller\.weights"):
+        config_from_dict({"weights": [0.5, 0.5]})

@@ -1,0 +1,119 @@
+"""The vehicle path's MPC (``wbjax.rt.mpc``) against IPOPT on the same NLP and the JAX cost.
+
+Tolerances: u0 within 1e-3 of IPOPT (the brief's bar); the solver stops at a projected-gradient
+residual of 1e-5 and the Hessian's smallest eigenvalue is at least 2 r_a = 0.1, so the expected
+error is ~1e-4 at worst (measured ~1e-6). Cost within 1e-6 relative. The cost function itself is
+compared with ``wbjax.mpc.mpc_cost`` (JAX, float64) to 1e-12 relative, stopping case included.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbjax import mpc as jmpc
+from wbjax.dynamics import VehicleState as JState
+from wbjax.reference.mpc import solve_mpc_ipopt
+from wbjax.rt import mpc
+from wbjax.rt.dynamics import DEFAULT_PARAMS as P
+
+CFG = mpc.MPCConfig()
+W = mpc.MPCWeights()
+H = CFG.horizon
+REF = mpc.straight_lane(8.0, 0.0, H)
+LO = np.array([P.a_min, P.delta_min])
+HI = np.array([P.a_max, P.delta_max])
+
+
+def _cases(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    states = np.stack(
+        [
+            rng.uniform(-5, 5, n),
+            rng.uniform(-3, 3, n),
+            rng.uniform(-0.3, 0.3, n),
+            rng.uniform(2, 12, n),
+        ],
+        axis=1,
+    )
+    return states, rng.uniform(LO, HI, (n, 2))
+
+
+def test_config_and_weights_equal_the_batch_paths():
+    assert mpc.MPCConfig._fields == jmpc.MPCConfig._fields
+    assert tuple(mpc.MPCConfig()) == tuple(jmpc.MPCConfig())
+    assert mpc.MPCWeights._fields == jmpc.MPCWeights._fields
+    assert [float(w) for w in jmpc.MPCWeights()] == list(mpc.MPCWeights())
+
+
+@pytest.fixture(scope="module")
+def agreement():
+    states, u_prev = _cases(50)
+    cfg = jmpc.MPCConfig(*CFG)
+    ref = jmpc.Reference(*REF)
+    ours = [mpc.solve_mpc(s, REF, None, u) for s, u in zip(states, u_prev, strict=True)]
+    ip = [
+        solve_mpc_ipopt(s, ref, u, jmpc.MPCWeights(), P, cfg)
+        for s, u in zip(states, u_prev, strict=True)
+    ]
+    return ours, ip
+
+
+def test_first_input_matches_ipopt_on_50_states(agreement):
+    ours, ip = agreement
+    assert all(status == "Solve_Succeeded" for _, _, status in ip)
+    du0 = max(np.abs(s.u0 - U[0]).max() for s, (U, _, _) in zip(ours, ip, strict=True))
+    assert du0 < 1e-3, du0
+    rel = max((s.cost - c) / c for s, (_, c, _) in zip(ours, ip, strict=True))
+    assert rel < 1e-6, rel
+    assert all(s.converged for s in ours)
+
+
+def test_box_respected(agreement):
+    ours, _ = agreement
+    U = np.stack([s.U for s in ours])
+    assert np.all(U >= LO) and np.all(U <= HI)
+    assert np.any(U == LO) or np.any(U == HI)  # the box is active somewhere in the set
+
+
+def test_cost_equals_the_jax_cost_including_a_stop():
+    rng = np.random.default_rng(3)
+    states, u_prev = _cases(5, seed=1)
+    states[0, 3] = 0.3  # brakes to a stop within the horizon
+    jcfg = jmpc.MPCConfig(*CFG)
+    for s, up in zip(states, u_prev, strict=True):
+        U = rng.uniform(LO, HI, (H, 2))
+        if s[3] < 1:
+            U[:, 0] = -4.0
+        ours = mpc.mpc_cost(U, s, REF, up, W, P, CFG)
+        theirs = float(
+            jmpc.mpc_cost(
+                jnp.asarray(U),
+                JState(*s),
+                jmpc.Reference(*REF),
+                jnp.asarray(up),
+                jmpc.MPCWeights(),
+                P,
+                jcfg,
+            )
+        )
+        assert abs(ours - theirs) <= 1e-12 * max(1.0, abs(theirs)), (ours, theirs)
+
+
+def test_warm_start_converges_in_fewer_iterations():
+    states, u_prev = _cases(10, seed=2)
+    cold, warm = [], []
+    for s, up in zip(states, u_prev, strict=True):
+        m = mpc.MPC()
+        sol = m.solve(s, REF, up)
+        cold.append(sol.iters)
+        # the next problem: the state after the plan's first step, a small perturbation
+        nxt = mpc.rollout(s, sol.U[:1], CFG.dt, P, CFG.substeps)[1] + np.array([0, 0.05, 0, 0])
+        warm.append(m.solve(nxt, REF, sol.u0).iters)
+    assert np.mean(warm) < np.mean(cold), (warm, cold)
+
+
+def test_bad_weights_rejected():
+    with pytest.raises(ValueError, match="r_a"):
+        mpc.MPC(mpc.MPCWeights(r_a=0.0))
+    with pytest.raises(ValueError, match=">= 0"):
+        mpc.MPC(mpc.MPCWeights(q_y=-1.0))
