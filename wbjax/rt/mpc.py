@@ -20,7 +20,15 @@ input terms alone make it PD). Per iteration, on the flattened inputs::
 
     A   = {i : u_i at a bound (within 1e-9 of the range) and g_i pushes outward}
     d_F = (2 Jr^T Jr)_FF^-1 g_F,   d_A = g_A / (2 Jr^T Jr)_ii
-    u  <- P(u - alpha d), alpha = 1, 1/2, 1/4, ... the first with Armijo decrease (1e-4).
+    u  <- P(u - alpha d), alpha = 1, 1/2, 1/4, ... the first with Armijo decrease (1e-4),
+
+stopping when ``max |u - P(u - g)| <= 1e-5``. Gauss-Newton converges only linearly, and slowly
+where the residuals are large (the car far off the lane after an avoidance: measured 60
+iterations without reaching the tolerance), so once the projected gradient shrinks by less
+than 10x in an iteration the solver switches to Newton: the exact Hessian is the Gauss-Newton
+term plus ``sum_k Z_k^T (p_{k+1} . d2f/dz2) Z_k`` (costates ``p`` from one backward sweep,
+``d2f`` by central differences of the exact step Jacobians), used on the free block when it is
+positive definite (Cholesky), else the Gauss-Newton step.
 
 A fixed point is a KKT point of the box-constrained NLP (the gradient is exact), so the answer is
 IPOPT's up to the stopping tolerance (tested: first input to 1e-3 and better). Why not the
@@ -243,6 +251,47 @@ def _jacobians(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, subste
     return A, T[:, :, 2:]
 
 
+def _second_order(X, U, p, dt: float, wheelbase: float, substeps: int) -> np.ndarray:
+    """``M_k = d2 (p_{k+1} . f(x_k, u_k)) / dz2`` (H, 4, 4), z = (psi_k, v_k, a_k, delta_k).
+
+    Central differences of the exact Jacobians (step 1e-6 relative), all 8 H perturbed points in
+    one vectorised :func:`_jacobians` call. Only the Hessian model uses it (the gradient is
+    exact), so its ~1e-8 error affects the convergence rate, not the answer.
+    """
+    H = U.shape[0]
+    Xs = np.tile(X, (8, 1))
+    Us = np.tile(U, (8, 1))
+    scale = np.maximum(np.abs(np.column_stack([X[:, 2:], U])), 1.0)
+    h = 1e-6 * scale  # (H, 4)
+    for j in range(4):
+        for sgn, blk in ((1.0, 2 * j), (-1.0, 2 * j + 1)):
+            rows = slice(blk * H, (blk + 1) * H)
+            if j < 2:
+                Xs[rows, 2 + j] += sgn * h[:, j]
+            else:
+                Us[rows, j - 2] += sgn * h[:, j]
+    A, B = _jacobians(Xs, Us, dt, wheelbase, substeps)
+    Jz = np.concatenate([A[:, :, 2:], B], axis=2).reshape(8, H, 4, 4)  # d f / d z
+    pJ = np.einsum("ki,bkij->bkj", p, Jz)  # (8, H, 4)
+    M = np.empty((H, 4, 4))
+    for j in range(4):
+        M[:, j, :] = (pJ[2 * j] - pJ[2 * j + 1]) / (2.0 * h[:, j : j + 1])
+    return 0.5 * (M + M.transpose(0, 2, 1))
+
+
+def _newton_or_gn(full, gn, free, g):
+    """The free block's step: Newton (``full``) where its block is positive definite, else the
+    Gauss-Newton model (always positive definite)."""
+    ix = np.ix_(free, free)
+    if full is not None:
+        try:
+            L = np.linalg.cholesky(full[ix])
+            return np.linalg.solve(L.T, np.linalg.solve(L, g[free]))
+        except np.linalg.LinAlgError:
+            pass
+    return np.linalg.solve(gn[ix], g[free])
+
+
 # ----------------------------------------------------------------------------- cost
 
 
@@ -323,12 +372,14 @@ class MPC:
         *,
         tol: float = 1e-5,
         max_iter: int | None = None,
+        exact_hessian: bool = True,
     ) -> None:
         _check_weights(weights)
         if config.horizon < 1 or config.substeps < 1 or not config.dt > 0:
             raise ValueError(f"MPCConfig needs horizon, substeps >= 1 and dt > 0; got {config}")
         self.weights, self.params, self.config = weights, params, config
         self.tol = float(tol)
+        self.exact_hessian = bool(exact_hessian)
         self.max_iter = config.iterations if max_iter is None else int(max_iter)
         H = config.horizon
         self._D, self._E = _input_residual_matrix(weights, H)
@@ -348,7 +399,7 @@ class MPC:
         r_u = self._D @ u - self._E @ u_prev
         return float(np.sum(res * res) + r_u @ r_u), X
 
-    def _model(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray, X=None):
+    def _model(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray, X=None, full=False):
         """Cost, exact gradient and Gauss-Newton Hessian at the flat inputs u (2H,)."""
         cfg, H = self.config, self.config.horizon
         U = u.reshape(H, 2)
@@ -357,18 +408,34 @@ class MPC:
         A, B = _jacobians(X[:-1], U, cfg.dt, self.params.wheelbase, cfg.substeps)
         res, C = _tracking(X, ref, self.weights)
         Jt = np.empty((H, 3, 2 * H))
-        G = np.zeros((4, 2 * H))
-        for k in range(H):  # G = d x_{k+1} / d u
-            G = A[k] @ G
-            G[:, 2 * k : 2 * k + 2] += B[k]
-            Jt[k] = C[k] @ G
+        Gs = np.empty((H + 1, 4, 2 * H))  # Gs[k] = d x_k / d u
+        Gs[0] = 0.0
+        for k in range(H):
+            Gs[k + 1] = A[k] @ Gs[k]
+            Gs[k + 1][:, 2 * k : 2 * k + 2] += B[k]
+            Jt[k] = C[k] @ Gs[k + 1]
         Jt = Jt.reshape(3 * H, 2 * H)
         rt = res.ravel()
         r_u = self._D @ u - self._E @ u_prev
         cost = float(rt @ rt + r_u @ r_u)
         g = 2.0 * (Jt.T @ rt + self._D.T @ r_u)
         hess = 2.0 * Jt.T @ Jt + self._HD
-        return cost, g, hess
+        if not full:
+            return cost, g, hess, None
+        # costates p_{k+1} = dJ/dx_{k+1} (total), then the second-order dynamics term
+        # sum_k Z_k^T (p_{k+1} . d2f/dz2) Z_k over z = (psi_k, v_k, a_k, delta_k)
+        direct = 2.0 * np.einsum("kij,ki->kj", C, res)  # (H, 4)
+        p = np.empty((H, 4))
+        p[-1] = direct[-1]
+        for k in range(H - 2, -1, -1):
+            p[k] = direct[k] + A[k + 1].T @ p[k + 1]
+        M = _second_order(X[:-1], U, p, cfg.dt, self.params.wheelbase, cfg.substeps)
+        Z = np.zeros((H, 4, 2 * H))
+        Z[:, :2] = Gs[:-1, 2:]
+        Z[np.arange(H), 2, 2 * np.arange(H)] = 1.0
+        Z[np.arange(H), 3, 2 * np.arange(H) + 1] = 1.0
+        second = np.einsum("kia,kij,kjb->ab", Z, M, Z)
+        return cost, g, hess, hess + 0.5 * (second + second.T)
 
     def solve(
         self,
@@ -399,14 +466,16 @@ class MPC:
         lo, hi = self._lo, self._hi
         near = 1e-9 * (hi - lo)
         converged, it = False, 0
-        cost, g, hess = self._model(u, state, ref, u_prev)
+        use_full = False  # Gauss-Newton first; Newton once its rate is slow (large residuals)
+        cost, g, hess, full = self._model(u, state, ref, u_prev)
+        pg_old = np.inf
         while it < self.max_iter:
             it += 1
             active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
             free = ~active
             d = g / np.maximum(np.diag(hess), 1e-12)
             if free.any():
-                d[free] = np.linalg.solve(hess[np.ix_(free, free)], g[free])
+                d[free] = _newton_or_gn(full, hess, free, g)
             step_ok = False
             alpha = 1.0
             for _ in range(30):
@@ -422,8 +491,12 @@ class MPC:
                 converged = True  # no descent left at rounding level
                 break
             u = trial
-            cost, g, hess = self._model(u, state, ref, u_prev, X_trial)
+            cost, g, hess, full = self._model(u, state, ref, u_prev, X_trial, use_full)
             pg = np.max(np.abs(u - np.clip(u - g, lo, hi)))
+            if self.exact_hessian and not use_full and pg > 0.1 * pg_old:
+                use_full = True
+                full = self._model(u, state, ref, u_prev, X_trial, True)[3]
+            pg_old = pg
             if pg <= self.tol or np.max(np.abs(du)) <= 1e-12:
                 converged = True
                 break
