@@ -122,6 +122,19 @@ def _rk4(state: VehicleState, u: Array, h: Array, params: BicycleParams) -> Vehi
     )
 
 
+def integrate(
+    state: VehicleState, u: Array, dt: ArrayLike, params: BicycleParams, substeps: int = SUBSTEPS
+) -> VehicleState:
+    """RK4 over ``dt`` on ``substeps`` sub-steps with u held, **without** the input clip or the
+    no-reverse stop of :func:`bicycle_step` (equal to it while u is in the box and v stays > 0).
+    The MPC linearises this smooth map."""
+    h = jnp.asarray(dt) / substeps
+    out = state
+    for _ in range(substeps):
+        out = _rk4(out, u, h, params)
+    return out
+
+
 def stopping_time(v: ArrayLike, a: ArrayLike, dt: ArrayLike) -> tuple[Array, Array]:
     """Integration horizon of one step with no reversing.
 

@@ -33,6 +33,10 @@ import jax.numpy as jnp
 from jax import lax
 from jax.typing import ArrayLike
 
+from wbjax._small import mm as _mm
+from wbjax._small import mtm as _mtm
+from wbjax._small import mtv as _mtv
+from wbjax._small import mv as _mv
 from wbjax.dynamics import (
     DEFAULT_PARAMS,
     SUBSTEPS,
@@ -40,6 +44,7 @@ from wbjax.dynamics import (
     VehicleState,
     bicycle_step,
     input_box,
+    integrate,
     rollout_open_loop,
 )
 
@@ -185,30 +190,6 @@ def mpc_cost(
     return jnp.sum(c * track) + jnp.sum(inputs) + jnp.sum(rates)
 
 
-def _mm(a: Array, b: Array) -> Array:
-    """``a @ b`` for small matrices as an unrolled sum of broadcast products.
-
-    Under ``vmap`` this stays one elementwise fusion over the batch; XLA:CPU's batched ``dot``
-    on 6x6 operands is ~20x slower (measured in the closed-loop rollout).
-    """
-    return sum(a[:, k, None] * b[None, k, :] for k in range(a.shape[1]))
-
-
-def _mv(a: Array, x: Array) -> Array:
-    """``a @ x`` for a small matrix and vector (see ``_mm``)."""
-    return sum(a[:, k] * x[k] for k in range(a.shape[1]))
-
-
-def _mtm(a: Array, b: Array) -> Array:
-    """``a.T @ b`` (see ``_mm``)."""
-    return sum(a[k, :, None] * b[None, k, :] for k in range(a.shape[0]))
-
-
-def _mtv(a: Array, x: Array) -> Array:
-    """``a.T @ x`` (see ``_mm``)."""
-    return sum(a[k, :] * x[k] for k in range(a.shape[0]))
-
-
 def _box_qp2(P: Array, q: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
     """``argmin 1/2 d^T P d + q^T d`` over the box ``lo <= d <= hi`` (2-D, P positive definite).
 
@@ -263,7 +244,10 @@ def solve_mpc(
     Control-limited DDP with the Gauss-Newton model (Tassa, Mansard & Todorov 2014). The state
     is augmented with the previous input, ``z = (x, y, psi, v, a_prev, delta_prev)``, so the
     rate terms are stage costs; the costs are quadratic in z and u, the dynamics are linearised
-    along the current trajectory (``F_z, F_u`` by forward-mode autodiff, all stages at once).
+    along the current trajectory (``F_z, F_u`` by forward-mode autodiff of
+    ``dynamics.integrate``, all stages at once; it equals the plant's step while v > 0, and where
+    the car stops within a step the linearisation is only a model: the rollouts and the costs
+    always use the exact ``bicycle_step``, so the line search stays exact).
     Per iteration (a fixed number, ``lax.fori_loop``, so a vmapped batch runs evenly):
 
     * backward: ``Q_uu = l_uu + F_u^T V_zz F_u`` (positive definite: r, s > 0), ``Q_u``,
@@ -271,13 +255,13 @@ def solve_mpc(
       is solved exactly (``_box_qp2``), ``K = -Q_uu,FF^-1 Q_uz,F`` on its free components
       (zero on the clamped ones), and V is propagated with the clamped policy;
     * forward: ``u_k = clip(u_k + alpha d_k + K_k (z_k - zbar_k))`` for alpha in
-      {1, 1/2, 1/4, 1/10, 0}, rolled out together; the cheapest is kept (alpha = 0 keeps U, so
+      {1, 1/4, 0}, rolled out together; the cheapest is kept (alpha = 0 keeps U, so
       the cost never increases).
 
     Near the solution alpha = 1 and the active set settles; the rate is fast linear to
     quadratic (the cost is quadratic, only the dynamics are nonlinear). From U = 0 about 10
     iterations reach IPOPT's answer to ~1e-7; warm-started from the shifted previous solution
-    in closed loop, 1-2 iterations are enough (see ``MPCConfig``).
+    in closed loop, 2 iterations put u0 within 1e-3 of the converged plan (``test_mpc``).
 
     Args:
         state: current VehicleState (scalar leaves).
@@ -308,6 +292,9 @@ def solve_mpc(
 
     def vehicle(s: Array, u: Array) -> Array:
         return jnp.stack(bicycle_step(VehicleState(*s), u, config.dt, params, config.substeps))
+
+    def smooth(s: Array, u: Array) -> Array:  # the same map where v stays > 0 (linearised)
+        return jnp.stack(integrate(VehicleState(*s), u, config.dt, params, config.substeps))
 
     def track(s: Array, r: Array, ck: Array) -> Array:
         e_y = -jnp.sin(r[2]) * (s[0] - r[0]) + jnp.cos(r[2]) * (s[1] - r[1])
@@ -340,7 +327,7 @@ def solve_mpc(
 
     track_grad = jax.vmap(jax.grad(track))
     track_hess = jax.vmap(jax.hessian(track))
-    jac = jax.vmap(jax.jacfwd(vehicle, argnums=(0, 1)))
+    jac = jax.vmap(jax.jacfwd(smooth, argnums=(0, 1)))
     alphas = jnp.asarray(_ALPHAS, dtype)
     I2 = jnp.eye(2, dtype=dtype)
 
@@ -398,4 +385,4 @@ def solve_mpc(
     return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=jnp.linalg.norm(residual))
 
 
-_ALPHAS = (1.0, 0.5, 0.2, 0.0)
+_ALPHAS = (1.0, 0.25, 0.0)

@@ -1,0 +1,531 @@
+"""The closed loop: one run is a ``lax.scan`` over control steps; a batch is vmapped over keys.
+
+Per control step k (time ``t_k = k dt``), from the true AV state and obstacle position:
+
+1. **sensors**: GPS and the three obstacle readings from the run's noise for step k; an obstacle
+   sensor is present unless it dropped out or the obstacle is beyond ``detect_range``;
+2. **fusion** of the present readings (the method's rule: W2 barycenter, plain mean, ...);
+3. **tracker**: a constant-velocity Kalman filter on the fused position gives the obstacle
+   velocity for ``Lf h`` (the same filter, with the same settings, for every method);
+4. **MPC**: every ``replan_every`` steps (10 Hz), ``solve_mpc`` from the true state (heading and
+   speed are odometry; the MPC does not see the obstacle) warm-started from its shifted plan;
+   ``u_nom`` is the plan's current input;
+5. **filter**: ``none`` passes ``u_nom``; ``point`` solves the one-row CBF-QP at the point
+   estimates (GPS reading, fused mean); ``cvar`` samples I AV positions from
+   ``N(gps, sigma_gps^2 I)`` and J obstacle positions from the fused Gaussian and solves the
+   CVaR-CBF QP over the I*J rows (``wbjax.cvar_qp.solve``), ``tan delta`` linearised at
+   ``u_nom``'s steering, warm-started at the previous command. Until the obstacle has been seen the
+   filter has nothing to act on and passes ``u_nom``. An infeasible QP returns its
+   least-violation action, flagged;
+6. **plant**: ``bicycle_step`` with ``u_safe``.
+
+Methods are data (:class:`Method`: integer codes for the fusion rule and the filter, the sensor
+weights and eps), not static arguments: every method runs through the same compiled function
+(``lax.switch`` on the codes, which stays a real branch as long as the method is the same for the
+whole batch). Common random numbers: all randomness of run r comes from its key through
+:func:`step_noise`, the same for every method, so run r of every method sees the same sensor
+draws and samples.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.typing import ArrayLike, DTypeLike
+
+from wbjax import fusion as fusion_lib
+from wbjax._small import mm, mv
+from wbjax.cbf import barrier_row, barrier_rows
+from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
+from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights, shift_warm_start, solve_mpc
+from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
+from wbjax.sensors import Noise, readings_from_noise
+
+Array = jax.Array
+
+__all__ = [
+    "FUSIONS",
+    "FILTERS",
+    "METHODS",
+    "PAPER_METHODS",
+    "PAPER_WEIGHTS",
+    "Method",
+    "method",
+    "RolloutConfig",
+    "DEFAULT_ROLLOUT",
+    "Controller",
+    "DEFAULT_CONTROLLER",
+    "StepNoise",
+    "step_noise",
+    "RunMetrics",
+    "Trajectory",
+    "simulate",
+    "run_keys",
+    "batch_simulator",
+]
+
+FUSIONS = ("wb", "mean", "product", "ci")
+"""Fusion rules by code (index); names as in ``wbjax.fusion.FUSIONS``."""
+
+FILTERS = ("none", "point", "cvar")
+"""Safety filters by code: MPC only, the one-row CBF at the point estimates, the CVaR-CBF."""
+
+METHODS: dict[str, tuple[str, str]] = {
+    "none": ("wb", "none"),
+    "CBF": ("mean", "point"),
+    "WB-CBF": ("wb", "point"),
+    "WB-CVaR-CBF": ("wb", "cvar"),
+}
+"""Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row)."""
+
+PAPER_METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
+
+PAPER_WEIGHTS = (0.4, 0.4, 0.2)
+"""The paper's sensor weights (lidar, camera, v2x)."""
+
+
+class Method(NamedTuple):
+    """A method as traced data (see the module docstring).
+
+    Attributes:
+        fusion: int32 index into :data:`FUSIONS`.
+        filter: int32 index into :data:`FILTERS`.
+        weights: (3,) sensor weights (lidar, camera, v2x), renormalised over present sensors.
+        eps: CVaR risk level in (0, 1) (used by the ``cvar`` filter).
+    """
+
+    fusion: Array
+    filter: Array
+    weights: Array
+    eps: Array
+
+
+def method(
+    name: str,
+    weights: ArrayLike = PAPER_WEIGHTS,
+    eps: ArrayLike = 0.05,
+    dtype: DTypeLike = jnp.float32,
+) -> Method:
+    """The :class:`Method` of a :data:`METHODS` name.
+
+    Raises:
+        ValueError: on an unknown name, bad weights or eps outside (0, 1).
+    """
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {list(METHODS)}")
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        raise ValueError(f"weights must be 3 positive numbers (lidar, camera, v2x), got {weights}")
+    e = float(eps)
+    if not 0.0 < e < 1.0:
+        raise ValueError(f"eps must lie in (0, 1), got {eps}")
+    fusion, filt = METHODS[name]
+    return Method(
+        fusion=jnp.asarray(FUSIONS.index(fusion), jnp.int32),
+        filter=jnp.asarray(FILTERS.index(filt), jnp.int32),
+        weights=jnp.asarray(w / w.sum(), dtype),
+        eps=jnp.asarray(e, dtype),
+    )
+
+
+class RolloutConfig(NamedTuple):
+    """Static settings of the closed loop (hashable; changing one recompiles).
+
+    Attributes:
+        timing: run length, control period, MPC replanning period.
+        mpc: the MPC's static config (its horizon and step).
+        mpc_warm_iterations: iLQR iterations per replan from the shifted plan (2: u0 within 1e-3
+            of the converged plan on the test states).
+        samples: (I, J), AV-position and obstacle samples of the ``cvar`` filter.
+        qp: the CVaR-CBF solver's static options.
+        params: vehicle parameters.
+        fusion_iters: Newton steps of the W2 barycenter. 0 by default: ``wbjax.sensors`` readings
+            have diagonal covariances ``diag(std^2)``, which commute, so the barycenter's
+            starting point ``S^1/2 = sum_s w_s C_s^1/2`` is already exact (tested); raise it for
+            sensor models with rotated covariances. (10 steps cost ~10 us per control step.)
+        record: also return the full trajectories (:class:`Trajectory`).
+    """
+
+    timing: Timing = Timing()
+    mpc: MPCConfig = DEFAULT_CONFIG
+    mpc_warm_iterations: int = 2
+    samples: tuple[int, int] = (10, 10)
+    qp: SolverOptions = DEFAULT_OPTIONS
+    params: BicycleParams = DEFAULT_PARAMS
+    fusion_iters: int = 0
+    record: bool = False
+
+
+DEFAULT_ROLLOUT = RolloutConfig()
+
+
+class Controller(NamedTuple):
+    """Traced controller settings shared by every method.
+
+    Attributes:
+        mpc_weights: the MPC's cost weights.
+        accel_std: the tracker's white-noise acceleration std, m/s^2 (process noise
+            ``q = accel_std^2``); 1 m/s^2 lets the estimate follow a walking or running VRU.
+        init_speed_std: the tracker's prior velocity std at first detection, m/s.
+    """
+
+    mpc_weights: MPCWeights = MPCWeights()
+    accel_std: ArrayLike = 1.0
+    init_speed_std: ArrayLike = 5.0
+
+
+DEFAULT_CONTROLLER = Controller()
+
+
+class StepNoise(NamedTuple):
+    """All randomness of one control step: the sensor draws and the filter's standard samples."""
+
+    sensors: Noise
+    av: Array  # (I, 2) standard normals for the AV-position samples
+    obstacle: Array  # (J, 2) standard normals for the obstacle samples
+
+
+def step_noise(
+    key: Array, step: ArrayLike, samples: tuple[int, int], dtype: DTypeLike
+) -> StepNoise:
+    """The noise of control step ``step`` of the run with key ``key`` (the same for every method).
+
+    One ``jax.random.normal`` call per step on ``fold_in(key, step)`` (several small draws cost
+    ~5x more on CPU); the dropout uniforms are ``Phi(z)`` of three of the normals.
+    """
+    n_av, n_obs = samples
+    z = jax.random.normal(jax.random.fold_in(key, step), (11 + 2 * (n_av + n_obs),), dtype)
+    return StepNoise(
+        sensors=Noise(
+            gps=z[0:2],
+            obstacle=z[2:8].reshape(3, 2),
+            dropout_u=jax.scipy.special.ndtr(z[8:11]),
+        ),
+        av=z[11 : 11 + 2 * n_av].reshape(n_av, 2),
+        obstacle=z[11 + 2 * n_av :].reshape(n_obs, 2),
+    )
+
+
+def run_keys(seed: int, n_runs: int, start: int = 0) -> Array:
+    """Keys of runs ``start .. start + n_runs - 1``: ``fold_in(PRNGKey(seed), r)``."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(start, start + n_runs))
+
+
+class RunMetrics(NamedTuple):
+    """Per-run figures (scalars per run; stacked over a batch).
+
+    Attributes:
+        min_distance: the smallest true centre distance AV-obstacle over the run, m.
+        t_min_distance: when it occurred, s.
+        success: ``min_distance > 2.8`` m (R_v + R_o).
+        filter_steps: control steps at which the filter ran (obstacle detected, filter on).
+        active_steps: steps at which the filter changed ``u_nom`` (by more than 1e-3).
+        infeasible_steps: steps at which the filter QP was infeasible (least-violation action).
+        max_decel: the largest commanded deceleration ``max(-a)``, m/s^2 (0 if never braking).
+        max_lateral: the largest |cross-track error| from the lane, m.
+        progress: distance made good along the lane by the end of the run, m.
+        final_speed: speed at the end of the run, m/s.
+    """
+
+    min_distance: Array
+    t_min_distance: Array
+    success: Array
+    filter_steps: Array
+    active_steps: Array
+    infeasible_steps: Array
+    max_decel: Array
+    max_lateral: Array
+    progress: Array
+    final_speed: Array
+
+
+class Trajectory(NamedTuple):
+    """Per-step records of one run (leading axis n_steps), with ``config.record``."""
+
+    state: Array  # (T, 4) the AV state (x, y, psi, v) at the start of each step
+    obstacle: Array  # (T, 2) the true obstacle position
+    fused: Array  # (T, 2) the fused obstacle mean
+    velocity: Array  # (T, 2) the tracker's obstacle velocity
+    u_nom: Array  # (T, 2)
+    u_safe: Array  # (T, 2)
+    filtered: Array  # (T,) bool: the filter ran
+    feasible: Array  # (T,) bool
+    distance: Array  # (T,) true centre distance
+
+
+class _Tracker(NamedTuple):
+    """Constant-velocity Kalman filter on the fused position: state (p, v), covariance blocks."""
+
+    p: Array  # (2,)
+    v: Array  # (2,)
+    Ppp: Array  # (2, 2)
+    Ppv: Array  # (2, 2)
+    Pvv: Array  # (2, 2)
+    ready: Array  # bool: initialised at a first detection
+
+
+def _inv2(m: Array) -> Array:
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    return jnp.stack([jnp.stack([m[1, 1], -m[0, 1]]), jnp.stack([-m[1, 0], m[0, 0]])]) / det
+
+
+def _tracker_init(dtype) -> _Tracker:
+    z, Z = jnp.zeros((2,), dtype), jnp.zeros((2, 2), dtype)
+    return _Tracker(z, z, Z, Z, Z, jnp.asarray(False))
+
+
+def _tracker_step(
+    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: Controller
+) -> _Tracker:
+    """Predict over dt (white-noise acceleration), then update with ``z ~ N(p, R)`` if seen.
+
+    ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) I``; the first detection initialises
+    ``p = z, v = 0, P = diag(R, init_speed_std^2 I)``.
+    """
+    dtype = z.dtype
+    eye = jnp.eye(2, dtype=dtype)
+    q = jnp.asarray(controller.accel_std, dtype) ** 2
+    Ppp = tr.Ppp + dt * (tr.Ppv + tr.Ppv.T) + dt**2 * tr.Pvv + q * dt**3 / 3 * eye
+    Ppv = tr.Ppv + dt * tr.Pvv + q * dt**2 / 2 * eye
+    Pvv = tr.Pvv + q * dt * eye
+    p = tr.p + dt * tr.v
+    S_inv = _inv2(Ppp + R)
+    Kp, Kv = mm(Ppp, S_inv), mm(Ppv.T, S_inv)
+    nu = z - p
+    upd = _Tracker(
+        p=p + mv(Kp, nu),
+        v=tr.v + mv(Kv, nu),
+        Ppp=Ppp - mm(Kp, Ppp),
+        Ppv=Ppv - mm(Kp, Ppv),
+        Pvv=Pvv - mm(Kv, Ppv),
+        ready=jnp.asarray(True),
+    )
+    pred = _Tracker(p, tr.v, Ppp, Ppv, Pvv, tr.ready)
+    v0 = jnp.asarray(controller.init_speed_std, dtype) ** 2 * eye
+    first = _Tracker(z, jnp.zeros_like(z), R, jnp.zeros_like(R), v0, jnp.asarray(True))
+    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(a, x, y), *b)  # noqa: E731
+    return pick(seen & tr.ready, (upd, pick(seen, (first, pred))))
+
+
+def _fusion_rule(name: str, iters: int) -> Callable:
+    if name == "wb":
+        return functools.partial(fusion_lib.barycenter, iters=iters)
+    return fusion_lib.FUSIONS[name]
+
+
+def _fuse(code: Array, iters: int, means, covs, weights, mask) -> fusion_lib.FusionResult:
+    """The method's fusion rule (``lax.switch`` on an unbatched code: only that rule runs)."""
+    branches = [functools.partial(fusion_lib.fuse, _fusion_rule(n, iters)) for n in FUSIONS]
+    return lax.switch(code, branches, means, covs, weights, mask)
+
+
+class _Carry(NamedTuple):
+    state: VehicleState
+    plan: Array  # (H, 2) the MPC's current plan
+    u_prev: Array  # (2,) the input applied at the previous step
+    tracker: _Tracker
+    min_distance: Array
+    t_min: Array
+    filter_steps: Array
+    active_steps: Array
+    infeasible_steps: Array
+    max_decel: Array
+    max_lateral: Array
+
+
+def _cross_track(state: VehicleState, reference, plan_index: Array) -> Array:
+    xr, yr, pr = (
+        jax.lax.dynamic_index_in_dim(r, plan_index, keepdims=False) for r in reference[:3]
+    )
+    return -jnp.sin(pr) * (state.x - xr) + jnp.cos(pr) * (state.y - yr)
+
+
+def simulate(
+    scenario: Scenario,
+    method: Method,
+    key: Array,
+    config: RolloutConfig = DEFAULT_ROLLOUT,
+    controller: Controller = DEFAULT_CONTROLLER,
+) -> RunMetrics | tuple[RunMetrics, Trajectory]:
+    """One closed-loop run (see the module docstring); vmap over ``key`` for a batch.
+
+    Returns:
+        RunMetrics, and the Trajectory too when ``config.record``.
+    """
+    timing, cfg_mpc, params = config.timing, config.mpc, config.params
+    dtype = jnp.asarray(scenario.obstacle).dtype
+    u_min, u_max = input_box(params, dtype)
+    suite = scenario.suite
+    gps_std = suite.gps.std
+    weights = controller.mpc_weights
+    H = cfg_mpc.horizon
+
+    def plan_mpc(state, U_warm, u_prev, plan_index, iterations):
+        ref = reference_window(scenario.reference, plan_index, H)
+        sol = solve_mpc(state, ref, U_warm, u_prev, weights, params, cfg_mpc, iterations)
+        return sol.U
+
+    def filt_none(u_nom, gps, fused, v_o, state, u_prev, noise):
+        return u_nom, jnp.asarray(True)
+
+    def filt_point(u_nom, gps, fused, v_o, state, u_prev, noise):
+        a, b = barrier_row(
+            gps, state.psi, state.v, fused.mean, v_o, scenario.barrier, params.wheelbase, u_nom[1]
+        )
+        sol = solve_halfspace(a, b, u_nom, u_min, u_max)
+        return sol.u, sol.feasible
+
+    def filt_cvar(u_nom, gps, fused, v_o, state, u_prev, noise):
+        av = gps[None, :] + gps_std[None, :] * noise.av
+        chol = jnp.linalg.cholesky(fused.cov)
+        obs = fused.mean[None, :] + noise.obstacle @ chol.T
+        A, b = barrier_rows(
+            av, obs, state.psi, state.v, v_o, scenario.barrier, params.wheelbase, u_nom[1]
+        )
+        sol = solve(A, b, u_nom, method.eps, u_min, u_max, warm_u=u_prev, options=config.qp)
+        return sol.u, sol.feasible
+
+    filters = [filt_none, filt_point, filt_cvar]
+
+    def step(carry: _Carry, k: Array):
+        s = carry.state
+        pos = jnp.stack([s.x, s.y])
+        obstacle = scenario.obstacle[k]
+        distance = jnp.linalg.norm(pos - obstacle)
+        noise = step_noise(key, k, config.samples, dtype)
+
+        readings = readings_from_noise(noise.sensors, suite, pos, obstacle)
+        present = readings.present & (distance <= scenario.detect_range)
+        args = (readings.obstacle, readings.obstacle_cov, method.weights, present)
+        fused = _fuse(method.fusion, config.fusion_iters, *args)
+        # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
+        wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
+        tracker = _tracker_step(carry.tracker, wb.mean, wb.cov, wb.valid, timing.dt, controller)
+
+        plan_index = k // timing.replan_every
+        replan = k % timing.replan_every == 0
+        plan = lax.cond(
+            replan,
+            lambda: plan_mpc(
+                s,
+                shift_warm_start(carry.plan),
+                carry.u_prev,
+                plan_index,
+                config.mpc_warm_iterations,
+            ),
+            lambda: carry.plan,
+        )
+        u_nom = plan[0]
+
+        u_filt, feasible = lax.switch(
+            method.filter, filters, u_nom, readings.gps, fused, tracker.v, s, carry.u_prev, noise
+        )
+        on = (method.filter > 0) & fused.valid & tracker.ready
+        u_safe = jnp.where(on, u_filt, u_nom)
+        feasible = jnp.where(on, feasible, True)
+        active = on & (jnp.max(jnp.abs(u_safe - u_nom)) > 1e-3)
+
+        s_next = bicycle_step(s, u_safe, timing.dt, params, cfg_mpc.substeps)
+        t = k.astype(dtype) * timing.dt
+        closer = distance < carry.min_distance
+        new = _Carry(
+            state=s_next,
+            plan=plan,
+            u_prev=u_safe,
+            tracker=tracker,
+            min_distance=jnp.where(closer, distance, carry.min_distance),
+            t_min=jnp.where(closer, t, carry.t_min),
+            filter_steps=carry.filter_steps + on,
+            active_steps=carry.active_steps + active,
+            infeasible_steps=carry.infeasible_steps + ~feasible,
+            max_decel=jnp.maximum(carry.max_decel, -u_safe[0]),
+            max_lateral=jnp.maximum(
+                carry.max_lateral, jnp.abs(_cross_track(s, scenario.reference, plan_index))
+            ),
+        )
+        record = None
+        if config.record:
+            record = Trajectory(
+                state=jnp.stack(s),
+                obstacle=obstacle,
+                fused=fused.mean,
+                velocity=tracker.v,
+                u_nom=u_nom,
+                u_safe=u_safe,
+                filtered=on,
+                feasible=feasible,
+                distance=distance,
+            )
+        return new, record
+
+    start = VehicleState(*(jnp.asarray(x, dtype) for x in scenario.start))
+    u0 = jnp.zeros((2,), dtype)
+    # The first plan is made at k = 0 from U = 0 with the warm budget (one MPC in the compiled
+    # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
+    plan0 = jnp.zeros((H, 2), dtype)
+    zero_i = jnp.zeros((), jnp.int32)
+    carry0 = _Carry(
+        state=start,
+        plan=plan0,
+        u_prev=u0,
+        tracker=_tracker_init(dtype),
+        min_distance=jnp.asarray(jnp.inf, dtype),
+        t_min=jnp.zeros((), dtype),
+        filter_steps=zero_i,
+        active_steps=zero_i,
+        infeasible_steps=zero_i,
+        max_decel=jnp.zeros((), dtype),
+        max_lateral=jnp.zeros((), dtype),
+    )
+    steps = jnp.arange(timing.n_steps)
+    last, records = lax.scan(step, carry0, steps)
+
+    # the distance at the final state counts too
+    end = last.state
+    end_distance = jnp.linalg.norm(jnp.stack([end.x, end.y]) - scenario.obstacle[timing.n_steps])
+    closer = end_distance < last.min_distance
+    min_distance = jnp.where(closer, end_distance, last.min_distance)
+    t_min = jnp.where(closer, jnp.asarray(timing.n_steps * timing.dt, dtype), last.t_min)
+    psi0 = scenario.reference.psi[0]
+    progress = jnp.cos(psi0) * (end.x - start.x) + jnp.sin(psi0) * (end.y - start.y)
+    metrics = RunMetrics(
+        min_distance=min_distance,
+        t_min_distance=t_min,
+        success=min_distance > CLEARANCE_SUCCESS,
+        filter_steps=last.filter_steps,
+        active_steps=last.active_steps,
+        infeasible_steps=last.infeasible_steps,
+        max_decel=jnp.maximum(last.max_decel, 0.0),
+        max_lateral=last.max_lateral,
+        progress=progress,
+        final_speed=end.v,
+    )
+    return (metrics, records) if config.record else metrics
+
+
+@functools.cache
+def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
+    """The jitted batch ``(scenario, method, keys (B,), controller) -> RunMetrics (B,)``.
+
+    Cached per config, so every method and scenario of one shape shares one compilation. When
+    several local devices exist, pass keys sharded over them (``wbjax.study`` does): the batch
+    then runs data-parallel, one shard per device.
+    """
+
+    def batch(scenario, method, keys, controller):
+        return jax.vmap(lambda k: simulate(scenario, method, k, config, controller))(keys)
+
+    return jax.jit(batch)
+
+
+def n_compiled(config: RolloutConfig = DEFAULT_ROLLOUT) -> int:
+    """How many compilations the config's batch simulator holds (for tests and logs)."""
+    return batch_simulator(config)._cache_size()
