@@ -117,3 +117,33 @@ def test_bad_weights_rejected():
         mpc.MPC(mpc.MPCWeights(r_a=0.0))
     with pytest.raises(ValueError, match=">= 0"):
         mpc.MPC(mpc.MPCWeights(q_y=-1.0))
+
+
+@pytest.mark.parametrize("substeps", [1, 2, 3])
+def test_closed_form_jacobians_equal_forward_mode(substeps):
+    rng = np.random.default_rng(substeps)
+    for case in range(20):
+        s = np.array([0.0, rng.normal(), 0.3 * rng.normal(), rng.uniform(0.0, 12.0)])
+        U = rng.uniform(LO, HI, (H, 2))
+        if case % 5 == 0:  # braking to a stop within the horizon (the stopping steps)
+            s[3], U[:, 0] = rng.uniform(0.0, 1.0), P.a_min
+        X = mpc.rollout(s, U, CFG.dt, P, substeps)
+        A1, B1 = mpc._jacobians(X[:-1], U, CFG.dt, P.wheelbase, substeps)
+        A2, B2 = mpc._jacobians_rk4(X[:-1], U, CFG.dt, P.wheelbase, substeps)
+        np.testing.assert_allclose(A1, A2, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(B1, B2, rtol=0, atol=1e-13)
+
+
+def test_warm_iteration_cap_is_close_to_the_converged_plan():
+    """The controller's warm replans (2 iterations, as the batch path) on the closed-loop-like
+    sequence of test_warm_start...: u0 within 1e-2 of the converged solve (the cap is a
+    latency budget; the converged solver is the one held to IPOPT's 1e-3 above)."""
+    states, u_prev = _cases(10, seed=3)
+    for s, up in zip(states, u_prev, strict=True):
+        m = mpc.MPC()
+        sol = m.solve(s, REF, up)
+        nxt = mpc.rollout(s, sol.U[:1], CFG.dt, P, CFG.substeps)[1] + np.array([0, 0.05, 0, 0])
+        capped = m.solve(nxt, REF, sol.u0, max_iter=2)
+        assert capped.iters <= 2
+        full = mpc.MPC().solve(nxt, REF, sol.u0, U_init=mpc.shift_warm_start(sol.U))
+        assert np.abs(capped.u0 - full.u0).max() < 1e-2, (capped.u0, full.u0)

@@ -44,6 +44,7 @@ checks they are equal), so that this module imports no JAX.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -190,8 +191,80 @@ def rollout(
     return np.array(out)
 
 
+_RK4_C = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0  # stage weights
+_RK4_E = np.array([0.0, 0.5, 0.5, 1.0])  # stage time offsets (in h)
+_RK4_N = np.array([0.0, 0.0, 0.25, 0.5])  # the h^2 coefficient of the stages' heading
+
+
+@functools.lru_cache(maxsize=8)
+def _rk4_grid(substeps: int):
+    """Per (substep, stage) column: substep index, time offset, weight, h^2 coefficient."""
+    ks = np.repeat(np.arange(substeps, dtype=float), 4)
+    return ks, np.tile(_RK4_E, substeps), np.tile(_RK4_C, substeps), np.tile(_RK4_N, substeps)
+
+
 def _jacobians(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
-    """``A_k = dx_{k+1}/dx_k`` (H, 4, 4) and ``B_k = dx_{k+1}/du_k`` (H, 4, 2), vectorised.
+    """``A_k = dx_{k+1}/dx_k`` (H, 4, 4) and ``B_k = dx_{k+1}/du_k`` (H, 4, 2), closed form.
+
+    Within a step the speed is affine in time and the yaw rate ``v w`` (``w = tan(delta) / L``)
+    too, so RK4 integrates speed and heading exactly, and every RK4 stage of every sub-step has
+    ``V = v + a r``, ``P = psi + w (v q_v + a q_a)`` with constants ``r, q_v, q_a`` of the stage
+    and ``h = tau / substeps``. Then ``x_{k+1} = x_k + sum c h V cos P`` (y with sin) is
+    differentiated term by term with respect to z = (psi_k, v_k, a_k, delta_k): one vectorised
+    pass over (H, substeps * 4) with a single einsum, equal to the forward-mode
+    :func:`_jacobians_rk4` to rounding (tested), about 3x cheaper. A stopping step integrates
+    over the fixed ``tau`` and zeroes the speed row, as there.
+    """
+    n = U.shape[0]
+    a, d = U[:, 0], U[:, 1]
+    psi, v = X[:, 2], X[:, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_s = np.where(a < 0, -v / np.where(a < 0, a, -1.0), np.inf)
+    stops = t_s < dt
+    tau = np.where(stops, np.maximum(t_s, 0.0), dt)
+    hs = tau / substeps
+    h = hs[:, None]
+    ks, e, c, nn = _rk4_grid(substeps)
+    ts = ks * h  # sub-step start times
+    qv = ts + e * h  # stage time: V = v + a qv
+    qa = ts * (0.5 * ts + e * h) + nn * h * h
+    tn = np.tan(d)
+    w = (tn / wheelbase)[:, None]
+    dw = (1.0 + tn * tn) / wheelbase
+    av, vv = a[:, None], v[:, None]
+    V = vv + av * qv
+    Q = vv * qv + av * qa
+    P = psi[:, None] + w * Q
+    cP, sP = np.cos(P), np.sin(P)
+    base = np.stack([V * sP, V * cP, sP, cP])
+    mult = np.stack([np.ones_like(Q), w * qv, w * qa, Q, qv])
+    S = np.einsum("ank,bnk,k->nab", base, mult, c) * hs[:, None, None]
+    T = np.empty((n, 4, 4))
+    T[:, 0, 0] = -S[:, 0, 0]
+    T[:, 0, 1] = S[:, 3, 0] - S[:, 0, 1]
+    T[:, 0, 2] = S[:, 3, 4] - S[:, 0, 2]
+    T[:, 0, 3] = -S[:, 0, 3] * dw
+    T[:, 1, 0] = S[:, 1, 0]
+    T[:, 1, 1] = S[:, 2, 0] + S[:, 1, 1]
+    T[:, 1, 2] = S[:, 2, 4] + S[:, 1, 2]
+    T[:, 1, 3] = S[:, 1, 3] * dw
+    T[:, 2, 0] = 1.0
+    T[:, 2, 1] = w[:, 0] * tau
+    T[:, 2, 2] = 0.5 * w[:, 0] * tau * tau
+    T[:, 2, 3] = dw * (v * tau + 0.5 * a * tau * tau)
+    T[:, 3, 0] = 0.0
+    T[:, 3, 1] = np.where(stops, 0.0, 1.0)
+    T[:, 3, 2] = np.where(stops, 0.0, tau)
+    T[:, 3, 3] = 0.0
+    A = np.zeros((n, 4, 4))
+    A[:, 0, 0] = 1.0
+    A[:, 1, 1] = 1.0
+    A[:, :, 2:] = T[:, :, :2]
+    return A, T[:, :, 2:]
+
+
+def _jacobians_rk4(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
+    """:func:`_jacobians` by forward-mode through the RK4 stages (the reference it is tested on).
 
     Forward-mode through the RK4 stages. Only heading and speed feed back into the derivative,
     so the tangents carried are those of (x, y, psi, v) with respect to z = (psi_k, v_k, a_k,
@@ -443,6 +516,7 @@ class MPC:
         reference: Reference,
         u_prev: ArrayLike,
         U_init: ArrayLike | None = None,
+        max_iter: int | None = None,
     ) -> MPCSolution:
         """Solve the NLP from the warm start; see the module docstring for the method.
 
@@ -451,6 +525,10 @@ class MPC:
           reference: :class:`Reference` of (H,) arrays (or scalars, broadcast).
           u_prev: (2,) the input applied at the previous step.
           U_init: (H, 2) start; default the shifted previous solution (zeros on the first call).
+          max_iter: iteration cap of this call (the controller's warm replans, as the batch
+            path's ``mpc_warm_iterations``). Given, a solve stopped by it skips the model at its
+            last iterate (saves a Jacobian pass; ``converged`` False, ``grad_norm`` that of the
+            previous iterate). Default ``self.max_iter``, with the model evaluated throughout.
         """
         H = self.config.horizon
         ref = Reference(*(np.broadcast_to(np.asarray(r, float), (H,)) for r in reference))
@@ -465,11 +543,12 @@ class MPC:
         u = np.clip(U0.ravel(), self._lo, self._hi)
         lo, hi = self._lo, self._hi
         near = 1e-9 * (hi - lo)
-        converged, it = False, 0
+        cap = self.max_iter if max_iter is None else int(max_iter)
+        converged, it, capped = False, 0, False
         use_full = False  # Gauss-Newton first; Newton once its rate is slow (large residuals)
         cost, g, hess, full = self._model(u, state, ref, u_prev)
         pg_old = np.inf
-        while it < self.max_iter:
+        while it < cap:
             it += 1
             active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
             free = ~active
@@ -490,7 +569,10 @@ class MPC:
             if not step_ok:
                 converged = True  # no descent left at rounding level
                 break
-            u = trial
+            u_last, u = u, trial
+            if it == cap and max_iter is not None:  # no model at the last iterate (report only)
+                cost, capped = c_trial, True
+                break
             cost, g, hess, full = self._model(u, state, ref, u_prev, X_trial, use_full)
             pg = np.max(np.abs(u - np.clip(u - g, lo, hi)))
             if self.exact_hessian and not use_full and pg > 0.1 * pg_old:
@@ -502,7 +584,8 @@ class MPC:
                 break
         U = u.reshape(H, 2)
         self.U_prev = U
-        grad_norm = float(np.linalg.norm(u - np.clip(u - g, lo, hi)))
+        at = u_last if capped else u  # g is the gradient at `at`
+        grad_norm = float(np.linalg.norm(at - np.clip(at - g, lo, hi)))
         return MPCSolution(U[0].copy(), U, cost, grad_norm, it, converged)
 
 
