@@ -23,10 +23,13 @@ are thin callers. Per step, in order:
    ``y = y_ref`` at ``v_ref``, warm-started, ``u_prev`` the last command. It replans when the
    plan is ``mpc.dt`` old (or there is none); in between ``u_nom`` is the plan's current entry
    ``U[floor((t - t_plan) / mpc.dt)]``, so at 20 Hz with the MPC's 0.1 s grid every other step
-   solves (as the batch path).
+   solves and the plan's first input is held for two steps (as the batch path). A warm replan
+   runs at most ``mpc_warm_iterations`` iterations (2, the batch path's budget); a cold one
+   (first plan, after a stop) runs to the tolerance or ``mpc.iterations``.
 6. **Rows.** ``WB-CVaR-CBF``: I AV samples ``gps + sigma_gps z`` and J obstacle samples
    ``m + chol(S) z`` from ``Generator(PCG64([seed, k]))`` (k the step number: a step's draws do not
-   depend on the history, so a log replays step by step), every pair one row of ``rt.cbf``;
+   depend on the history, so a log replays step by step; ``Controller(normals=...)`` replaces
+   them, e.g. by the batch path's ``step_noise``), every pair one row of ``rt.cbf``;
    the one-row methods use (gps, m). ``tan(delta)`` is linearised at the nominal steering.
 7. **Filter.** ``rt.cvar_qp`` (cutting planes, warm-started; OSQP fallback) at risk ``eps``; if
    infeasible, the least-violation command (status ``"infeasible"``, ``feasible=False``).
@@ -38,6 +41,7 @@ between steps is ``controller.state`` (:class:`ControllerState`), both plain dat
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -83,6 +87,8 @@ class ControllerConfig(NamedTuple):
       accel_std, v0_std, track_timeout: tracker's white-acceleration std (m/s^2), initial speed
         std (m/s) and restart timeout (s).
       seed: seed of the sample draws.
+      mpc_warm_iterations: iteration cap of a warm MPC replan (the batch path's 2); 0: no cap
+        below ``mpc.iterations``.
       barrier, vehicle, mpc, mpc_weights: ``rt.cbf.BarrierParams``, ``rt.dynamics.BicycleParams``,
         ``rt.mpc.MPCConfig``, ``rt.mpc.MPCWeights``.
     """
@@ -100,10 +106,11 @@ class ControllerConfig(NamedTuple):
     v_ref: float = 8.0
     y_ref: float = 0.0
     stop_decel: float = 3.0
-    accel_std: float = 2.0
+    accel_std: float = 1.0
     v0_std: float = 5.0
     track_timeout: float = 1.0
     seed: int = 0
+    mpc_warm_iterations: int = 2
     barrier: cbf.BarrierParams = cbf.BarrierParams()
     vehicle: BicycleParams = DEFAULT_PARAMS
     mpc: MPCConfig = MPCConfig()
@@ -194,6 +201,7 @@ def config_from_dict(table: dict[str, Any], where: str = "controller") -> Contro
     ):
         checks.append((key, getattr(c, key) > 0, "> 0"))
     checks.append(("future_tolerance", c.future_tolerance >= 0, ">= 0"))
+    checks.append(("mpc_warm_iterations", c.mpc_warm_iterations >= 0, ">= 0"))
     for key, ok, what in checks:
         if not ok:
             raise ValueError(f"{where}.{key}: must be {what}, got {getattr(c, key)!r}")
@@ -319,9 +327,23 @@ class StepRecord(NamedTuple):
 
 
 class Controller:
-    """One control step per :meth:`step`; see the module docstring."""
+    """One control step per :meth:`step`; see the module docstring.
 
-    def __init__(self, config: ControllerConfig = DEFAULT_CONFIG, limits=msgs.LIMITS) -> None:
+    Args:
+      config: the settings.
+      limits: the edge checks' bounds.
+      normals: optional ``normals(k) -> (z_av (n_av, 2), z_obs (n_obs, 2))``, the standard
+        normals of step k's samples in place of the step's own generator (a simulator that
+        replays the batch path's noise; the parity tests). ``None`` on the vehicle.
+    """
+
+    def __init__(
+        self,
+        config: ControllerConfig = DEFAULT_CONFIG,
+        limits=msgs.LIMITS,
+        *,
+        normals: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+    ) -> None:
         self.config = config_from_dict(config_to_dict(config))  # the same checks as a file
         self.limits = limits
         self.u_min, self.u_max = input_box(config.vehicle)
@@ -330,6 +352,7 @@ class Controller:
         self.reference = straight_lane(config.v_ref, config.y_ref, config.mpc.horizon)
         w = np.asarray(config.weights, float)
         self.weights = w / w.sum()
+        self.normals = normals
         self.state = ControllerState(0, {}, None, None, None, (0.0, 0.0), {})
         self.last: StepRecord | None = None
 
@@ -397,11 +420,37 @@ class Controller:
     def _samples(self, k: int, gps: np.ndarray, sigma: float, obstacle: fusion.Gaussian):
         """Step 6's draws (I, 2) and (J, 2), from the step's own generator."""
         c = self.config
-        rng = np.random.Generator(np.random.PCG64([c.seed, k]))
-        z_av = rng.standard_normal((c.n_av, 2))
-        z_ob = rng.standard_normal((c.n_obs, 2))
+        if self.normals is not None:
+            z_av, z_ob = (np.asarray(z, float) for z in self.normals(k))
+            if z_av.shape != (c.n_av, 2) or z_ob.shape != (c.n_obs, 2):
+                raise ValueError(
+                    f"normals({k}) gave shapes {z_av.shape}, {z_ob.shape}; expected "
+                    f"({c.n_av}, 2), ({c.n_obs}, 2)"
+                )
+        else:
+            rng = np.random.Generator(np.random.PCG64([c.seed, k]))
+            z_av = rng.standard_normal((c.n_av, 2))
+            z_ob = rng.standard_normal((c.n_obs, 2))
         L = np.linalg.cholesky(obstacle.cov)
         return gps + sigma * z_av, obstacle.mean + z_ob @ L.T
+
+    def nominal(self, s: ControllerState, t: float, gps: np.ndarray, heading: float):
+        """Step 5: ``(u_nom, plan, plan_time, mpc_iters)`` from the state ``s`` at time ``t``.
+
+        The override point for a caller with its own planner (the parity tests feed the batch
+        path's ``u_nom`` through it).
+        """
+        c = self.config
+        plan, plan_time, mpc_iters = s.plan, s.plan_time, 0
+        age = t - plan_time
+        if plan is None or age >= c.mpc.dt * (1.0 - 1e-9) or age < 0:
+            state = (gps[0], gps[1], heading, s.feedback.speed)
+            warm = plan is not None and self.mpc.U_prev is not None
+            cap = c.mpc_warm_iterations if warm and c.mpc_warm_iterations > 0 else None
+            sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev), max_iter=cap)
+            plan, plan_time, mpc_iters, age = sol.U, t, sol.iters, 0.0
+        u_nom = plan[min(int(age / c.mpc.dt + 1e-9), len(plan) - 1)].copy()
+        return u_nom, plan, plan_time, mpc_iters
 
     # ------------------------------------------------------------------ the step
 
@@ -461,13 +510,7 @@ class Controller:
 
             t1 = time.perf_counter()
             gps = np.asarray(s.gnss.position, float)
-            plan, plan_time, mpc_iters = s.plan, s.plan_time, 0
-            age = t - plan_time
-            if plan is None or age >= c.mpc.dt * (1.0 - 1e-9) or age < 0:
-                state = (gps[0], gps[1], heading, s.feedback.speed)
-                sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev))
-                plan, plan_time, mpc_iters, age = sol.U, t, sol.iters, 0.0
-            u_nom = plan[min(int(age / c.mpc.dt + 1e-9), len(plan) - 1)].copy()
+            u_nom, plan, plan_time, mpc_iters = self.nominal(s, t, gps, heading)
             timings["mpc_ms"] = 1e3 * (time.perf_counter() - t1)
 
             t1 = time.perf_counter()
