@@ -200,6 +200,10 @@ class VehicleLoop:
       controller: default ``Controller(config.controller)``.
       log_path: JSON Lines log (default ``config.loop.log``; None: no log).
       clock, sleep: time source (s) and sleep; the messages posted must use the same clock.
+      simulated: the clock is a simulator's (``wbjax sil``): a cycle's computation takes no
+        simulated time, so the watchdog ages the command on the given clock alone and a run
+        does not depend on the host's speed (the log still records wall-clock timings and the
+        overrun flag).
     """
 
     def __init__(
@@ -211,8 +215,10 @@ class VehicleLoop:
         log_path: str | Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        simulated: bool = False,
     ) -> None:
         self.config = config
+        self.simulated = bool(simulated)
         self.period = 1.0 / config.loop.rate_hz
         self.timeout = config.loop.command_timeout_s
         self.mapping = load_mapping(_mapping_path(config))
@@ -232,6 +238,7 @@ class VehicleLoop:
         self.k = 0
         self.stats = dict(overruns=0, watchdog_brakes=0, missed_ticks=0, controller_errors=0)
         self.stopped: str | None = None
+        self.last_timings: dict[str, float] = {}
         log_path = log_path if log_path is not None else config.loop.log
         self._log = None
         if log_path is not None:
@@ -309,7 +316,7 @@ class VehicleLoop:
             self.stats["controller_errors"] += 1
             error = f"{type(e).__name__}: {e}"
         compute = time.perf_counter() - w0
-        age = (t0 + compute) - self.last_command_time
+        age = t0 + (0.0 if self.simulated else compute) - self.last_command_time
         if self.last_command is None or age > self.timeout:
             sent = self._brake(t0)
             self.stats["watchdog_brakes"] += 1
@@ -325,6 +332,11 @@ class VehicleLoop:
             fault = str(e)
             self.stopped = f"send_failed: {fault}"
         encode_send = time.perf_counter() - w1
+        self.last_timings = {
+            "step_ms": 1e3 * compute,
+            "encode_send_ms": 1e3 * encode_send,
+            "cycle_ms": 1e3 * (time.perf_counter() - w0),
+        }
         self._write(
             {
                 "type": "cycle",
@@ -335,11 +347,7 @@ class VehicleLoop:
                 "sent": msgs.message_to_dict(sent),
                 "fault": fault,
                 "overrun": overrun,
-                "timings_ms": {
-                    "step_ms": 1e3 * compute,
-                    "encode_send_ms": 1e3 * encode_send,
-                    "cycle_ms": 1e3 * (time.perf_counter() - w0),
-                },
+                "timings_ms": self.last_timings,
             }
         )
         self.k += 1
