@@ -1,0 +1,280 @@
+"""The CAN side of software-in-the-loop (``wbjax sil``), without JAX.
+
+The simulator plays the vehicle and its sensors on the bus: it encodes the sensor and odometry
+reports of a mapping (``[[detection]]``, ``[[gnss]]``, ``[[feedback]]``) into frames and decodes
+the actuator command frames the vehicle loop sends (:class:`SimPeer`). Time is the simulator's:
+
+* **in-process** (``virtual``, the tests): the simulator sends a step's reports, calls
+  ``VehicleLoop.cycle(now)`` itself and reads the command frames back;
+* **separate process** (``udp_multicast`` on loopback, or any interface both processes can
+  open): the vehicle loop runs in its own process (:func:`serve`, ``python -m
+  wbjax.rt.sil_bus CONFIG``), exactly as ``wbjax vehicle`` would build it from the same
+  ``vehicle.toml``, but clocked by the simulator's **tick frame** instead of the wall clock.
+
+The vehicle process announces itself with one :data:`HELLO_ID` frame. The tick frame
+(standard ID :data:`TICK_ID`, 8 bytes, little-endian ``<IHBx``): the step
+number (u32), the run number (u16) and flags (:data:`TICK_NEW_RUN`: start a fresh loop and
+controller before this step; :data:`TICK_QUIT`: exit). It follows the step's reports, so when
+the vehicle side sees it every report of that step is already queued; :class:`TickBus` hands the
+frames before the tick to the loop and keeps the tick for itself. The loop then runs the cycle at
+``now = step / rate_hz`` and sends its commands; the simulator waits for them before it moves
+the world on. Deterministic: nothing depends on the host's speed (``VehicleLoop(simulated=True)``).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+from wbjax.rt.can.mapping import Mapping, checksum
+from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
+
+__all__ = [
+    "HELLO_ID",
+    "TICK_ID",
+    "TICK_NEW_RUN",
+    "TICK_QUIT",
+    "SimPeer",
+    "TickBus",
+    "tick_frame",
+    "parse_tick",
+    "serve",
+]
+
+TICK_ID = 0x7F0
+HELLO_ID = 0x7F1
+"""Sent once by the vehicle process when its bus is open (the simulator waits for it)."""
+TICK_NEW_RUN = 1
+TICK_QUIT = 2
+_TICK = struct.Struct("<IHBx")
+
+
+def tick_frame(step: int, run: int, flags: int = 0) -> can.Message:
+    """The simulator's clock frame for ``step`` of ``run``."""
+    return can.Message(
+        arbitration_id=TICK_ID,
+        data=_TICK.pack(step, run & 0xFFFF, flags),
+        is_extended_id=False,
+    )
+
+
+def parse_tick(frame: can.Message) -> tuple[int, int, int] | None:
+    """``(step, run, flags)`` of a tick frame, None for any other frame."""
+    if frame.arbitration_id != TICK_ID or frame.is_extended_id or len(frame.data) != 8:
+        return None
+    return _TICK.unpack(bytes(frame.data))
+
+
+def _clamp(signal, value: float) -> float:
+    lo, hi = signal.minimum, signal.maximum
+    value = 0.0 if not math.isfinite(value) else value
+    if lo is not None:
+        value = max(value, lo)
+    if hi is not None:
+        value = min(value, hi)
+    if signal.length == 1 or (signal.scale == 1 and signal.offset == 0):
+        return int(round(value))
+    return value
+
+
+class SimPeer:
+    """The simulator's end of a mapping: reports to frames, command frames to (accel, steer).
+
+    Report signals are ``signal = field / scale`` (the inverse of the adapter's decoding), clamped
+    to the DBC range; checksums are filled. Commands: ``accel`` if the mapping sends it, else
+    ``throttle / throttle_per_accel`` or ``-brake_decel``; steering from ``steer`` or
+    ``steering_wheel_angle / steering_ratio``.
+    """
+
+    def __init__(self, mapping: Mapping) -> None:
+        if not mapping.detection or not mapping.gnss or not mapping.feedback:
+            raise ValueError(
+                f"{mapping.path}: software-in-the-loop needs [[detection]], [[gnss]] and "
+                "[[feedback]] reports in the mapping (the shipped 'wbjax' mapping has them)"
+            )
+        fb_fields = {s.field for m in mapping.feedback for s in m.signals}
+        if "heading" not in fb_fields:
+            raise ValueError(f"{mapping.path}: the feedback must carry the heading for SIL")
+        self.mapping = mapping
+        self.db = mapping.db
+        self.command_ids = {m.frame_id for m in mapping.commands}
+        self._cmd = {m.frame_id: m for m in mapping.commands}
+        self._sensor_ids = {name: i for i, name in enumerate(SENSORS)}
+
+    def _frame(self, mm, fields: dict[str, float]) -> can.Message | None:
+        msg = self.db.get_message_by_frame_id(mm.frame_id)
+        data: dict[str, Any] = {s.name: 0 for s in msg.signals}
+        used = False
+        for s in mm.signals:
+            if s.field in fields and fields[s.field] is not None:
+                data[s.signal] = _clamp(msg.get_signal_by_name(s.signal), fields[s.field] / s.scale)
+                used = True
+        if not used:
+            return None
+        if mm.valid is not None:
+            data[mm.valid] = 1
+        raw = bytearray(msg.encode(data, strict=False))
+        if mm.checksum_signal is not None:
+            raw[mm.checksum_byte] = checksum(mm.checksum_algorithm, raw, mm.checksum_byte)
+        return can.Message(
+            arbitration_id=mm.frame_id, data=bytes(raw), is_extended_id=msg.is_extended_frame
+        )
+
+    def report_frames(
+        self,
+        detections: tuple[Detection, ...],
+        gnss: GnssFix | None,
+        feedback: VehicleFeedback | None,
+    ) -> list[can.Message]:
+        """The frames of one step's reports (stamps are not sent: the loop stamps on receipt)."""
+        frames = []
+        for d in detections:
+            std = math.sqrt(0.5 * (d.covariance[0][0] + d.covariance[1][1]))
+            f = {"sensor": self._sensor_ids[d.sensor], "x": d.position[0], "y": d.position[1]}
+            f["std"] = std
+            frames += [self._frame(m, f) for m in self.mapping.detection]
+        if gnss is not None:
+            f = {"x": gnss.position[0], "y": gnss.position[1], "std": gnss.std}
+            f["heading"] = gnss.heading
+            frames += [self._frame(m, f) for m in self.mapping.gnss]
+        if feedback is not None:
+            f = {
+                "speed": feedback.speed,
+                "steering": feedback.steering,
+                "steering_wheel_angle": feedback.steering * self.mapping.steering_ratio,
+                "heading": feedback.heading,
+                "yaw_rate": feedback.yaw_rate,
+            }
+            frames += [self._frame(m, f) for m in self.mapping.feedback]
+        return [f for f in frames if f is not None]
+
+    def decode_commands(self, frames: list[can.Message]) -> tuple[float, float, dict]:
+        """``(accel, steer, fields)`` from one cycle's command frames (the newest of each)."""
+        fields: dict[str, float] = {}
+        for fr in frames:
+            mm = self._cmd.get(fr.arbitration_id)
+            if mm is None:
+                continue
+            values = self.db.get_message_by_frame_id(mm.frame_id).decode(
+                bytes(fr.data), decode_choices=False, scaling=True
+            )
+            for s in mm.signals:
+                if s.field is not None:
+                    fields[s.field] = float(values[s.signal]) / s.scale
+        m = self.mapping
+        if "accel" in fields:
+            accel = fields["accel"]
+        elif fields.get("brake_decel", 0.0) > 0.0 or "throttle" not in fields:
+            accel = -fields.get("brake_decel", 0.0)
+        else:
+            accel = fields["throttle"] / m.throttle_per_accel
+        if "steer" in fields:
+            steer = fields["steer"]
+        else:
+            steer = fields.get("steering_wheel_angle", 0.0) / m.steering_ratio
+        return accel, steer, fields
+
+
+class TickBus(can.BusABC):
+    """A bus seen through the simulator's clock: :meth:`wait_tick` reads frames until a tick,
+    queuing the others; :meth:`recv` hands out the queued frames (the loop drains those)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        self._queue: collections.deque = collections.deque()
+        self.channel_info = f"tick({getattr(bus, 'channel_info', '?')})"
+        super().__init__(channel=None)
+
+    def wait_tick(self, timeout: float) -> tuple[int, int, int] | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            frame = self._bus.recv(timeout=left)
+            if frame is None:
+                return None
+            tick = parse_tick(frame)
+            if tick is not None:
+                return tick
+            self._queue.append(frame)
+
+    def _recv_internal(self, timeout):
+        if self._queue:
+            return self._queue.popleft(), False
+        return None, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout=timeout)
+
+    @property
+    def state(self):
+        return self._bus.state
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._bus.shutdown()
+
+
+def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: float = 60.0) -> int:
+    """The vehicle side of a separate-process SIL: run ``VehicleLoop`` cycles on ticks.
+
+    Opens the bus of ``[can]`` in the config, then for each tick: a fresh loop and controller on
+    :data:`TICK_NEW_RUN` (logged to ``log_dir/run_RRRR.jsonl`` when given), one cycle at
+    ``step / rate_hz``. Exits 0 on :data:`TICK_QUIT`, 1 after ``idle_s`` without a tick.
+    """
+    from wbjax.rt.loop import VehicleLoop, load_vehicle_config
+
+    cfg = load_vehicle_config(config_path)
+    kw = dict(cfg.can.options)
+    if cfg.can.bitrate is not None:
+        kw["bitrate"] = cfg.can.bitrate
+    raw = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
+    bus = TickBus(raw)
+    loop = None
+    period = 1.0 / cfg.loop.rate_hz
+    # a hello frame: the simulator starts sending once it has seen one (the bus is joined)
+    bus.send(can.Message(arbitration_id=HELLO_ID, data=b"wbjax", is_extended_id=False))
+    try:
+        while True:
+            tick = bus.wait_tick(idle_s)
+            if tick is None:
+                return 1
+            step, run, flags = tick
+            if flags & TICK_QUIT:
+                return 0
+            if flags & TICK_NEW_RUN or loop is None:
+                if loop is not None:
+                    loop.close()
+                log = None if log_dir is None else Path(log_dir) / f"run_{run:04d}.jsonl"
+                loop = VehicleLoop(cfg, bus=bus, log_path=log, simulated=True)
+            loop.cycle(now=step * period)
+    finally:
+        if loop is not None:
+            loop.close()
+        bus.shutdown()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m wbjax.rt.sil_bus",
+        description="The vehicle side of `wbjax sil` in its own process (clocked by tick frames).",
+    )
+    p.add_argument("config", type=Path, help="vehicle.toml (its [can] names the bus)")
+    p.add_argument("--log-dir", type=Path, default=None, help="one JSON Lines log per run here")
+    p.add_argument("--idle", type=float, default=60.0, help="exit after this long without a tick")
+    args = p.parse_args(argv)
+    return serve(args.config, args.log_dir, args.idle)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

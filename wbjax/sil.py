@@ -1,0 +1,662 @@
+"""``wbjax sil``: software-in-the-loop of the vehicle path against the JAX rollout, same noise.
+
+For each run r of scenario K (keys ``rollout.run_keys(seed, runs)``):
+
+1. **JAX reference.** ``rollout.simulate`` (float64, ``record=True``) of the method on run r's
+   key gives its verdict and minimum distance (``jax_success``, ``jax_min_distance_m``) and,
+   through ``rollout.step_noise(key, k)``, every random number of the run.
+2. **The simulator** (:class:`World`, numpy) plays the world and the vehicle: the true motion
+   (``rt.dynamics.bicycle_step``, the plant of the JAX loop), the obstacle's track of the
+   scenario, and at each control step k the sensor readings built from **the same draws** as the
+   JAX run (``truth + bias + std z``; a sensor is present when its dropout uniform allows and the
+   obstacle is within ``detect_range``), GNSS fixes and odometry (speed, heading, steering).
+3. **The vehicle loop** (``rt.loop.VehicleLoop`` with its ``rt.controller.Controller``, built
+   from a ``vehicle.toml`` written to ``DIR/sil_vehicle.toml``) gets those as CAN frames of the
+   shipped ``wbjax`` DBC (positions at 1 cm resolution, speed at 1 cm/s, heading at 1e-4 rad), and
+   the simulator reads its actuator frames back off the bus (acceleration at 1e-3 m/s^2, steering
+   at 1e-4 rad) and applies them to the plant. ``--transport process`` (the default) runs the
+   loop in its own process (``python -m wbjax.rt.sil_bus``: no JAX, as on the car) over a
+   python-can interface that crosses processes, ``udp_multicast`` on loopback by default;
+   ``inprocess`` runs it in this process over ``virtual`` (the tests). Both are clocked by the
+   simulator (simulated time, not the wall clock), so a run is deterministic and as fast as the
+   controller computes.
+
+The vehicle path draws its own CVaR samples (``Generator(PCG64([seed, k]))``, as on the car) and
+solves its own MPC (``rt.mpc``, ``mpc_warm_iterations`` per replan from the noisy GNSS fix; the
+JAX MPC plans from the true state), so the two loops see the same world and sensor noise but are
+not the same computation: the verdicts are compared (and the commands, as a closed-loop figure).
+``--jax-samples`` gives the vehicle the JAX run's sample normals instead.
+
+Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json`` and, with
+``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "HELP",
+    "DESCRIPTION",
+    "JaxReference",
+    "World",
+    "add_arguments",
+    "jax_reference",
+    "run",
+    "run_sil",
+]
+
+HELP = "software-in-the-loop: the vehicle loop on a CAN bus vs the JAX rollout, same noise"
+DESCRIPTION = (
+    "Play the paper's scenario K as a simulator (true motion, sensor readings from the JAX "
+    "rollout's own noise draws) against the real-time vehicle loop, which gets the readings as "
+    "CAN frames and sends actuator frames back, in a separate process over udp_multicast on "
+    "loopback (default) or in-process over the virtual interface; simulated time, so runs are "
+    "deterministic. Compares each run's verdict and minimum distance with the JAX rollout of "
+    "the same noise. Writes DIR/sil.csv (one row per run), DIR/sil_summary.json and, with "
+    "--logs, one vehicle log per run. Exit status 0 when every run completed, 1 otherwise."
+)
+
+CSV_FIELDS = (
+    "run",
+    "success",
+    "min_distance_m",
+    "jax_success",
+    "jax_min_distance_m",
+    "agree",
+    "t_min_distance_s",
+    "jax_t_min_distance_s",
+    "max_abs_du",
+    "infeasible_cycles",
+    "stop_cycles",
+)
+
+# ----------------------------------------------------------------------------- the JAX side
+
+
+class ScenarioArrays(NamedTuple):
+    """A scenario as numpy (float64): what the simulator needs."""
+
+    k: int
+    start: np.ndarray  # (4,)
+    obstacle: np.ndarray  # (T + 1, 2)
+    gps_bias: np.ndarray  # (2,)
+    gps_std: np.ndarray  # (2,)
+    obs_bias: np.ndarray  # (3, 2)
+    obs_std: np.ndarray  # (3, 2)
+    dropout: np.ndarray  # (3,)
+    detect_range: float
+    v_ref: float
+    barrier: tuple[float, ...]
+    dt: float
+    n_steps: int
+    substeps: int
+
+
+class JaxReference(NamedTuple):
+    """The JAX rollout of ``runs`` runs, as numpy: metrics, trajectories and the noise.
+
+    ``noise_gps`` (R, T, 2), ``noise_obstacle`` (R, T, 3, 2), ``noise_dropout_u`` (R, T, 3),
+    ``noise_av`` (R, T, I, 2), ``noise_obs`` (R, T, J, 2): ``step_noise(key_r, k)``.
+    ``traj``: ``rollout.Trajectory`` fields stacked over runs (R, T, ...).
+    """
+
+    scenario: ScenarioArrays
+    method: str
+    eps: float
+    seed: int
+    runs: np.ndarray  # (R,) run numbers
+    success: np.ndarray
+    min_distance: np.ndarray
+    t_min_distance: np.ndarray
+    traj: dict[str, np.ndarray]
+    noise_gps: np.ndarray
+    noise_obstacle: np.ndarray
+    noise_dropout_u: np.ndarray
+    noise_av: np.ndarray
+    noise_obs: np.ndarray
+
+
+def jax_reference(
+    scenario: int, runs: int, seed: int = 0, method: str = "WB-CVaR-CBF", eps: float = 0.05
+) -> JaxReference:
+    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from wbjax import rollout as R
+    from wbjax.scenarios import paper_scenario
+
+    cfg = R.RolloutConfig(record=True)
+    sc = paper_scenario(scenario, dtype=jnp.float64)
+    m = R.method(method, eps=eps, dtype=jnp.float64)
+    keys = R.run_keys(seed, runs)
+    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER)
+    steps = jnp.arange(cfg.timing.n_steps)
+    noise = jax.vmap(
+        lambda key: jax.vmap(lambda k: R.step_noise(key, k, cfg.samples, jnp.float64))(steps)
+    )(keys)
+    f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    arrays = ScenarioArrays(
+        k=scenario,
+        start=f(jnp.stack(sc.start)),
+        obstacle=f(sc.obstacle),
+        gps_bias=f(sc.suite.gps.bias),
+        gps_std=f(sc.suite.gps.std),
+        obs_bias=f(sc.suite.obstacle.bias),
+        obs_std=f(sc.suite.obstacle.std),
+        dropout=f(sc.suite.dropout),
+        detect_range=float(sc.detect_range),
+        v_ref=float(sc.reference.v[0]),
+        barrier=tuple(float(x) for x in sc.barrier),
+        dt=cfg.timing.dt,
+        n_steps=cfg.timing.n_steps,
+        substeps=cfg.mpc.substeps,
+    )
+    return JaxReference(
+        scenario=arrays,
+        method=method,
+        eps=eps,
+        seed=seed,
+        runs=np.arange(runs),
+        success=np.asarray(metrics.success, bool),
+        min_distance=f(metrics.min_distance),
+        t_min_distance=f(metrics.t_min_distance),
+        traj={k: np.asarray(v) for k, v in traj._asdict().items()},
+        noise_gps=f(noise.sensors.gps),
+        noise_obstacle=f(noise.sensors.obstacle),
+        noise_dropout_u=f(noise.sensors.dropout_u),
+        noise_av=f(noise.av),
+        noise_obs=f(noise.obstacle),
+    )
+
+
+# ----------------------------------------------------------------------------- the simulator
+
+
+class World:
+    """Run ``r`` of a :class:`JaxReference`'s scenario: readings from that run's draws."""
+
+    def __init__(self, ref: JaxReference, r: int) -> None:
+        self.ref, self.r = ref, r
+        self.sc = ref.scenario
+
+    def inputs(self, k: int, state, steering: float):
+        """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``."""
+        from wbjax.rt.controller import StepInputs
+        from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
+
+        sc, ref, r = self.sc, self.ref, self.r
+        t = k * sc.dt
+        pos = np.array([state[0], state[1]])
+        o = sc.obstacle[k]
+        gps = pos + sc.gps_bias + sc.gps_std * ref.noise_gps[r, k]
+        obs = o[None, :] + sc.obs_bias + sc.obs_std * ref.noise_obstacle[r, k]
+        seen = np.hypot(*(pos - o)) <= sc.detect_range
+        present = (ref.noise_dropout_u[r, k] >= sc.dropout) & seen
+        dets = tuple(
+            Detection(
+                name,
+                t,
+                tuple(obs[i]),
+                ((sc.obs_std[i, 0] ** 2, 0.0), (0.0, sc.obs_std[i, 1] ** 2)),
+            )
+            for i, name in enumerate(SENSORS)
+            if present[i]
+        )
+        fix = GnssFix(t, tuple(gps), float(sc.gps_std[0]))
+        fb = VehicleFeedback(t, float(state[3]), float(steering), float(state[2]))
+        return StepInputs(t, dets, fix, fb)
+
+    def normals(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The JAX run's standard normals of step k's CVaR samples (``Controller(normals=)``)."""
+        return self.ref.noise_av[self.r, k], self.ref.noise_obs[self.r, k]
+
+
+def controller_config(ref: JaxReference, seed: int = 0):
+    """The vehicle controller's settings for the reference's scenario and method."""
+    from wbjax.rt.cbf import BarrierParams
+    from wbjax.rt.controller import ControllerConfig
+
+    sc = ref.scenario
+    return ControllerConfig(
+        method=ref.method,
+        eps=ref.eps,
+        sigma_gps=float(sc.gps_std[0]),
+        v_ref=sc.v_ref,
+        y_ref=0.0,
+        barrier=BarrierParams(*sc.barrier),
+        seed=seed,
+    )
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller) -> None:
+    """A ``vehicle.toml`` that ``wbjax vehicle --config`` (and the SIL's vehicle side) reads."""
+    from wbjax.rt.controller import config_to_dict
+
+    lines = ["# written by `wbjax sil`: the vehicle loop's configuration of this run", ""]
+    for name, table in (("can", can_table), ("loop", loop_table)):
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    ctl = config_to_dict(controller)
+    nested = {k: v for k, v in ctl.items() if isinstance(v, dict)}
+    lines.append("[controller]")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in ctl.items() if k not in nested]
+    for name, table in nested.items():
+        lines += ["", f"[controller.{name}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    path.write_text("\n".join(lines) + "\n")
+
+
+# ----------------------------------------------------------------------------- the links
+
+
+class _InProcess:
+    """The loop in this process on ``virtual``; the simulator calls its cycles."""
+
+    def __init__(self, cfg, log_dir: Path | None) -> None:
+        import can
+
+        self.cfg, self.log_dir = cfg, log_dir
+        self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
+        self.car_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
+        self.loop = None
+        self.period = 1.0 / cfg.loop.rate_hz
+
+    def start_run(self, r: int, normals=None) -> None:
+        from wbjax.rt.controller import Controller
+        from wbjax.rt.loop import VehicleLoop
+
+        if self.loop is not None:
+            self.loop.close()
+        log = None if self.log_dir is None else self.log_dir / f"run_{r:04d}.jsonl"
+        ctl = Controller(self.cfg.controller, normals=normals)
+        self.loop = VehicleLoop(
+            self.cfg, bus=self.car_bus, controller=ctl, log_path=log, simulated=True
+        )
+
+    def exchange(self, k: int, frames, command_ids) -> list:
+        for f in frames:
+            self.sim_bus.send(f)
+        self.loop.cycle(now=k * self.period)
+        out = []
+        while (f := self.sim_bus.recv(timeout=0.0)) is not None:
+            if f.arbitration_id in command_ids:
+                out.append(f)
+        return out
+
+    def close(self) -> None:
+        if self.loop is not None:
+            self.loop.close()
+        self.sim_bus.shutdown()
+        self.car_bus.shutdown()
+
+
+class _Process:
+    """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
+
+    def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
+        import can
+
+        from wbjax.rt.sil_bus import HELLO_ID
+
+        kw = dict(cfg.can.options)
+        self.sim_bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
+        self.timeout = timeout
+        cmd = [sys.executable, "-m", "wbjax.rt.sil_bus", str(cfg_path)]
+        if log_dir is not None:
+            cmd += ["--log-dir", str(log_dir)]
+        self.proc = subprocess.Popen(cmd)
+        self.run, self.new_run = 0, True
+        deadline = time.monotonic() + 120.0
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the vehicle process exited with {self.proc.returncode}")
+            f = self.sim_bus.recv(timeout=0.5)
+            if f is not None and f.arbitration_id == HELLO_ID:
+                break
+            if time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError("the vehicle process did not join the bus within 120 s")
+
+    def start_run(self, r: int, normals=None) -> None:
+        if normals is not None:
+            raise ValueError("--jax-samples needs --transport inprocess")
+        self.run, self.new_run = r, True
+
+    def exchange(self, k: int, frames, command_ids) -> list:
+        from wbjax.rt.sil_bus import TICK_NEW_RUN, tick_frame
+
+        for f in frames:
+            self.sim_bus.send(f)
+        self.sim_bus.send(tick_frame(k, self.run, TICK_NEW_RUN if self.new_run else 0))
+        self.new_run = False
+        out, seen = [], set()
+        deadline = time.monotonic() + self.timeout
+        while seen != command_ids:
+            left = deadline - time.monotonic()
+            f = self.sim_bus.recv(timeout=max(left, 0.0)) if left > 0 else None
+            if f is None:
+                alive = self.proc.poll() is None
+                raise RuntimeError(
+                    f"no command frames for step {k} of run {self.run} within {self.timeout} s"
+                    + ("" if alive else f" (vehicle process exited {self.proc.returncode})")
+                )
+            if f.arbitration_id in command_ids:
+                out.append(f)
+                seen.add(f.arbitration_id)
+        return out
+
+    def close(self) -> None:
+        from wbjax.rt.sil_bus import TICK_QUIT, tick_frame
+
+        try:
+            if self.proc.poll() is None:
+                self.sim_bus.send(tick_frame(0, self.run, TICK_QUIT))
+                self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        finally:
+            self.sim_bus.shutdown()
+
+
+# ----------------------------------------------------------------------------- the runs
+
+
+class SilRow(NamedTuple):
+    run: int
+    success: bool
+    min_distance_m: float
+    jax_success: bool
+    jax_min_distance_m: float
+    agree: bool
+    t_min_distance_s: float
+    jax_t_min_distance_s: float
+    max_abs_du: float
+    infeasible_cycles: int
+    stop_cycles: int
+
+
+def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow:
+    from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
+    from wbjax.scenarios import CLEARANCE_SUCCESS
+
+    sc = ref.scenario
+    world = World(ref, r)
+    link.start_run(r, world.normals if jax_samples else None)
+    state = VehicleState(*sc.start)
+    steer_fb, md, t_min = 0.0, math.inf, 0.0
+    du, infeasible, stops = 0.0, 0, 0
+    for k in range(sc.n_steps):
+        d = math.hypot(state.x - sc.obstacle[k, 0], state.y - sc.obstacle[k, 1])
+        if d < md:
+            md, t_min = d, k * sc.dt
+        inputs = world.inputs(k, state, steer_fb)
+        frames = peer.report_frames(inputs.detections, inputs.gnss, inputs.feedback)
+        accel, steer, fields = peer.decode_commands(link.exchange(k, frames, peer.command_ids))
+        infeasible += int(fields.get("feasible", 1.0) < 0.5)
+        stops += int(fields.get("brake", 0.0) > 0.5)
+        du = max(du, float(np.max(np.abs(np.array([accel, steer]) - ref.traj["u_safe"][r, k]))))
+        state = bicycle_step(state, (accel, steer), sc.dt, DEFAULT_PARAMS, sc.substeps)
+        steer_fb = min(max(steer, DEFAULT_PARAMS.delta_min), DEFAULT_PARAMS.delta_max)
+    T = sc.n_steps
+    d = math.hypot(state.x - sc.obstacle[T, 0], state.y - sc.obstacle[T, 1])
+    if d < md:
+        md, t_min = d, T * sc.dt
+    success = md > CLEARANCE_SUCCESS
+    jax_success = bool(ref.success[r])
+    return SilRow(
+        run=int(ref.runs[r]),
+        success=bool(success),
+        min_distance_m=md,
+        jax_success=jax_success,
+        jax_min_distance_m=float(ref.min_distance[r]),
+        agree=bool(success) == jax_success,
+        t_min_distance_s=t_min,
+        jax_t_min_distance_s=float(ref.t_min_distance[r]),
+        max_abs_du=du,
+        infeasible_cycles=infeasible,
+        stop_cycles=stops,
+    )
+
+
+def run_sil(
+    ref: JaxReference,
+    out_dir: Path,
+    *,
+    transport: str = "process",
+    interface: str | None = None,
+    channel: str | None = None,
+    port: int | None = None,
+    logs: bool = False,
+    jax_samples: bool = False,
+    progress: bool = True,
+) -> list[SilRow]:
+    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish."""
+    from tqdm import tqdm
+
+    from wbjax.rt.can import load_mapping
+    from wbjax.rt.loop import load_vehicle_config
+    from wbjax.rt.sil_bus import SimPeer
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = out_dir / "logs" if logs else None
+    if log_dir is not None:
+        log_dir.mkdir(exist_ok=True)
+    if transport == "inprocess":
+        interface, channel, options = "virtual", channel or f"sil-{uuid.uuid4().hex}", {}
+    elif transport == "process":
+        interface = interface or "udp_multicast"
+        if interface == "udp_multicast":
+            channel = channel or "239.74.163.2"
+            # a port of our own, so that concurrent SIL runs on this host do not hear each other
+            options = {
+                "port": port or random.Random(os.getpid() ^ time.time_ns()).randint(20000, 60000)
+            }
+        else:
+            options = {}
+            if channel is None:
+                raise ValueError(f"--channel is required with --interface {interface}")
+    else:
+        raise ValueError(f"unknown transport {transport!r} (process, inprocess)")
+    cfg_path = out_dir / "sil_vehicle.toml"
+    write_vehicle_toml(
+        cfg_path,
+        {"interface": interface, "channel": channel, "mapping": "wbjax", "options": options},
+        {"rate_hz": 1.0 / ref.scenario.dt, "command_timeout_s": 0.15},
+        controller_config(ref, ref.seed),
+    )
+    cfg = load_vehicle_config(cfg_path)
+    peer = SimPeer(load_mapping("wbjax"))
+    link = (
+        _InProcess(cfg, log_dir) if transport == "inprocess" else _Process(cfg, cfg_path, log_dir)
+    )
+    rows = []
+    try:
+        with (out_dir / "sil.csv").open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(CSV_FIELDS)
+            bar = tqdm(range(len(ref.runs)), desc="sil", unit="run", disable=not progress)
+            for r in bar:
+                row = _one_run(ref, r, link, peer, jax_samples)
+                rows.append(row)
+                w.writerow(
+                    [
+                        row.run,
+                        int(row.success),
+                        f"{row.min_distance_m:.6f}",
+                        int(row.jax_success),
+                        f"{row.jax_min_distance_m:.6f}",
+                        int(row.agree),
+                        f"{row.t_min_distance_s:.2f}",
+                        f"{row.jax_t_min_distance_s:.2f}",
+                        f"{row.max_abs_du:.6f}",
+                        row.infeasible_cycles,
+                        row.stop_cycles,
+                    ]
+                )
+                fh.flush()
+                bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
+    finally:
+        link.close()
+    return rows
+
+
+def summary(rows: list[SilRow], **extra) -> dict:
+    """Agreement and the distance figures of a SIL run."""
+    n = len(rows)
+    dmd = np.array([abs(x.min_distance_m - x.jax_min_distance_m) for x in rows])
+    return {
+        **extra,
+        "runs": n,
+        "agreement": float(np.mean([x.agree for x in rows])) if n else math.nan,
+        "agree": int(sum(x.agree for x in rows)),
+        "success_rate": float(np.mean([x.success for x in rows])) if n else math.nan,
+        "jax_success_rate": float(np.mean([x.jax_success for x in rows])) if n else math.nan,
+        "min_distance_abs_diff_mean_m": float(dmd.mean()) if n else math.nan,
+        "min_distance_abs_diff_max_m": float(dmd.max()) if n else math.nan,
+        "max_abs_du": float(max(x.max_abs_du for x in rows)) if n else math.nan,
+        "infeasible_cycles": int(sum(x.infeasible_cycles for x in rows)),
+        "stop_cycles": int(sum(x.stop_cycles for x in rows)),
+    }
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``wbjax sil``."""
+    from wbjax.rt.controller import METHODS
+
+    parser.add_argument(
+        "--scenario", type=int, required=True, choices=(1, 2, 3), metavar="K", help="1, 2 or 3"
+    )
+    parser.add_argument("--runs", type=int, default=100, metavar="N", help="runs (default 100)")
+    parser.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="run r uses fold_in(PRNGKey(S), r)"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("out/sil"), metavar="DIR", help="default out/sil"
+    )
+    parser.add_argument("--method", default="WB-CVaR-CBF", choices=METHODS)
+    parser.add_argument("--eps", type=float, default=0.05, help="CVaR risk level (0.05)")
+    parser.add_argument(
+        "--transport",
+        choices=("process", "inprocess"),
+        default="process",
+        help="the vehicle loop in its own process over --interface (default), or in this "
+        "process over python-can's virtual interface",
+    )
+    parser.add_argument(
+        "--interface",
+        default=None,
+        help="python-can interface of --transport process (default udp_multicast)",
+    )
+    parser.add_argument(
+        "--channel", default=None, help="its channel (udp_multicast: the group, 239.74.163.2)"
+    )
+    parser.add_argument(
+        "--port", type=int, default=None, help="udp_multicast port (default: a random one)"
+    )
+    parser.add_argument(
+        "--logs", action="store_true", help="keep the vehicle loop's log of each run (DIR/logs)"
+    )
+    parser.add_argument(
+        "--jax-samples",
+        action="store_true",
+        help="give the vehicle the JAX run's CVaR sample normals (needs --transport inprocess)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``wbjax sil``; returns the exit status."""
+    if args.runs < 1:
+        print("wbjax sil: --runs must be >= 1", file=sys.stderr)
+        return 2
+    if not 0.0 < args.eps < 1.0:
+        print("wbjax sil: --eps must lie in (0, 1)", file=sys.stderr)
+        return 2
+    if args.jax_samples and args.transport != "inprocess":
+        print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    print(f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method} ...")
+    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps)
+    t_jax = time.perf_counter() - t0
+    try:
+        rows = run_sil(
+            ref,
+            args.out,
+            transport=args.transport,
+            interface=args.interface,
+            channel=args.channel,
+            port=args.port,
+            logs=args.logs,
+            jax_samples=args.jax_samples,
+            progress=not args.no_progress,
+        )
+    except (RuntimeError, ValueError, OSError) as e:
+        print(f"wbjax sil: {e}", file=sys.stderr)
+        return 1
+    s = summary(
+        rows,
+        scenario=args.scenario,
+        method=args.method,
+        seed=args.seed,
+        transport=args.transport,
+        interface="virtual" if args.transport == "inprocess" else args.interface or "udp_multicast",
+        jax_samples=bool(args.jax_samples),
+        jax_seconds=t_jax,
+        sil_seconds=time.perf_counter() - t0 - t_jax,
+    )
+    Path(args.out, "sil_summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    print(
+        f"verdict agreement SIL vs JAX: {s['agree']}/{s['runs']} ({100 * s['agreement']:.1f}%); "
+        f"success SIL {100 * s['success_rate']:.1f}%, JAX {100 * s['jax_success_rate']:.1f}%; "
+        f"|min distance SIL - JAX| mean {s['min_distance_abs_diff_mean_m']:.3f} m, max "
+        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(args.out, 'sil.csv')}"
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="wbjax sil", description=DESCRIPTION)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
