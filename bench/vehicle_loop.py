@@ -1,0 +1,194 @@
+"""Cycle latency of the whole vehicle loop (issue 8): CAN in, controller, CAN out.
+
+The loop (``wbjax.rt.loop.VehicleLoop``, WB-CVaR-CBF, N = n_av x n_obs = 10 x 10 = 100
+samples, the MPC replanning every other cycle with its warm budget) runs on python-can's
+``virtual`` interface against an in-process simulator (``wbjax.rt.sil_bus.SimPeer``) that plays
+the paper's crossing (``tests/rt_world.py``: AV at 8 m/s, VRU at 4.5 m/s, GPS std 0.5 m) and
+sends the three detections, the GNSS fix and the odometry as ``wbjax.dbc`` frames each cycle.
+Episodes of 120 cycles (6 s, the scenario's length), each with a fresh world (new seed) and a
+fresh loop, until ``--cycles`` cycles; the first cycle of an episode is a cold MPC start.
+
+Timed per cycle, around ``VehicleLoop.cycle`` (drain and decode the bus, ``Controller.step``:
+checks, fusion, tracker, MPC, samples, rows, filter; watchdog; encode and send):
+
+* wall clock (``time.perf_counter``): what the loop sees, preemption by other processes on a
+  shared machine included; the headline ``p50_ms, p99_ms, max_ms``;
+* CPU time of the thread (``time.thread_time``): the loop's own cost;
+* the stages (the controller's ``timings_ms`` and the loop's encode/send), wall clock;
+* beside it, the IPOPT CVaR filter (``wbjax.reference.cvar_qp.solve_ipopt``, the paper's NLP)
+  on the first ``--ipopt`` cycles' filter problems (the same rows, u_nom and eps).
+
+The JSON log is off (``--log`` times it too). Python's garbage collector is left on (as in
+``wbjax vehicle``). Prints the figures and writes ``bench/results/vehicle_loop.json``.
+
+    .venv/bin/python bench/vehicle_loop.py [--cycles 10000] [--ipopt 200] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+from rt_world import World  # noqa: E402
+
+from wbjax.rt import cbf  # noqa: E402
+from wbjax.rt.can import load_mapping  # noqa: E402
+from wbjax.rt.loop import DEFAULT_VEHICLE_TOML, VehicleLoop, load_vehicle_config  # noqa: E402
+from wbjax.rt.sil_bus import SimPeer  # noqa: E402
+
+EPISODE = 120
+TARGET_P99_MS = 2.0
+
+
+def _stats(x) -> dict:
+    a = np.asarray(x, float)
+    return {
+        "n": int(a.size),
+        "p50_ms": float(np.median(a)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cycles", type=int, default=10_000)
+    p.add_argument("--ipopt", type=int, default=200, help="IPOPT filter solves (0: none)")
+    p.add_argument("--log", action="store_true", help="write the JSON Lines log as well")
+    p.add_argument(
+        "--out", type=Path, default=Path(__file__).parent / "results" / "vehicle_loop.json"
+    )
+    args = p.parse_args()
+
+    cfg = load_vehicle_config(DEFAULT_VEHICLE_TOML)
+    cfg = cfg._replace(can=cfg.can._replace(channel=f"bench-{uuid.uuid4().hex}"))
+    c = cfg.controller
+    peer = SimPeer(load_mapping(cfg.can.mapping))
+    sim = can.Bus(interface="virtual", channel=cfg.can.channel)
+    car = can.Bus(interface="virtual", channel=cfg.can.channel)
+    period = 1.0 / cfg.loop.rate_hz
+    logdir = tempfile.TemporaryDirectory(dir="/tmp") if args.log else None
+
+    wall, cpu, cold = [], [], []
+    stages: dict[str, list[float]] = {}
+    problems = []
+    loop = None
+    statuses: dict[str, int] = {}
+    k = 0
+    while k < args.cycles:
+        if k % EPISODE == 0:
+            if loop is not None:
+                loop.close()
+            world, steer = World(seed=k // EPISODE), 0.0
+            log = None if logdir is None else Path(logdir.name) / f"e{k // EPISODE}.jsonl"
+            loop = VehicleLoop(cfg, bus=car, log_path=log, simulated=True)
+        fb = world.feedback(steer)
+        for f in peer.report_frames(world.detections(), world.gnss(), fb):
+            sim.send(f)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        loop.cycle(now=world.t)
+        c1, w1 = time.thread_time(), time.perf_counter()
+        wall.append(1e3 * (w1 - w0))
+        cpu.append(1e3 * (c1 - c0))
+        cold.append(k % EPISODE == 0)
+        rec = loop.controller.last
+        statuses[rec.status] = statuses.get(rec.status, 0) + 1
+        for name, v in {**rec.timings_ms, **loop.last_timings}.items():
+            stages.setdefault(name, []).append(v)
+        if len(problems) < args.ipopt and rec.av_samples is not None:
+            A, b = cbf.barrier_rows(
+                rec.av_samples,
+                rec.obstacle_samples,
+                fb.heading,
+                fb.speed,
+                rec.obstacle_velocity,
+                c.barrier,
+                c.vehicle.wheelbase,
+                delta_lin=float(rec.u_nom[1]),
+            )
+            problems.append((A, b, rec.u_nom, rec.u_safe))
+        frames = []
+        while (f := sim.recv(timeout=0.0)) is not None:
+            if f.arbitration_id in peer.command_ids:
+                frames.append(f)
+        accel, steer, _ = peer.decode_commands(frames)
+        world.advance([accel, steer], period)
+        k += 1
+    loop.close()
+    sim.shutdown()
+    car.shutdown()
+
+    warm = ~np.asarray(cold)
+    out = {
+        "command": " ".join(["bench/vehicle_loop.py", *sys.argv[1:]]),
+        "machine": {
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "load_avg": os.getloadavg(),
+        },
+        "samples": c.n_av * c.n_obs,
+        "method": c.method,
+        "mpc_warm_iterations": c.mpc_warm_iterations,
+        "log": bool(args.log),
+        "target_p99_ms": TARGET_P99_MS,
+        **_stats(wall),
+        "cycle_wall": _stats(wall),
+        "cycle_wall_warm": _stats(np.asarray(wall)[warm]),
+        "cycle_cpu": _stats(cpu),
+        "stages_wall": {k: _stats(v) for k, v in stages.items()},
+        "statuses": statuses,
+    }
+    if problems:
+        from wbjax.reference.cvar_qp import solve_ipopt
+
+        t_ip, du = [], []
+        for A, b, u_nom, u_safe in problems:
+            t0 = time.perf_counter()
+            sol = solve_ipopt(A, b, u_nom, c.eps, loop.controller.u_min, loop.controller.u_max)
+            t_ip.append(1e3 * (time.perf_counter() - t0))
+            du.append(float(np.abs(np.asarray(sol.u) - u_safe).max()))
+        out["ipopt_filter"] = {**_stats(t_ip), "max_abs_du_vs_vehicle_filter": max(du)}
+    out["meets_target"] = out["p99_ms"] <= TARGET_P99_MS
+
+    def line(name, s):
+        extra = f"  (n={s['n']})"
+        if "max_abs_du_vs_vehicle_filter" in s:
+            extra += f"  max |u - u_vehicle| {s['max_abs_du_vs_vehicle_filter']:.1e}"
+        print(
+            f"{name:24s} p50 {s['p50_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  "
+            f"max {s['max_ms']:7.3f} ms{extra}"
+        )
+
+    line("cycle (wall)", out["cycle_wall"])
+    line("cycle (wall, warm MPC)", out["cycle_wall_warm"])
+    line("cycle (thread CPU)", out["cycle_cpu"])
+    for name, s in out["stages_wall"].items():
+        line(f"  {name}", s)
+    if "ipopt_filter" in out:
+        line("IPOPT filter", out["ipopt_filter"])
+    print(
+        f"target p99 <= {TARGET_P99_MS} ms: {'met' if out['meets_target'] else 'MISSED'} "
+        f"(load average {out['machine']['load_avg'][0]:.2f} on {os.cpu_count()} CPUs)"
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    if logdir is not None:
+        logdir.cleanup()
+
+
+if __name__ == "__main__":
+    main()
