@@ -20,7 +20,7 @@ import importlib.util, json, subprocess, sys, threading, time
 
 assert importlib.util.find_spec("jax") is None, "jax is installed in the no-JAX venv"
 import can
-import wbjax.rt, wbjax.rt.loop, wbjax.vehicle_cli  # noqa: F401
+import wbjax.rt, wbjax.rt.loop, wbjax.rt.sil_bus, wbjax.vehicle_cli  # noqa: F401
 from wbjax.rt.can import load_mapping
 from wbjax.rt.loop import DEFAULT_VEHICLE_TOML
 assert "jax" not in sys.modules
