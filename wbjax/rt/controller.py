@@ -254,14 +254,30 @@ def track_update(track: Track | None, z, R, t: float, accel_std: float, v0_std: 
         P[2:, 2:] = v0_std**2 * np.eye(2)
         return Track(np.concatenate([z, [0.0, 0.0]]), P, float(t))
     dt = max(float(t) - track.t, 0.0)
-    eye = np.eye(2)
-    F = np.block([[eye, dt * eye], [0 * eye, eye]])
     q = accel_std**2
-    Q = q * np.block([[dt**3 / 3 * eye, dt**2 / 2 * eye], [dt**2 / 2 * eye, dt * eye]])
-    x = F @ track.x
-    P = F @ track.P @ F.T + Q
+    P0 = track.P
+    Ppv0, Pvv0 = P0[:2, 2:], P0[2:, 2:]
+    # predict, block by block: F = [[I, dt I], [0, I]], Q as in the module docstring
+    P = np.empty((4, 4))
+    P[:2, :2] = P0[:2, :2] + dt * (Ppv0 + Ppv0.T) + dt * dt * Pvv0
+    P[:2, 2:] = Ppv0 + dt * Pvv0
+    P[2:, :2] = P[:2, 2:].T
+    P[2:, 2:] = Pvv0
+    P[0, 0] += q * dt**3 / 3
+    P[1, 1] += q * dt**3 / 3
+    P[0, 2] += q * dt**2 / 2
+    P[1, 3] += q * dt**2 / 2
+    P[2, 0] += q * dt**2 / 2
+    P[3, 1] += q * dt**2 / 2
+    P[2, 2] += q * dt
+    P[3, 3] += q * dt
+    x = track.x.copy()
+    x[:2] += dt * x[2:]
+    # update with H = [I 0]: K = P H^T S^-1, S = P_pp + R (2 x 2, closed-form inverse)
     S = P[:2, :2] + R
-    K = np.linalg.solve(S, P[:2, :]).T  # P H^T S^-1 with H = [I 0]  (S symmetric)
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    S_inv = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
+    K = P[:, :2] @ S_inv
     x = x + K @ (z - x[:2])
     P = P - K @ P[:2, :]
     return Track(x, 0.5 * (P + P.T), float(t))
