@@ -13,7 +13,8 @@ checks, fusion, tracker, MPC, samples, rows, filter; watchdog; encode and send):
 
 * wall clock (``time.perf_counter``): what the loop sees, preemption by other processes on a
   shared machine included; the headline ``p50_ms, p99_ms, max_ms``;
-* CPU time of the thread (``time.thread_time``): the loop's own cost;
+* CPU time of the thread (``time.thread_time``): the loop's own cost, also split into the
+  cycles that replan the MPC (every other one) and those that hold the plan;
 * the stages (the controller's ``timings_ms`` and the loop's encode/send), wall clock;
 * beside it, the IPOPT CVaR filter (``wbjax.reference.cvar_qp.solve_ipopt``, the paper's NLP)
   on the first ``--ipopt`` cycles' filter problems (the same rows, u_nom and eps).
@@ -81,7 +82,7 @@ def main() -> None:
     period = 1.0 / cfg.loop.rate_hz
     logdir = tempfile.TemporaryDirectory(dir="/tmp") if args.log else None
 
-    wall, cpu, cold = [], [], []
+    wall, cpu, cold, replan = [], [], [], []
     stages: dict[str, list[float]] = {}
     problems = []
     loop = None
@@ -104,6 +105,7 @@ def main() -> None:
         cpu.append(1e3 * (c1 - c0))
         cold.append(k % EPISODE == 0)
         rec = loop.controller.last
+        replan.append(rec.mpc_iters > 0)
         statuses[rec.status] = statuses.get(rec.status, 0) + 1
         for name, v in {**rec.timings_ms, **loop.last_timings}.items():
             stages.setdefault(name, []).append(v)
@@ -148,6 +150,8 @@ def main() -> None:
         "cycle_wall": _stats(wall),
         "cycle_wall_warm": _stats(np.asarray(wall)[warm]),
         "cycle_cpu": _stats(cpu),
+        "cycle_cpu_replan": _stats(np.asarray(cpu)[np.asarray(replan)]),
+        "cycle_cpu_hold": _stats(np.asarray(cpu)[~np.asarray(replan)]),
         "stages_wall": {k: _stats(v) for k, v in stages.items()},
         "statuses": statuses,
     }
@@ -175,6 +179,8 @@ def main() -> None:
     line("cycle (wall)", out["cycle_wall"])
     line("cycle (wall, warm MPC)", out["cycle_wall_warm"])
     line("cycle (thread CPU)", out["cycle_cpu"])
+    line("  MPC replan cycles", out["cycle_cpu_replan"])
+    line("  plan-hold cycles", out["cycle_cpu_hold"])
     for name, s in out["stages_wall"].items():
         line(f"  {name}", s)
     if "ipopt_filter" in out:
