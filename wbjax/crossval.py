@@ -1,0 +1,503 @@
+"""``wbjax crossval``: the JAX batch path against the paper's stack (IPOPT), run by run.
+
+Both paths run the same scenario, method and keys, so run r sees the same sensor draws and samples
+on both (``rollout.step_noise``): the batch path is ``rollout.batch_simulator`` with
+``RolloutConfig(record=True)``; the reference is ``wbjax.reference.closed_loop.simulate_reference``
+(numpy, IPOPT-converged MPC and filter, float64). Per run, with ``p^J_k, p^R_k`` the AV positions at
+the start of step k on the two paths:
+
+* **divergence step** ``k_div``: the first k with ``||p^J_k - p^R_k|| > diverge_m`` (1e-2 m by
+  default); ``k_div = n_steps`` (and ``diverged = False``) when there is none. Steps
+  ``0 .. k_div - 1`` start from states within ``diverge_m`` of each other;
+* **control difference** ``max_du_safe = max_{k < k_div} ||u^J_k - u^R_k||_inf`` of the filtered
+  control (m/s^2 and rad in one max), with the step where it occurs and, for the diagnosis,
+  ``max_du_nom`` the same for the MPC's nominal input; ``cause`` at that step: ``"mpc"`` if the
+  nominal inputs differ by more than ``control_tol`` there, ``"infeasible"`` if either filter was
+  infeasible, ``"filter"`` otherwise (``""`` when ``max_du_safe <= control_tol``);
+* ``max_pos_div``: the largest ``||p^J_k - p^R_k||`` over the whole run;
+* each path's minimum distance and success (``rollout.RunMetrics``).
+
+The float64 batch path runs in this process with JAX's x64 mode on and the scenario built in
+float64. A float32 batch path (``--dtypes float32``) needs x64 off, so it runs in a subprocess,
+and its draws are float32 normals (a different stream from the float64 ones): those rows compare
+with a reference fed the same float32 draws (cast to float64).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "CONTROL_TOL",
+    "DIVERGE_M",
+    "HELP",
+    "DESCRIPTION",
+    "add_arguments",
+    "compare_run",
+    "crossval",
+    "jax_runs",
+    "run",
+    "summarize",
+]
+
+DIVERGE_M = 1e-2
+"""Position difference (m) beyond which the two trajectories count as diverged."""
+
+CONTROL_TOL = 1e-3
+"""The bar on the per-step filtered-control difference (m/s^2 and rad)."""
+
+HELP = "cross-validate the JAX batch path against the paper's IPOPT stack, run by run"
+
+DESCRIPTION = (
+    "Run the JAX batch closed loop (rollout.batch_simulator, float64 with x64 on) and the "
+    "reference closed loop (numpy + IPOPT through CasADi: converged MPC and the paper's CVaR-CBF "
+    "NLP, float64) on the same scenario, method and run keys, hence the same sensor draws and "
+    "samples. Per run: the step at which the AV positions first differ by more than "
+    "--diverge-m metres (divergence), the largest per-step difference in the filtered control "
+    "before it (m/s^2 and rad), the same for the MPC's nominal control, the largest position "
+    "divergence, each path's minimum distance and success. Writes DIR/crossval.csv (one row per "
+    "run and JAX variant) and DIR/crossval.json (the summary and the command), and prints the "
+    "summary. The reference takes about 2 s per run (two IPOPT solves per step)."
+)
+
+_CSV_NAME = "crossval.csv"
+
+
+# ----------------------------------------------------------------------------- the two paths
+
+
+def _setup(scenario: int, method: str, dtype: str, n_steps: int):
+    """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``."""
+    import jax.numpy as jnp
+
+    from wbjax import rollout
+    from wbjax.scenarios import Timing, paper_scenario
+
+    dt = jnp.float64 if dtype == "float64" else jnp.float32
+    timing = Timing(n_steps=n_steps)
+    config = rollout.RolloutConfig(timing=timing)
+    sc = paper_scenario(scenario, timing=timing, mpc_config=config.mpc, dtype=dt)
+    return sc, rollout.method(method, dtype=dt), config
+
+
+def jax_runs(
+    scenario: int,
+    method: str,
+    seed: int,
+    runs: int,
+    mpc_warm_iterations: int = 2,
+    n_steps: int = 120,
+) -> tuple[dict, dict]:
+    """The batch path's runs ``0 .. runs - 1`` of ``run_keys(seed)``, in this process's dtype.
+
+    float64 when JAX's x64 mode is on (the scenario is built in float64), float32 otherwise.
+
+    Returns:
+        (metrics, trajectory): dicts of numpy arrays with a leading run axis, the fields of
+        ``rollout.RunMetrics`` and ``rollout.Trajectory``.
+    """
+    import jax
+
+    from wbjax import rollout
+
+    dtype = "float64" if jax.config.jax_enable_x64 else "float32"
+    sc, m, config = _setup(scenario, method, dtype, n_steps)
+    config = config._replace(record=True, mpc_warm_iterations=mpc_warm_iterations)
+    keys = rollout.run_keys(seed, runs)
+    metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER)
+    metrics, traj = jax.block_until_ready((metrics, traj))
+    to_np = lambda t: {k: np.asarray(v) for k, v in t._asdict().items()}  # noqa: E731
+    return to_np(metrics), to_np(traj)
+
+
+def _float32_worker(argv: list[str]) -> None:
+    """Subprocess entry: ``scenario method seed runs warm n_steps out.npz``, x64 off (float32)."""
+    scenario, method, seed, runs, warm, n_steps, out = argv
+    metrics, traj = jax_runs(int(scenario), method, int(seed), int(runs), int(warm), int(n_steps))
+    np.savez(
+        out, **{f"m_{k}": v for k, v in metrics.items()}, **{f"t_{k}": v for k, v in traj.items()}
+    )
+
+
+def _jax_runs_float32(scenario, method, seed, runs, warm, n_steps) -> tuple[dict, dict]:
+    """:func:`jax_runs` in float32: in a subprocess with ``JAX_ENABLE_X64=0``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "f32.npz"
+        code = (
+            "import sys; from wbjax.crossval import _float32_worker; _float32_worker(sys.argv[1:])"
+        )
+        args = [str(x) for x in (scenario, method, seed, runs, warm, n_steps, out)]
+        env = {**os.environ, "JAX_ENABLE_X64": "0"}
+        done = subprocess.run(
+            [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True
+        )
+        if done.returncode != 0:
+            raise RuntimeError(f"the float32 batch run failed:\n{done.stderr[-2000:]}")
+        data = np.load(out)
+        metrics = {k[2:]: data[k] for k in data.files if k.startswith("m_")}
+        traj = {k[2:]: data[k] for k in data.files if k.startswith("t_")}
+    return metrics, traj
+
+
+# ----------------------------------------------------------------------------- comparison
+
+
+def compare_run(
+    jax_traj: dict,
+    jax_metrics: dict,
+    ref,
+    *,
+    diverge_m: float = DIVERGE_M,
+    control_tol: float = CONTROL_TOL,
+) -> dict:
+    """One CSV row: the two paths' records of one run compared (see the module docstring).
+
+    Args:
+        jax_traj: the run's ``Trajectory`` fields as numpy arrays (leading axis n_steps).
+        jax_metrics: the run's ``RunMetrics`` fields (scalars).
+        ref: the run's ``reference.closed_loop.ReferenceRun``.
+        diverge_m: the divergence threshold on the position difference, m.
+        control_tol: the bar on the control difference (for ``cause``).
+    """
+    rt, rm = ref.trajectory, ref.metrics
+    n = rt.state.shape[0]
+    dp = np.linalg.norm(np.asarray(jax_traj["state"])[:, :2] - rt.state[:, :2], axis=1)
+    du = np.max(np.abs(np.asarray(jax_traj["u_safe"]) - rt.u_safe), axis=1)
+    dn = np.max(np.abs(np.asarray(jax_traj["u_nom"]) - rt.u_nom), axis=1)
+    beyond = np.flatnonzero(dp > diverge_m)
+    k_div = int(beyond[0]) if beyond.size else n
+    k_max = int(np.argmax(du[:k_div])) if k_div > 0 else 0
+    max_du = float(du[k_max]) if k_div > 0 else 0.0
+    infeasible = (not bool(jax_traj["feasible"][k_max])) or (not bool(rt.feasible[k_max]))
+    if max_du <= control_tol:
+        cause = ""
+    elif dn[k_max] > control_tol:
+        cause = "mpc"
+    elif infeasible:
+        cause = "infeasible"
+    else:
+        cause = "filter"
+    over = np.flatnonzero(du[:k_div] > control_tol)
+    return {
+        "diverged": bool(beyond.size),
+        "diverge_step": k_div if beyond.size else -1,
+        "compared_steps": k_div,
+        "max_du_safe": max_du,
+        "max_du_safe_step": k_max,
+        "first_over_tol_step": int(over[0]) if over.size else -1,
+        "max_du_nom": float(dn[:k_div].max()) if k_div > 0 else 0.0,
+        "cause": cause,
+        "max_pos_div": float(dp.max()),
+        "jax_min_distance": float(jax_metrics["min_distance"]),
+        "ref_min_distance": float(rm.min_distance),
+        "jax_success": bool(jax_metrics["success"]),
+        "ref_success": bool(rm.success),
+        "jax_infeasible_steps": int(jax_metrics["infeasible_steps"]),
+        "ref_infeasible_steps": int(rm.infeasible_steps),
+        "jax_active_steps": int(jax_metrics["active_steps"]),
+        "ref_active_steps": int(rm.active_steps),
+        "ref_mpc_unconverged": sum(s != "Solve_Succeeded" for s in ref.mpc_status),
+        "ref_seconds": float(ref.seconds),
+    }
+
+
+def crossval(
+    scenario: int,
+    method: str,
+    runs: int,
+    seed: int = 0,
+    *,
+    warm_iterations: tuple[int, ...] = (2,),
+    dtypes: tuple[str, ...] = ("float64",),
+    diverge_m: float = DIVERGE_M,
+    n_steps: int = 120,
+    progress: bool = True,
+):
+    """Cross-validate ``runs`` runs (see the module docstring); needs JAX's x64 mode on.
+
+    Args:
+        scenario: the paper's scenario, 1, 2 or 3.
+        method: a ``rollout.METHODS`` name.
+        runs: runs ``0 .. runs - 1`` of ``run_keys(seed)``.
+        seed: the base seed.
+        warm_iterations: the JAX path's ``mpc_warm_iterations`` settings to compare (one batch
+            run each; the reference is run once).
+        dtypes: the JAX path's dtypes, ``"float64"`` and/or ``"float32"`` (see the module
+            docstring: float32 draws need a second reference run per run).
+        diverge_m: the divergence threshold, m.
+        n_steps: control steps per run (120: the paper scenario's 6 s).
+        progress: show a tqdm bar over the reference runs.
+
+    Returns:
+        A pandas DataFrame, one row per (run, dtype, warm iteration count).
+    """
+    import jax
+    import pandas as pd
+    from tqdm import tqdm
+
+    from wbjax import rollout
+    from wbjax.reference.closed_loop import run_noise, simulate_reference
+
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "crossval needs JAX's x64 mode: jax.config.update('jax_enable_x64', True)"
+        )
+    bad = sorted(set(dtypes) - {"float64", "float32"})
+    if bad:
+        raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
+    sc, m, config = _setup(scenario, method, "float64", n_steps)
+    keys = rollout.run_keys(seed, runs)
+    batches = {}
+    for dtype in dtypes:
+        for warm in warm_iterations:
+            t0 = time.perf_counter()
+            if dtype == "float64":
+                batches[dtype, warm] = jax_runs(scenario, method, seed, runs, warm, n_steps)
+            else:
+                batch = _jax_runs_float32(scenario, method, seed, runs, warm, n_steps)
+                batches[dtype, warm] = batch
+            batches[dtype, warm] += (time.perf_counter() - t0,)
+    rows = []
+    total = runs * len(dtypes)
+    bar = tqdm(total=total, desc=f"reference s{scenario} {method}", disable=not progress)
+    for dtype in dtypes:
+        for r in range(runs):
+            noise = run_noise(keys[r], config.timing.n_steps, config.samples, dtype=dtype)
+            ref = simulate_reference(sc, m, keys[r], config, noise=noise)
+            bar.update()
+            for warm in warm_iterations:
+                metrics, traj, seconds = batches[dtype, warm]
+                one = {k: v[r] for k, v in traj.items()}
+                row = compare_run(
+                    one, {k: v[r] for k, v in metrics.items()}, ref, diverge_m=diverge_m
+                )
+                head = {
+                    "scenario": scenario,
+                    "method": method,
+                    "seed": seed,
+                    "run": r,
+                    "jax_dtype": dtype,
+                    "mpc_warm_iterations": warm,
+                }
+                rows.append({**head, **row, "jax_batch_seconds": seconds})
+    bar.close()
+    return pd.DataFrame(rows)
+
+
+def _mdp(min_distance, success) -> float:
+    d = np.asarray(min_distance)[np.asarray(success, bool)]
+    return float(d.mean()) if d.size else float("nan")
+
+
+def summarize(df, control_tol: float = CONTROL_TOL):
+    """Per (scenario, method, dtype, warm iterations): agreement, verdicts and the MDPs.
+
+    Columns: runs; ``agree`` (runs with ``max_du_safe <= control_tol`` until divergence) and the
+    worst ``max_du_safe``; ``diverged`` runs; ``same_success`` (fraction); the success rates and
+    MDPs (mean minimum distance over each path's successful runs) and ``d_mdp``; the largest
+    per-run |min distance difference|; the counts of ``cause``.
+    """
+    import pandas as pd
+
+    out = []
+    keys = ["scenario", "method", "jax_dtype", "mpc_warm_iterations"]
+    for key, g in df.groupby(keys, sort=False):
+        mdp_j = _mdp(g.jax_min_distance, g.jax_success)
+        mdp_r = _mdp(g.ref_min_distance, g.ref_success)
+        causes = g.cause[g.cause != ""].value_counts().to_dict()
+        out.append(
+            {
+                **dict(zip(keys, key, strict=True)),
+                "runs": len(g),
+                "agree": int((g.max_du_safe <= control_tol).sum()),
+                "worst_du_safe": float(g.max_du_safe.max()),
+                "median_du_safe": float(g.max_du_safe.median()),
+                "diverged": int(g.diverged.sum()),
+                "same_success": float((g.jax_success == g.ref_success).mean()),
+                "jax_sr": float(g.jax_success.mean()),
+                "ref_sr": float(g.ref_success.mean()),
+                "jax_mdp": mdp_j,
+                "ref_mdp": mdp_r,
+                "d_mdp": abs(mdp_j - mdp_r),
+                "max_d_min_distance": float((g.jax_min_distance - g.ref_min_distance).abs().max()),
+                "causes": ",".join(f"{k}:{v}" for k, v in causes.items()),
+            }
+        )
+    return pd.DataFrame(out)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
+    return values
+
+
+def _dtype_list(text: str) -> tuple[str, ...]:
+    values = tuple(x.strip() for x in text.split(","))
+    if not values or any(v not in ("float64", "float32") for v in values):
+        raise argparse.ArgumentTypeError(f"expected float64 and/or float32, got {text!r}")
+    return values
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``wbjax crossval`` (help texts end with their defaults)."""
+    from wbjax.cli import out_dir, positive_int
+    from wbjax.rollout import METHODS
+
+    p.add_argument(
+        "--runs",
+        type=positive_int,
+        default=10,
+        metavar="N",
+        help="runs 0..N-1 of the seed's keys (>= 1); default: %(default)s",
+    )
+    p.add_argument(
+        "--scenario",
+        type=int,
+        choices=(1, 2, 3),
+        default=2,
+        metavar="K",
+        help="the paper's scenario 1, 2 or 3; default: %(default)s",
+    )
+    p.add_argument(
+        "--method",
+        choices=list(METHODS),
+        default="WB-CVaR-CBF",
+        metavar="M",
+        help=f"one of {', '.join(METHODS)}; default: %(default)s",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="base seed; run r has key fold_in(PRNGKey(S), r); default: %(default)s",
+    )
+    p.add_argument(
+        "--mpc-warm-iterations",
+        type=_int_list,
+        default=(2,),
+        metavar="W[,W...]",
+        help="the JAX path's iLQR iterations per replan, one batch run per value "
+        "(the reference MPC is IPOPT-converged); default: 2 (the rollout's)",
+    )
+    p.add_argument(
+        "--dtypes",
+        type=_dtype_list,
+        default=("float64",),
+        metavar="D[,D]",
+        help="the JAX path's dtypes, float64 and/or float32 (float32 runs in a "
+        "subprocess with its own float32 draws, and the reference is re-run on "
+        "them); default: float64",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=120,
+        metavar="T",
+        help="control steps per run (0.05 s each; the paper scenario lasts 6 s); "
+        "default: %(default)s",
+    )
+    p.add_argument(
+        "--diverge-m",
+        type=_positive_float,
+        default=DIVERGE_M,
+        metavar="M",
+        help="position difference (m) that counts as diverged; default: %(default)s",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    p.add_argument(
+        "--out",
+        type=out_dir,
+        default=Path("out/crossval"),
+        metavar="DIR",
+        help="output directory, created if missing; default: %(default)s",
+    )
+
+
+def _print_summary(summary) -> None:
+    for row in summary.itertuples(index=False):
+        print(
+            f"scenario {row.scenario} {row.method} jax {row.jax_dtype} "
+            f"(MPC {row.mpc_warm_iterations} warm iterations) vs reference, {row.runs} runs:\n"
+            f"  u_safe agrees to {CONTROL_TOL:g} until divergence in {row.agree}/{row.runs} runs "
+            f"(worst {row.worst_du_safe:.2e}, median {row.median_du_safe:.2e}; "
+            f"causes {row.causes or '-'}); diverged {row.diverged}/{row.runs}\n"
+            f"  same verdict {100 * row.same_success:.1f}%; SR jax {100 * row.jax_sr:.1f}% "
+            f"ref {100 * row.ref_sr:.1f}%; MDP jax {row.jax_mdp:.4f} ref {row.ref_mdp:.4f} m "
+            f"(|d| {row.d_mdp:.4f}); max per-run |d min distance| {row.max_d_min_distance:.4f} m"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    """``wbjax crossval``: enables x64, runs :func:`crossval`, writes the CSV and JSON."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    t0 = time.perf_counter()
+    df = crossval(
+        args.scenario,
+        args.method,
+        args.runs,
+        args.seed,
+        warm_iterations=tuple(args.mpc_warm_iterations),
+        dtypes=tuple(args.dtypes),
+        diverge_m=args.diverge_m,
+        n_steps=args.steps,
+        progress=not args.no_progress,
+    )
+    summary = summarize(df)
+    args.out.mkdir(parents=True, exist_ok=True)
+    csv = args.out / _CSV_NAME
+    df.to_csv(csv, index=False)
+    info = {
+        "argv": sys.argv,
+        "diverge_m": args.diverge_m,
+        "control_tol": CONTROL_TOL,
+        "seconds": time.perf_counter() - t0,
+        "summary": summary.to_dict("records"),
+    }
+    (args.out / "crossval.json").write_text(json.dumps(info, indent=2) + "\n")
+    _print_summary(summary)
+    print(f"wrote {csv}")
+    print(f"wrote {args.out / 'crossval.json'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m wbjax.crossval`` (the same flags as ``wbjax crossval``)."""
+    p = argparse.ArgumentParser(prog="python -m wbjax.crossval", description=DESCRIPTION)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
