@@ -26,6 +26,7 @@ k (``t_k = k dt``), from the true AV state ``s_k`` and obstacle position ``o_k``
    one sample is that sample, for any eps, so it is the one-row CBF-QP
    ``min 1/2||u - u_nom||^2 s.t. a . u + b >= 0, u in U``); ``tan delta`` linearised at
    ``u_nom``'s steering; infeasible problems return the least-violation point, flagged;
+   With ``controller.nominal_fallback`` an infeasible step applies ``u_nom`` instead;
 7. **plant**: ``wbjax.rt.dynamics.bicycle_step`` with ``u_safe``.
 
 The metrics are those of :class:`wbjax.rollout.RunMetrics`, computed the same way (the final
@@ -299,6 +300,8 @@ def simulate_reference(
                 )  # fmt: skip
                 sol = solve_ipopt(a[None, :], np.array([b]), u_nom, 0.5, u_min, u_max, tol=qp_tol)
             u_safe, feasible, status = sol.u, sol.feasible, sol.status
+            if not feasible and bool(getattr(controller, "nominal_fallback", False)):
+                u_safe = u_nom  # the naive fallback: u_nom when the QP is infeasible
         filter_status.append(status)
         n_filter += on
         n_active += on and float(np.max(np.abs(u_safe - u_nom))) > 1e-3
@@ -308,6 +311,9 @@ def simulate_reference(
         for name, value in (
             ("state", np.asarray(state, float)),
             ("obstacle", obstacle),
+            ("gps", gps),
+            ("readings", readings),
+            ("present", present),
             ("fused", fused.mean),
             ("velocity", tracker.v),
             ("u_nom", u_nom),
@@ -316,11 +322,15 @@ def simulate_reference(
             ("feasible", feasible),
             ("distance", distance),
         ):
-            rec[name].append(value)
+            if name in rec:
+                rec[name].append(value)
 
         state = bicycle_step(state, u_safe, timing.dt, params, cfg_mpc.substeps)
         u_prev = np.asarray(u_safe, float)
 
+    missing = [f for f, v in rec.items() if len(v) != T]
+    if missing:
+        raise RuntimeError(f"rollout.Trajectory has fields this replay does not record: {missing}")
     traj = Trajectory(**{f: np.asarray(v) for f, v in rec.items()})
     end_distance = float(np.hypot(state.x - sc.obstacle[T][0], state.y - sc.obstacle[T][1]))
     all_d = np.append(traj.distance, end_distance)
