@@ -207,6 +207,211 @@ register(
 )
 
 
+# ----------------------------------------------------------------------------- reproduce
+
+
+def scenario_list(text: str) -> tuple[int, ...]:
+    """Comma-separated paper scenarios, a non-empty subset of 1,2,3 (e.g. ``1,3``)."""
+    try:
+        values = tuple(int(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected e.g. 1,2,3, got {text!r}") from None
+    bad = [v for v in values if v not in (1, 2, 3)]
+    if bad or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"scenarios are 1, 2, 3 without repeats, got {text!r}")
+    return values
+
+
+def method_list(text: str) -> tuple[str, ...]:
+    """Comma-separated method names (``none,CBF,WB-CBF,WB-CVaR-CBF``)."""
+    from wbjax.rollout import METHODS  # light: no compilation
+
+    values = tuple(p.strip() for p in text.split(","))
+    bad = [v for v in values if v not in METHODS]
+    if bad or not values:
+        raise argparse.ArgumentTypeError(f"unknown methods {bad}; choose from {list(METHODS)}")
+    return values
+
+
+def positive_float(text: str) -> float:
+    """A number > 0 (``inf`` allowed)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--runs",
+        type=positive_int,
+        default=1000,
+        metavar="N",
+        help="runs per (scenario, method) cell; default: %(default)s",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="study seed; run r's key is fold_in(PRNGKey(seed), r), the same for "
+        "every method (common random numbers); default: %(default)s",
+    )
+    p.add_argument(
+        "--scenarios",
+        type=scenario_list,
+        default=(1, 2, 3),
+        metavar="K,..",
+        help="paper scenarios to run; default: 1,2,3",
+    )
+    p.add_argument(
+        "--methods",
+        type=method_list,
+        default=("none", "CBF", "WB-CBF", "WB-CVaR-CBF"),
+        metavar="M,..",
+        help="methods; default: none,CBF,WB-CBF,WB-CVaR-CBF",
+    )
+    p.add_argument(
+        "--detect-range",
+        type=positive_float,
+        default=float("inf"),
+        metavar="M",
+        help="late detection: the sensors see the obstacle only within M metres of "
+        "the AV; default: inf (always, the paper's setting)",
+    )
+    p.add_argument(
+        "--nominal-fallback",
+        action="store_true",
+        help="when the filter is infeasible apply u_nom instead of the "
+        "least-violation action (the naive fallback); default: off",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=positive_int,
+        default=2048,
+        metavar="B",
+        help="runs per compiled batch (bounds memory); default: %(default)s",
+    )
+    p.add_argument(
+        "--trajectories",
+        type=int,
+        default=8,
+        metavar="R",
+        help="runs drawn per scenario in the trajectory figures (0: no figures); "
+        "default: %(default)s",
+    )
+    p.add_argument(
+        "--out",
+        type=out_dir,
+        default=Path("out/reproduce"),
+        metavar="DIR",
+        help="output directory, created if missing; default: %(default)s",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    # fmt: skip
+
+
+def _run_reproduce(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from wbjax import metrics, study
+
+    if args.trajectories < 0:
+        print("error: --trajectories must be >= 0", file=sys.stderr)
+        return 2
+    spec = study.StudySpec(
+        runs=args.runs,
+        seed=args.seed,
+        scenarios=args.scenarios,
+        methods=args.methods,
+        detect_range=args.detect_range,
+        nominal_fallback=args.nominal_fallback,
+        chunk_size=args.chunk_size,
+        trajectories=args.trajectories,
+    )
+    total = len(spec.scenarios) * len(spec.methods) * spec.runs
+    print(
+        f"reproduce: scenarios {list(spec.scenarios)} x methods {list(spec.methods)}, "
+        f"{spec.runs} runs per cell, seed {spec.seed}, detect_range {spec.detect_range} m; "
+        "the first batch includes compiling the closed loop once (~20 s)",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="run", disable=args.no_progress, smoothing=0.1) as bar:
+        summary = study.reproduce(spec, args.out, progress=bar.update)
+    wall = time.perf_counter() - t0
+    table = metrics.paper_frame(summary)
+    print(
+        f"\nours ({spec.runs} runs per cell, 95% Wilson interval) beside the paper's "
+        f"(100 runs per scenario); {wall:.1f} s wall"
+    )
+    print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+    for name in ("summary.csv", "runs.parquet", "study.json"):
+        print(f"wrote {args.out / name}")
+    for k in spec.scenarios if spec.trajectories else ():
+        print(f"wrote {args.out / f'trajectories_scenario{k}.png'}")
+    return 0
+
+
+register(
+    "reproduce",
+    _reproduce_arguments,
+    _run_reproduce,
+    help="the paper's Monte Carlo study: 3 scenarios x (none, CBF, WB-CBF, WB-CVaR-CBF)",
+    description=(
+        "Run the paper's closed-loop Monte Carlo study with N runs per cell: MPC nominal "
+        "control, the three safety filters and the MPC alone, on the three sensing scenarios, "
+        "all methods on the same noise draws. Writes DIR/summary.csv (one row per cell: "
+        "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95%% Wilson), mdp_m, "
+        "mdp_std_m, infeasible_steps, ...), DIR/runs.parquet (per-run figures), DIR/cells/ "
+        "(each cell as it finishes), DIR/study.json and DIR/trajectories_scenario{K}.png, and "
+        "prints our table beside the paper's."
+    ),
+)
+
+
+# ----------------------------------------------------------------------------- vehicle path
+
+
+def _vehicle_arguments(p: argparse.ArgumentParser) -> None:
+    from wbjax import vehicle_cli
+
+    vehicle_cli.add_vehicle_arguments(p)
+
+
+def _run_vehicle(args: argparse.Namespace) -> int:
+    from wbjax import vehicle_cli
+
+    return vehicle_cli.run_vehicle(args)
+
+
+def _replay_arguments(p: argparse.ArgumentParser) -> None:
+    from wbjax import vehicle_cli
+
+    vehicle_cli.add_replay_arguments(p)
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from wbjax import vehicle_cli
+
+    return vehicle_cli.run_replay(args)
+
+
+def _vehicle_texts() -> tuple[str, str, str, str]:
+    from wbjax import vehicle_cli as v
+
+    return v.VEHICLE_HELP, v.VEHICLE_DESCRIPTION, v.REPLAY_HELP, v.REPLAY_DESCRIPTION
+
+
+_VH, _VD, _RH, _RD = _vehicle_texts()
+register("vehicle", _vehicle_arguments, _run_vehicle, help=_VH, description=_VD)
+register("replay", _replay_arguments, _run_replay, help=_RH, description=_RD)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 

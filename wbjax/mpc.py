@@ -56,6 +56,8 @@ __all__ = [
     "MPCWeights",
     "Reference",
     "MPCSolution",
+    "MPCPolicy",
+    "shift_policy",
     "straight_lane",
     "shift_warm_start",
     "rollout",
@@ -131,12 +133,31 @@ class MPCSolution(NamedTuple):
         cost: J(U).
         grad_norm: projected-gradient residual ``||U - clip(U - grad J(U))||`` (0 exactly at a
             KKT point of the box-constrained NLP).
+        X: (H + 1, 4) the predicted states ``x_0 .. x_H``.
+        K: (H, 2, 6) the last iLQR feedback gains on ``z = (x, u_prev)`` (see ``MPCPolicy``).
     """
 
     u0: Array
     U: Array
     cost: Array
     grad_norm: Array
+    X: Array
+    K: Array
+
+
+class MPCPolicy(NamedTuple):
+    """A warm start with feedback: ``u_k = clip(U_k + K_k (z_k - zbar_k))`` rolled out from the
+    actual state, ``zbar_k = (X_k, u_{k-1})`` with ``u_{-1} = p0`` (see ``shift_policy``).
+
+    After the safety filter changed the applied input, the state is off the previous plan's
+    prediction; the feedback corrects the warm start to first order in that deviation, so the
+    few iterations of a closed-loop replan start much nearer the new optimum.
+    """
+
+    U: Array
+    X: Array
+    K: Array
+    p0: Array
 
 
 def straight_lane(v_ref: ArrayLike, y_ref: ArrayLike, horizon: int) -> Reference:
@@ -152,6 +173,13 @@ def shift_warm_start(U: ArrayLike) -> Array:
     u_{H-1})``."""
     U = jnp.asarray(U)
     return jnp.concatenate([U[1:], U[-1:]], axis=0)
+
+
+def shift_policy(sol: MPCSolution) -> MPCPolicy:
+    """The previous solution one MPC step later: every sequence shifted by one (the last entry
+    repeated), ``p0`` the input it planned for the step just taken."""
+    shift = lambda x: jnp.concatenate([x[1:], x[-1:]], axis=0)  # noqa: E731
+    return MPCPolicy(U=shift(sol.U), X=shift(sol.X), K=shift(sol.K), p0=sol.U[0])
 
 
 def rollout(
@@ -238,6 +266,7 @@ def solve_mpc(
     params: BicycleParams = DEFAULT_PARAMS,
     config: MPCConfig = DEFAULT_CONFIG,
     iterations: int | None = None,
+    policy: MPCPolicy | None = None,
 ) -> MPCSolution:
     """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by box-constrained iLQR.
 
@@ -272,6 +301,8 @@ def solve_mpc(
         params: vehicle parameters.
         config: static MPCConfig.
         iterations: static override of ``config.iterations`` (e.g. fewer when warm).
+        policy: optional feedback warm start (``shift_policy`` of the previous solution); the
+            cheaper of it and ``U_warm`` starts the iterations.
 
     Returns:
         MPCSolution; dtype follows ``U_warm``.
@@ -283,7 +314,8 @@ def solve_mpc(
     u_min, u_max = input_box(params, dtype)
     U0 = jnp.clip(U0, u_min, u_max)
     u_prev = jnp.asarray(u_prev, dtype)
-    s0 = jnp.stack([jnp.asarray(c, dtype) for c in state])
+    state = VehicleState(*(jnp.asarray(c, dtype) for c in state))
+    s0 = jnp.stack(state)
     refs = jnp.stack([jnp.broadcast_to(jnp.asarray(r, dtype), (H,)) for r in reference], axis=1)
     c = jnp.ones((H,), dtype).at[-1].set(jnp.asarray(weights.terminal, dtype))
     w = weights
@@ -310,8 +342,8 @@ def solve_mpc(
         _, Xn = lax.scan(lambda s, u: (vehicle(s, u),) * 2, s0, U)
         return jnp.concatenate([s0[None], Xn])
 
-    def forward(U_bar, X_bar, d, K, alpha):
-        P_bar = jnp.concatenate([u_prev[None], U_bar[:-1]])
+    def forward(U_bar, X_bar, d, K, alpha, p_bar0=u_prev):
+        P_bar = jnp.concatenate([p_bar0[None], U_bar[:-1]])
 
         def body(carry, xs):
             s, p = carry
@@ -359,7 +391,7 @@ def solve_mpc(
         return (vs, vp, 0.5 * (Vss + Vss.T), Vsp, 0.5 * (Vpp + Vpp.T)), (d, K)
 
     def iteration(_, carry):
-        U, X, J = carry
+        U, X, J, _ = carry
         A, B = jac(X[:-1], U)  # (H, 4, 4), (H, 4, 2)
         ls_t = track_grad(X[1:], refs, c)  # (H, 4): tracking cost of s_1..s_H
         lss_t = track_hess(X[1:], refs, c)
@@ -372,17 +404,25 @@ def solve_mpc(
         _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P), reverse=True)
         Xs, Us, Js = jax.vmap(lambda a: forward(U, X, d, K, a))(alphas)
         best = jnp.argmin(Js)
-        return Us[best], Xs[best], Js[best]
+        return Us[best], Xs[best], Js[best], K
 
     X0 = rollout_x(U0)
-    U, _, J = lax.fori_loop(0, n_iter, iteration, (U0, X0, total(X0, U0)))
+    J0 = total(X0, U0)
+    K0 = jnp.zeros((H, 2, 6), dtype)
+    if policy is not None:
+        pol = jax.tree.map(lambda x: jnp.asarray(x, dtype), policy)
+        zero_d = jnp.zeros_like(pol.U)
+        X1, U1, J1 = forward(pol.U, pol.X, zero_d, pol.K, jnp.zeros((), dtype), pol.p0)
+        better = J1 < J0
+        U0, X0, J0 = (jnp.where(better, a, b) for a, b in ((U1, U0), (X1, X0), (J1, J0)))
+    U, X, J, K = lax.fori_loop(0, n_iter, iteration, (U0, X0, J0, K0))
 
     def cost(U: Array) -> Array:
         return mpc_cost(U, state, reference, u_prev, weights, params, config)
 
     g = jax.grad(cost)(U)
     residual = U - jnp.clip(U - g, u_min, u_max)
-    return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=jnp.linalg.norm(residual))
+    return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=jnp.linalg.norm(residual), X=X, K=K)
 
 
 _ALPHAS = (1.0, 0.25, 0.0)

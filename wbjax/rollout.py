@@ -8,8 +8,8 @@ Per control step k (time ``t_k = k dt``), from the true AV state and obstacle po
 3. **tracker**: a constant-velocity Kalman filter on the fused position gives the obstacle
    velocity for ``Lf h`` (the same filter, with the same settings, for every method);
 4. **MPC**: every ``replan_every`` steps (10 Hz), ``solve_mpc`` from the true state (heading and
-   speed are odometry; the MPC does not see the obstacle) warm-started from its shifted plan;
-   ``u_nom`` is the plan's current input;
+   speed are odometry; the MPC does not see the obstacle) warm-started from its shifted plan
+   with feedback (``mpc.shift_policy``); ``u_nom`` is the plan's current input;
 5. **filter**: ``none`` passes ``u_nom``; ``point`` solves the one-row CBF-QP at the point
    estimates (GPS reading, fused mean); ``cvar`` samples I AV positions from
    ``N(gps, sigma_gps^2 I)`` and J obstacle positions from the fused Gaussian and solves the
@@ -44,7 +44,14 @@ from wbjax._small import mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
-from wbjax.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights, shift_warm_start, solve_mpc
+from wbjax.mpc import (
+    DEFAULT_CONFIG,
+    MPCConfig,
+    MPCSolution,
+    MPCWeights,
+    shift_policy,
+    solve_mpc,
+)
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
 from wbjax.sensors import Noise, readings_from_noise
 
@@ -174,11 +181,14 @@ class Controller(NamedTuple):
         accel_std: the tracker's white-noise acceleration std, m/s^2 (process noise
             ``q = accel_std^2``); 1 m/s^2 lets the estimate follow a walking or running VRU.
         init_speed_std: the tracker's prior velocity std at first detection, m/s.
+        nominal_fallback: when the filter QP is infeasible, apply ``u_nom`` (the naive
+            fallback) instead of the least-violation action (default False).
     """
 
     mpc_weights: MPCWeights = MPCWeights()
     accel_std: ArrayLike = 1.0
     init_speed_std: ArrayLike = 5.0
+    nominal_fallback: ArrayLike = False
 
 
 DEFAULT_CONTROLLER = Controller()
@@ -252,6 +262,9 @@ class Trajectory(NamedTuple):
 
     state: Array  # (T, 4) the AV state (x, y, psi, v) at the start of each step
     obstacle: Array  # (T, 2) the true obstacle position
+    gps: Array  # (T, 2) the GPS reading
+    readings: Array  # (T, 3, 2) the obstacle readings (lidar, camera, v2x)
+    present: Array  # (T, 3) bool: the reading was delivered (dropout, detect_range)
     fused: Array  # (T, 2) the fused obstacle mean
     velocity: Array  # (T, 2) the tracker's obstacle velocity
     u_nom: Array  # (T, 2)
@@ -329,7 +342,7 @@ def _fuse(code: Array, iters: int, means, covs, weights, mask) -> fusion_lib.Fus
 
 class _Carry(NamedTuple):
     state: VehicleState
-    plan: Array  # (H, 2) the MPC's current plan
+    plan: MPCSolution  # the MPC's current plan (inputs, predicted states, feedback gains)
     u_prev: Array  # (2,) the input applied at the previous step
     tracker: _Tracker
     min_distance: Array
@@ -368,10 +381,14 @@ def simulate(
     weights = controller.mpc_weights
     H = cfg_mpc.horizon
 
-    def plan_mpc(state, U_warm, u_prev, plan_index, iterations):
+    def plan_mpc(state, previous: MPCSolution, u_prev, plan_index):
         ref = reference_window(scenario.reference, plan_index, H)
-        sol = solve_mpc(state, ref, U_warm, u_prev, weights, params, cfg_mpc, iterations)
-        return sol.U
+        policy = shift_policy(previous)
+        sol = solve_mpc(
+            state, ref, policy.U, u_prev, weights, params, cfg_mpc,
+            config.mpc_warm_iterations, policy=policy,
+        )  # fmt: skip
+        return sol
 
     def filt_none(u_nom, gps, fused, v_o, state, u_prev, noise):
         return u_nom, jnp.asarray(True)
@@ -413,24 +430,17 @@ def simulate(
         plan_index = k // timing.replan_every
         replan = k % timing.replan_every == 0
         plan = lax.cond(
-            replan,
-            lambda: plan_mpc(
-                s,
-                shift_warm_start(carry.plan),
-                carry.u_prev,
-                plan_index,
-                config.mpc_warm_iterations,
-            ),
-            lambda: carry.plan,
+            replan, lambda: plan_mpc(s, carry.plan, carry.u_prev, plan_index), lambda: carry.plan
         )
-        u_nom = plan[0]
+        u_nom = plan.u0
 
         u_filt, feasible = lax.switch(
             method.filter, filters, u_nom, readings.gps, fused, tracker.v, s, carry.u_prev, noise
         )
         on = (method.filter > 0) & fused.valid & tracker.ready
-        u_safe = jnp.where(on, u_filt, u_nom)
         feasible = jnp.where(on, feasible, True)
+        naive = ~feasible & jnp.asarray(controller.nominal_fallback, bool)
+        u_safe = jnp.where(on & ~naive, u_filt, u_nom)
         active = on & (jnp.max(jnp.abs(u_safe - u_nom)) > 1e-3)
 
         s_next = bicycle_step(s, u_safe, timing.dt, params, cfg_mpc.substeps)
@@ -456,6 +466,9 @@ def simulate(
             record = Trajectory(
                 state=jnp.stack(s),
                 obstacle=obstacle,
+                gps=readings.gps,
+                readings=readings.obstacle,
+                present=present,
                 fused=fused.mean,
                 velocity=tracker.v,
                 u_nom=u_nom,
@@ -470,7 +483,11 @@ def simulate(
     u0 = jnp.zeros((2,), dtype)
     # The first plan is made at k = 0 from U = 0 with the warm budget (one MPC in the compiled
     # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
-    plan0 = jnp.zeros((H, 2), dtype)
+    z = jnp.zeros((), dtype)
+    plan0 = MPCSolution(
+        u0=u0, U=jnp.zeros((H, 2), dtype), cost=z, grad_norm=z,
+        X=jnp.zeros((H + 1, 4), dtype), K=jnp.zeros((H, 2, 6), dtype),
+    )  # fmt: skip
     zero_i = jnp.zeros((), jnp.int32)
     carry0 = _Carry(
         state=start,

@@ -142,8 +142,8 @@ def paper_scenario(
         suite=suite,
         start=VehicleState(f(0.0), f(0.0), f(0.0), f(v_ref)),
         reference=Reference(x=f(v_ref) * t_ref, y=0.0 * ones, psi=0.0 * ones, v=f(v_ref) * ones),
-        obstacle=obstacle_position(track, t),
-        obstacle_velocity=jnp.broadcast_to(track.vel, (timing.n_steps + 1, 2)),
+        obstacle=obstacle_position(track, t).astype(dtype),
+        obstacle_velocity=jnp.broadcast_to(track.vel, (timing.n_steps + 1, 2)).astype(dtype),
         detect_range=f(detect_range),
         barrier=BarrierParams(*(f(x) for x in barrier)),
     )

@@ -1,0 +1,202 @@
+"""The closed loop: reproducibility, common random numbers, one compilation, the filter's logic.
+
+All tests share one recording config (one compilation of the closed loop for the module) and
+run a handful of float32 runs of the paper's scenarios.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbjax import fusion, mpc, rollout, scenarios, sensors
+from wbjax.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
+
+CFG = rollout.RolloutConfig(record=True)
+BATCH = rollout.batch_simulator(CFG)
+N = 6
+
+
+def _run(scenario, name, keys, controller=rollout.DEFAULT_CONTROLLER):
+    return jax.device_get(BATCH(scenario, rollout.method(name), keys, controller))
+
+
+@pytest.fixture(scope="module")
+def scen2():
+    return scenarios.paper_scenario(2)
+
+
+@pytest.fixture(scope="module")
+def runs(scen2):
+    keys = rollout.run_keys(0, N)
+    return keys, {name: _run(scen2, name, keys) for name in rollout.METHODS}
+
+
+def _assert_tree_equal(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_run_is_bit_reproducible_from_its_key(scen2, runs):
+    """The same keys in the same batch layout give the same runs to the last bit (the layout
+    matters only through XLA's shape-dependent vectorisation of reductions, in the last bits;
+    ``study.evaluate`` fixes it by run index, see test_study). Changing only the other runs
+    of the batch does not change run 3."""
+    keys, out = runs
+    again = _run(scen2, "WB-CVaR-CBF", keys)
+    _assert_tree_equal(out["WB-CVaR-CBF"], again)
+    others = keys.at[jnp.array([0, 1, 2, 4, 5])].set(rollout.run_keys(99, 5))
+    mixed = _run(scen2, "WB-CVaR-CBF", others)
+    _assert_tree_equal(
+        jax.tree.map(lambda x: x[3], out["WB-CVaR-CBF"]), jax.tree.map(lambda x: x[3], mixed)
+    )
+
+
+def test_all_methods_see_identical_noise(runs):
+    """Each method's recorded readings are truth + bias + std * step_noise(key, k): the same
+    standard draws for every method, whatever path its own AV took."""
+    keys, out = runs
+    suite = sensors.preset(2)
+    steps = jnp.arange(CFG.timing.n_steps)
+    for name, (_, tr) in out.items():
+        for r in (0, N - 1):
+            noise = jax.vmap(
+                lambda k, r=r: rollout.step_noise(keys[r], k, CFG.samples, jnp.float32)
+            )(steps)
+            gps = tr.state[r, :, :2] + suite.gps.bias + suite.gps.std * noise.sensors.gps
+            obs = (
+                tr.obstacle[r][:, None]
+                + suite.obstacle.bias
+                + suite.obstacle.std * noise.sensors.obstacle
+            )
+            np.testing.assert_array_equal(tr.gps[r], np.asarray(gps), err_msg=name)
+            # to 1e-5 m, not bitwise: XLA contracts truth + bias + std * z into an FMA
+            np.testing.assert_allclose(tr.readings[r], np.asarray(obs), atol=1e-5, err_msg=name)
+
+
+def test_one_compilation_for_every_method_and_scenario(runs):
+    for k in (1, 3):
+        scen = scenarios.paper_scenario(k, detect_range=12.0)
+        for name in ("CBF", "WB-CVaR-CBF"):
+            _run(scen, name, rollout.run_keys(1, N))
+    assert rollout.n_compiled(CFG) == 1
+
+
+def test_metrics_agree_with_the_trajectory(runs, scen2):
+    _, out = runs
+
+    def final(state, u):
+        s = bicycle_step(VehicleState(*state), u, CFG.timing.dt, DEFAULT_PARAMS)
+        return jnp.stack(s)
+
+    for m, tr in out.values():
+        end = jax.vmap(final)(tr.state[:, -1], tr.u_safe[:, -1])
+        d_end = np.linalg.norm(np.asarray(end)[:, :2] - np.asarray(scen2.obstacle[-1]), axis=1)
+        np.testing.assert_allclose(
+            m.min_distance, np.minimum(tr.distance.min(axis=1), d_end), rtol=1e-6
+        )
+        np.testing.assert_array_equal(m.success, m.min_distance > scenarios.CLEARANCE_SUCCESS)
+        np.testing.assert_array_equal(m.filter_steps, tr.filtered.sum(axis=1))
+        np.testing.assert_array_equal(m.infeasible_steps, (~tr.feasible).sum(axis=1))
+        np.testing.assert_allclose(m.max_decel, np.maximum(-tr.u_safe[..., 0].min(axis=1), 0))
+        np.testing.assert_allclose(m.max_lateral, np.abs(tr.state[..., 1]).max(axis=1))
+
+
+def test_none_never_filters_and_collides(runs):
+    m, tr = runs[1]["none"]
+    assert np.all(m.filter_steps == 0)
+    np.testing.assert_array_equal(tr.u_safe, tr.u_nom)
+    # the MPC alone drives the collision course: the VRU hits the AV
+    assert np.all(~m.success) and np.all(m.min_distance < 1.0)
+
+
+def test_filters_keep_the_clearance(runs):
+    for name in rollout.PAPER_METHODS:
+        m, tr = runs[1][name]
+        assert np.all(m.success), name
+        assert np.all(m.infeasible_steps == 0), name
+        assert np.all(m.active_steps > 0), name
+        box = np.asarray([DEFAULT_PARAMS.a_min, DEFAULT_PARAMS.delta_min])
+        assert np.all(tr.u_safe >= box) and np.all(tr.u_safe[..., 0] <= DEFAULT_PARAMS.a_max)
+
+
+def test_late_detection_gates_the_filter():
+    """With detect_range the readings and the filter start only once the VRU is in range; an
+    infeasible filter then takes the least-violation action, or u_nom with the naive fallback."""
+    scen = scenarios.paper_scenario(2, detect_range=9.0)
+    keys = rollout.run_keys(7, N)
+    m, tr = _run(scen, "WB-CVaR-CBF", keys)
+    in_range = tr.distance <= 9.0
+    np.testing.assert_array_equal(tr.present.any(axis=-1), in_range)
+    np.testing.assert_array_equal(
+        tr.filtered, np.logical_or.accumulate(in_range, axis=1) & in_range
+    )
+    assert np.any(~tr.feasible)  # 9 m at 8 m/s is too late for the 5.8 m margin
+    naive = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=True)
+    m2, tr2 = _run(scen, "WB-CVaR-CBF", keys, naive)
+    first = np.argmax(~tr2.feasible, axis=1)
+    for r in range(N):
+        if np.any(~tr2.feasible[r]):
+            k = first[r]
+            np.testing.assert_array_equal(tr2.u_safe[r, k], tr2.u_nom[r, k])
+            # the same step without the fallback brakes harder than u_nom
+            assert tr.u_safe[r, k, 0] < tr.u_nom[r, k, 0]
+    assert np.mean(m2.success) <= np.mean(m.success)
+
+
+def test_closed_loop_mpc_accuracy(runs, scen2):
+    """At replanning steps, u_nom (2 warm iLQR iterations from the shifted plan with feedback)
+    against the converged MPC from the same state and previous input (40 iterations from U = 0,
+    float32). While the filter leaves the steering alone the warm plan is converged (1e-3).
+    During the avoidance, with the car ~8 m off the lane and the steering overridden, the
+    Gauss-Newton model converges linearly and 2 iterations leave a measured error of up to
+    0.085 m/s^2 (README, "MPC"); the bound 0.1 guards that figure."""
+    _, tr = runs[1]["WB-CVaR-CBF"]
+    H, every = CFG.mpc.horizon, CFG.timing.replan_every
+    ks = np.arange(every, CFG.timing.n_steps, every)
+
+    @jax.jit
+    def converged(state, u_prev, plan):
+        ref = scenarios.reference_window(scen2.reference, plan, H)
+        U0 = jnp.zeros((H, 2), state.dtype)
+        sol = mpc.solve_mpc(
+            VehicleState(*state), ref, U0, u_prev, mpc.MPCWeights(), DEFAULT_PARAMS, CFG.mpc,
+            iterations=40,
+        )  # fmt: skip
+        return sol.u0
+
+    got = tr.u_nom[:, ks]
+    want = jax.vmap(jax.vmap(converged))(
+        tr.state[:, ks], tr.u_safe[:, ks - 1], jnp.broadcast_to(ks // every, got.shape[:2])
+    )
+    err = np.abs(got - np.asarray(want)).max(axis=-1)
+    quiet = np.abs(tr.u_safe[:, ks - 1] - tr.u_nom[:, ks - 1]).max(axis=-1) < 1e-6
+    quiet &= np.abs(tr.state[:, ks, 1]) < 0.5  # on the lane, filter not acting
+    assert quiet.sum() > 10
+    assert err[quiet].max() < 1e-3, err[quiet].max()
+    assert err.max() < 0.1, err.max()
+
+
+def test_rollout_barycenter_is_exact_for_sensor_covariances():
+    """fusion_iters=0 (the rollout's default) equals 10 Newton steps for diagonal covariances."""
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        std = rng.uniform(0.05, 2.0, (3, 2))
+        covs = jnp.asarray(std[:, :, None] ** 2 * np.eye(2))
+        means = jnp.asarray(rng.normal(size=(3, 2)))
+        w = jnp.asarray(rng.dirichlet(np.ones(3)))
+        a = fusion.barycenter(means, covs, w, iters=0)
+        b = fusion.barycenter(means, covs, w, iters=10)
+        np.testing.assert_allclose(a.cov, b.cov, rtol=1e-12)
+        np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12)
+
+
+def test_method_validation():
+    with pytest.raises(ValueError, match="unknown method"):
+        rollout.method("MPC-CBF")
+    with pytest.raises(ValueError, match="weights"):
+        rollout.method("WB-CBF", weights=(0.5, 0.5))
+    with pytest.raises(ValueError, match="eps"):
+        rollout.method("WB-CVaR-CBF", eps=1.0)
+    with pytest.raises(ValueError, match="MPC step"):
+        scenarios.paper_scenario(1, timing=scenarios.Timing(replan_every=3))

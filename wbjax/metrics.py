@@ -1,0 +1,145 @@
+"""Monte Carlo figures: success rate with its Wilson interval, MDP, and the other per-run figures.
+
+Definitions (the paper's, section "Metrics"): a run succeeds when the true centre distance stays
+above 2.8 m for the whole run; ``SR = N_s / N_t``; ``MDP`` is the mean over the successful runs
+of each run's minimum distance. The 95% interval of SR is Wilson's score interval, which, unlike
+the normal approximation, stays inside [0, 1] and is not degenerate at SR = 0 or 1::
+
+    centre = (p + z^2 / 2n) / (1 + z^2 / n),
+    half   = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n),      z = 1.959964.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["Z95", "wilson_interval", "summarize", "SUMMARY_COLUMNS", "PAPER_TABLE", "paper_frame"]
+
+Z95 = 1.959963984540054
+"""The two-sided 95% standard-normal quantile."""
+
+SUMMARY_COLUMNS = (
+    "scenario",
+    "method",
+    "runs",
+    "success_rate",
+    "sr_ci_low",
+    "sr_ci_high",
+    "mdp_m",
+    "mdp_std_m",
+    "infeasible_steps",
+    "infeasible_runs",
+    "min_distance_all_m",
+    "filter_active_steps",
+    "max_decel_mps2",
+    "max_lateral_m",
+    "progress_m",
+)
+"""Columns of :func:`summarize`; the first nine are the contract of ``wbjax reproduce``."""
+
+PAPER_TABLE: dict[tuple[int, str], tuple[float, float]] = {
+    (1, "CBF"): (1.00, 6.15),
+    (1, "WB-CBF"): (0.90, 5.64),
+    (1, "WB-CVaR-CBF"): (1.00, 7.03),
+    (2, "CBF"): (0.67, 6.43),
+    (2, "WB-CBF"): (0.75, 5.07),
+    (2, "WB-CVaR-CBF"): (0.97, 6.93),
+    (3, "CBF"): (0.92, 6.535),
+    (3, "WB-CBF"): (0.90, 5.56),
+    (3, "WB-CVaR-CBF"): (1.00, 7.168),
+}
+"""The paper's results (100 runs per scenario): (scenario, method) -> (SR, MDP in m)."""
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion ``successes / n`` (see the module doc).
+
+    Raises:
+        ValueError: if ``n < 1`` or ``successes`` is outside [0, n].
+    """
+    if n < 1:
+        raise ValueError(f"need at least one run, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must lie in [0, {n}], got {successes}")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _cell(runs: pd.DataFrame) -> dict[str, float]:
+    n = len(runs)
+    ok = runs["success"].to_numpy(bool)
+    s = int(ok.sum())
+    lo, hi = wilson_interval(s, n)
+    d_ok = runs["min_distance"].to_numpy(float)[ok]
+    return {
+        "runs": n,
+        "success_rate": s / n,
+        "sr_ci_low": lo,
+        "sr_ci_high": hi,
+        "mdp_m": float(d_ok.mean()) if s else math.nan,
+        "mdp_std_m": float(d_ok.std(ddof=1)) if s > 1 else math.nan,
+        "infeasible_steps": float(runs["infeasible_steps"].mean()),
+        "infeasible_runs": float((runs["infeasible_steps"] > 0).mean()),
+        "min_distance_all_m": float(runs["min_distance"].mean()),
+        "filter_active_steps": float(runs["active_steps"].mean()),
+        "max_decel_mps2": float(runs["max_decel"].mean()),
+        "max_lateral_m": float(runs["max_lateral"].mean()),
+        "progress_m": float(runs["progress"].mean()),
+    }
+
+
+def summarize(runs: pd.DataFrame, by: Sequence[str] = ("scenario", "method")) -> pd.DataFrame:
+    """One row per group of per-run figures (``wbjax reproduce``'s ``runs.parquet`` layout).
+
+    ``infeasible_steps`` is the mean number of infeasible filter steps per run and
+    ``infeasible_runs`` the fraction of runs with at least one; the ``*_m``/``*_mps2`` figures
+    other than MDP are means over all runs. Groups keep their first-appearance order.
+
+    Raises:
+        ValueError: if a needed column is missing or ``runs`` is empty.
+    """
+    need = {"success", "min_distance", "infeasible_steps", "active_steps", "max_decel"}
+    need |= {"max_lateral", "progress", *by}
+    missing = sorted(need - set(runs.columns))
+    if missing:
+        raise ValueError(f"runs lack the columns {missing}")
+    if runs.empty:
+        raise ValueError("no runs to summarize")
+    rows = []
+    for key, group in runs.groupby(list(by), sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append({**dict(zip(by, key, strict=True)), **_cell(group)})
+    frame = pd.DataFrame(rows)
+    order = [c for c in SUMMARY_COLUMNS if c in frame.columns]
+    return frame[order + [c for c in frame.columns if c not in order]]
+
+
+def paper_frame(summary: pd.DataFrame) -> pd.DataFrame:
+    """``summary`` with the paper's SR and MDP beside ours (NaN where the paper has no entry)."""
+    paper = [
+        PAPER_TABLE.get((int(s), m), (math.nan, math.nan))
+        for s, m in zip(summary["scenario"], summary["method"], strict=True)
+    ]
+    out = summary[
+        [
+            "scenario",
+            "method",
+            "runs",
+            "success_rate",
+            "sr_ci_low",
+            "sr_ci_high",
+            "mdp_m",
+            "infeasible_steps",
+        ]
+    ].copy()
+    out["paper_sr"] = np.array([p[0] for p in paper])
+    out["paper_mdp_m"] = np.array([p[1] for p in paper])
+    return out
