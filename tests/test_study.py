@@ -1,0 +1,113 @@
+"""Studies: chunking and device sharding leave every run unchanged; wbjax reproduce's files.
+
+One compilation of the default (non-recording) closed loop is shared by the module; the sharded
+run is a subprocess with two forced host devices (its own compilation).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from wbjax import cli, metrics, rollout, scenarios, study
+
+REPO = Path(__file__).resolve().parents[1]
+SCEN = scenarios.paper_scenario(2)
+
+
+@pytest.fixture(scope="module")
+def eight_runs():
+    return study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=8, seed=3, chunk_size=4)
+
+
+def test_evaluate_is_reproducible_and_indexes_runs(eight_runs):
+    again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=8, seed=3, chunk_size=4)
+    pd.testing.assert_frame_equal(eight_runs, again, check_exact=True)
+    assert eight_runs["run"].tolist() == list(range(8))
+    # runs 4..7 alone (first_run=4): the same chunk layout, so the same bits
+    tail = study.evaluate(
+        SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=3, chunk_size=4, first_run=4
+    )
+    pd.testing.assert_frame_equal(
+        eight_runs.iloc[4:].reset_index(drop=True), tail, check_exact=True
+    )
+
+
+_SHARDED = """
+import os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+os.environ["JAX_PLATFORMS"] = "cpu"
+import jax
+jax.config.update("jax_enable_x64", True)
+from wbjax import rollout, scenarios, study
+assert jax.local_device_count() == 2, jax.devices()
+runs = study.evaluate(scenarios.paper_scenario(2), rollout.method("WB-CVaR-CBF"), n_runs=8,
+                      seed=3, chunk_size=4)
+runs.to_parquet(sys.argv[1])
+"""
+
+
+def test_two_devices_give_identical_results(eight_runs, tmp_path):
+    out = tmp_path / "sharded.parquet"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _SHARDED, str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    pd.testing.assert_frame_equal(pd.read_parquet(out), eight_runs, check_exact=True)
+
+
+def test_reproduce_cli_writes_the_study(tmp_path):
+    out = tmp_path / "rep"
+    # 4 runs and 6 trajectories: the batch shapes test_rollout and the fixture already compiled
+    argv = ["reproduce", "--runs", "4", "--scenarios", "2", "--methods", "none,WB-CVaR-CBF"]
+    argv += ["--trajectories", "6", "--no-progress", "--out", str(out)]
+    assert cli.main(argv) == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary.columns[:9]) == list(metrics.SUMMARY_COLUMNS[:9])
+    assert summary[["scenario", "method"]].values.tolist() == [[2, "none"], [2, "WB-CVaR-CBF"]]
+    runs = pd.read_parquet(out / "runs.parquet")
+    assert len(runs) == 8 and set(runs["method"]) == {"none", "WB-CVaR-CBF"}
+    # the summary is computed from the per-run file
+    pd.testing.assert_frame_equal(metrics.summarize(runs), summary, check_dtype=False)
+    assert (out / "cells" / "scenario2_WB-CVaR-CBF.parquet").exists()
+    assert (out / "trajectories_scenario2.png").stat().st_size > 10_000
+    meta = json.loads((out / "study.json").read_text())
+    assert meta["spec"]["runs"] == 4 and meta["figures"] == ["trajectories_scenario2.png"]
+    # the same study through the library gives the same runs (same keys, same layout)
+    again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=0)
+    mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
+    pd.testing.assert_frame_equal(mine.reset_index(drop=True), again, check_dtype=False)
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--scenarios", "4"],
+        ["--scenarios", "1,1"],
+        ["--methods", "MPC-CBF"],
+        ["--runs", "0"],
+        ["--detect-range", "-3"],
+    ],
+)
+def test_reproduce_rejects_bad_flags(flags, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["reproduce", *flags])
+    assert exc.value.code == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_study_spec_validation():
+    with pytest.raises(ValueError, match="scenarios"):
+        study.StudySpec(scenarios=(5,))
+    with pytest.raises(ValueError, match="methods"):
+        study.StudySpec(methods=("foo",))
+    with pytest.raises(ValueError, match="record"):
+        study.evaluate(
+            SCEN, rollout.method("CBF"), n_runs=1, config=rollout.RolloutConfig(record=True)
+        )
