@@ -58,11 +58,23 @@ from wbjax.scenarios import paper_scenario
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def _git_commit() -> str:
+    try:
+        here = Path(__file__).resolve().parent
+        run = lambda *a: subprocess.run(a, capture_output=True, text=True, cwd=here, timeout=10)  # noqa: E731
+        commit = run("git", "rev-parse", "--short", "HEAD").stdout.strip()
+        dirty = run("git", "status", "--porcelain", "--", "../wbjax").stdout.strip()
+        return commit + (" (wbjax/ modified)" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 def machine_info() -> dict:
     import casadi
     import osqp
 
     return {
+        "git_commit": _git_commit(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
