@@ -374,6 +374,35 @@ register(
 )
 
 
+# ----------------------------------------------------------------------------- crossval, sil
+
+
+def _lazy(module: str, function: str) -> Callable:
+    """``wbjax.<module>.<function>``, imported when called (keeps ``wbjax --help`` fast)."""
+
+    def call(args):
+        import importlib
+
+        return getattr(importlib.import_module(f"wbjax.{module}"), function)(args)
+
+    return call
+
+
+def _texts(module: str) -> tuple[str, str]:
+    import importlib
+
+    m = importlib.import_module(f"wbjax.{module}")  # these modules import JAX only inside run()
+    return m.HELP, m.DESCRIPTION
+
+
+for _name in ("crossval", "sil"):
+    _help, _description = _texts(_name)
+    register(
+        _name, _lazy(_name, "add_arguments"), _lazy(_name, "run"),
+        help=_help, description=_description,
+    )  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- vehicle path
 
 

@@ -290,7 +290,9 @@ def solve_mpc(
     Near the solution alpha = 1 and the active set settles; the rate is fast linear to
     quadratic (the cost is quadratic, only the dynamics are nonlinear). From U = 0 about 10
     iterations reach IPOPT's answer to ~1e-7; warm-started from the shifted previous solution
-    in closed loop, 2 iterations put u0 within 1e-3 of the converged plan (``test_mpc``).
+    by one step with no disturbance, 2 iterations put u0 within 1e-3 of the converged plan
+    (``test_mpc``). Far from the reference (large residuals, a saturated input) the Gauss-Newton
+    model makes the rate linear, ~0.3-0.5 per iteration (``test_rollout``).
 
     Args:
         state: current VehicleState (scalar leaves).

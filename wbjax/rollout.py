@@ -148,8 +148,11 @@ class RolloutConfig(NamedTuple):
     Attributes:
         timing: run length, control period, MPC replanning period.
         mpc: the MPC's static config (its horizon and step).
-        mpc_warm_iterations: iLQR iterations per replan from the shifted plan (2: u0 within 1e-3
-            of the converged plan on the test states).
+        mpc_warm_iterations: iLQR iterations per replan from the shifted plan with feedback. 2:
+            while the filter leaves the car on its plan, u0 is the converged MPC's to 1e-3; during
+            an evasion (steering overridden, the car ~8 m off the lane) the Gauss-Newton model
+            converges linearly and 2 iterations leave up to ~0.1 m/s^2 in u_nom (15 iterations:
+            1e-4, at 4-5x the cost). The README's "MPC" section has the measurements.
         samples: (I, J), AV-position and obstacle samples of the ``cvar`` filter.
         qp: the CVaR-CBF solver's static options.
         params: vehicle parameters.
