@@ -561,17 +561,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from wbjax.rt.controller import METHODS
 
     parser.add_argument(
-        "--scenario", type=int, required=True, choices=(1, 2, 3), metavar="K", help="1, 2 or 3"
+        "--scenario",
+        type=int,
+        required=True,
+        choices=(1, 2, 3),
+        metavar="K",
+        help="the paper scenario, 1, 2 or 3 (required: no default)",
     )
-    parser.add_argument("--runs", type=int, default=100, metavar="N", help="runs (default 100)")
+    parser.add_argument("--runs", type=int, default=100, metavar="N", help="runs; default: 100")
     parser.add_argument(
-        "--seed", type=int, default=0, metavar="S", help="run r uses fold_in(PRNGKey(S), r)"
+        "--seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="run r uses fold_in(PRNGKey(S), r); default: 0",
     )
     parser.add_argument(
-        "--out", type=Path, default=Path("out/sil"), metavar="DIR", help="default out/sil"
+        "--out",
+        type=Path,
+        default=Path("out/sil"),
+        metavar="DIR",
+        help="output directory; default: out/sil",
     )
-    parser.add_argument("--method", default="WB-CVaR-CBF", choices=METHODS)
-    parser.add_argument("--eps", type=float, default=0.05, help="CVaR risk level (0.05)")
+    parser.add_argument(
+        "--method", default="WB-CVaR-CBF", choices=METHODS, help="the filter; default: WB-CVaR-CBF"
+    )
+    parser.add_argument("--eps", type=float, default=0.05, help="CVaR risk level; default: 0.05")
     parser.add_argument(
         "--transport",
         choices=("process", "inprocess"),
@@ -585,20 +600,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="python-can interface of --transport process (default udp_multicast)",
     )
     parser.add_argument(
-        "--channel", default=None, help="its channel (udp_multicast: the group, 239.74.163.2)"
+        "--channel",
+        default=None,
+        help="its channel; default: for udp_multicast the group 239.74.163.2",
     )
     parser.add_argument(
         "--port", type=int, default=None, help="udp_multicast port (default: a random one)"
     )
     parser.add_argument(
-        "--logs", action="store_true", help="keep the vehicle loop's log of each run (DIR/logs)"
+        "--logs",
+        action="store_true",
+        help="keep the vehicle loop's log of each run in DIR/logs; default: off",
     )
     parser.add_argument(
         "--jax-samples",
         action="store_true",
-        help="give the vehicle the JAX run's CVaR sample normals (needs --transport inprocess)",
+        help="give the vehicle the JAX run's CVaR sample normals (needs --transport inprocess); default: off",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,7 +28,9 @@ REPLAY_DESCRIPTION = (
 
 
 def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, type=Path, help="vehicle.toml")
+    parser.add_argument(
+        "--config", required=True, type=Path, help="the vehicle.toml to run (required: no default)"
+    )
     parser.add_argument(
         "--duration",
         type=float,
@@ -66,13 +68,18 @@ def run_vehicle(args: argparse.Namespace) -> int:
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", type=Path, metavar="LOG", help="a log of `wbjax vehicle --log`")
+    parser.add_argument(
+        "log",
+        type=Path,
+        metavar="LOG",
+        help="a log of `wbjax vehicle --log` (required: no default)",
+    )
     parser.add_argument(
         "--out",
         type=Path,
         default=None,
         metavar="DIR",
-        help="write replay.jsonl and replay_summary.json here",
+        help="write replay.jsonl and replay_summary.json here (default: nothing written)",
     )
 
 
