@@ -369,7 +369,9 @@ def test_mean_fusion_textbook(inputs):
     mean, cov = fuse("mean", means, covs, w)[:2]
     n = len(w)
     np.testing.assert_allclose(mean, means.mean(0), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(cov, covs.sum(0) / n**2, rtol=1e-12)
+    # atol: XLA:CPU flushes subnormal results to zero, and products of the drawn factors can be
+    # subnormal (a hypothesis example had an off-diagonal 1e-309)
+    np.testing.assert_allclose(cov, covs.sum(0) / n**2, rtol=1e-12, atol=1e-300)
 
 
 # ----------------------------------------------------------------------------- masking
