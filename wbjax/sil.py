@@ -615,7 +615,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--jax-samples",
         action="store_true",
-        help="give the vehicle the JAX run's CVaR sample normals (needs --transport inprocess); default: off",
+        help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
+        "inprocess); default: off",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
