@@ -352,3 +352,23 @@ def test_validate_rejects_bad_input_with_a_clear_message(change, message):
     cvar_qp.validate(**good)
     with pytest.raises(ValueError, match=message):
         cvar_qp.validate(**{**good, **change})
+
+
+def test_batched_rule_with_one_pending_member_first():
+    """Regression: member 0 infeasible, the other 39 slack, so the least-violation phase runs on
+    one gathered member in a chunk of ceil(40/16) = 3 slots. The unused slots once duplicated
+    index 0, and the scatter could keep the stale write: the loop never ended. Now it ends and
+    every member equals its one-at-a-time answer (bitwise)."""
+    n, batch = 4, 40
+    A = jnp.tile(jnp.array([[1.0, 0.0]]), (batch, n, 1))
+    b = jnp.full((batch, n), 100.0).at[0].set(-100.0)  # a - 100 >= 0: infeasible in the box
+    u_nom = jnp.zeros((batch, 2))
+    lo, hi = jnp.array([-6.0, -0.5]), jnp.array([3.0, 0.5])
+    batched = jax.jit(jax.vmap(lambda A, b, u: cvar_qp.solve(A, b, u, 0.25, lo, hi)))(A, b, u_nom)
+    one = jax.jit(lambda A, b, u: cvar_qp.solve(A, b, u, 0.25, lo, hi))
+    assert not bool(batched.feasible[0]) and bool(jnp.all(batched.feasible[1:]))
+    assert float(batched.u[0, 0]) == 3.0  # the most acceleration: least violation
+    for i in (0, 1, batch - 1):
+        ref = one(A[i], b[i], u_nom[i])
+        np.testing.assert_array_equal(batched.u[i], ref.u)
+        assert bool(batched.feasible[i]) == bool(ref.feasible)

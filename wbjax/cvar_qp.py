@@ -528,18 +528,20 @@ def _compacted(phase, prob, state, pending, options: SolverOptions, batch: int):
 
     def run_chunk(carry):
         state, pending = carry
-        idx = jnp.nonzero(pending, size=chunk, fill_value=0)[0]
-        real = jnp.arange(chunk) < jnp.sum(pending)
-        sub_prob = jax.tree.map(lambda x: x[idx], prob)
-        sub_state = jax.tree.map(lambda x: x[idx], state)
+        # Unused slots point past the end (index `batch`): gathers clamp them to a real member
+        # (solved and thrown away), scatters drop them. A fill index inside the batch would
+        # duplicate it, and a scatter with duplicate indices may keep either write: the member
+        # could stay pending forever (seen: a hang with many infeasible steps).
+        idx = jnp.nonzero(pending, size=chunk, fill_value=batch)[0]
+        sub_prob = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), prob)
+        sub_state = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), state)
         sub_state = jax.vmap(lambda p, s: phase(p, s, options))(sub_prob, sub_state)
 
         def put(full, sub):
-            keep = real.reshape((chunk,) + (1,) * (full.ndim - 1))
-            return full.at[idx].set(jnp.where(keep, sub, full[idx]))
+            return full.at[idx].set(sub, mode="drop")
 
         state = jax.tree.map(put, state, sub_state)
-        pending = pending.at[idx].set(pending[idx] & ~real)
+        pending = pending.at[idx].set(False, mode="drop")
         return state, pending
 
     state, _ = jax.lax.while_loop(more, run_chunk, (state, pending))
