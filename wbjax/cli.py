@@ -366,7 +366,7 @@ register(
         "Run the paper's closed-loop Monte Carlo study with N runs per cell: MPC nominal "
         "control, the three safety filters and the MPC alone, on the three sensing scenarios, "
         "all methods on the same noise draws. Writes DIR/summary.csv (one row per cell: "
-        "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95%% Wilson), mdp_m, "
+        "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95% Wilson), mdp_m, "
         "mdp_std_m, infeasible_steps, ...), DIR/runs.parquet (per-run figures), DIR/cells/ "
         "(each cell as it finishes), DIR/study.json and DIR/trajectories_scenario{K}.png, and "
         "prints our table beside the paper's."
