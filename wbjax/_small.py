@@ -8,10 +8,11 @@ of 2x2 to 6x6 operands to a per-instance matrix-multiply call, about 20x slower 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 Array = jax.Array
 
-__all__ = ["mm", "mv", "mtm", "mtv"]
+__all__ = ["mm", "mv", "mtm", "mtv", "inv2"]
 
 
 def mm(a: Array, b: Array) -> Array:
@@ -32,3 +33,9 @@ def mtm(a: Array, b: Array) -> Array:
 def mtv(a: Array, x: Array) -> Array:
     """``a.T @ x`` for 2-D ``a`` (k, m) and ``x`` (k,)."""
     return sum(a[k, :] * x[k] for k in range(a.shape[0]))
+
+
+def inv2(m: Array) -> Array:
+    """Inverse of a 2x2 matrix by the adjugate formula."""
+    adj = jnp.array([[m[1, 1], -m[0, 1]], [-m[1, 0], m[0, 0]]])
+    return adj / (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0])

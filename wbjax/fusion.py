@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wbjax._small import inv2
 from wbjax.rt.fusion import DEFAULT_ITERS, FALLBACK_VARIANCE, validate_inputs
 
 __all__ = [
@@ -117,8 +118,7 @@ def sqrtm(m: jax.Array) -> jax.Array:
 def _inv(m: jax.Array) -> jax.Array:
     """Inverse of a (d, d) matrix; the adjugate formula for d == 2."""
     if m.shape[-1] == 2:
-        adj = jnp.array([[m[1, 1], -m[0, 1]], [-m[1, 0], m[0, 0]]])
-        return adj / (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0])
+        return inv2(m)
     return jnp.linalg.inv(m)
 
 

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.typing import ArrayLike
 
+from wbjax._small import inv2
 from wbjax._small import mm as _mm
 from wbjax._small import mtm as _mtm
 from wbjax._small import mtv as _mtv
@@ -58,6 +59,7 @@ __all__ = [
     "MPCSolution",
     "MPCPolicy",
     "shift_policy",
+    "cross_track_error",
     "straight_lane",
     "shift_warm_start",
     "rollout",
@@ -175,6 +177,12 @@ def shift_warm_start(U: ArrayLike) -> Array:
     return jnp.concatenate([U[1:], U[-1:]], axis=0)
 
 
+def cross_track_error(x: Array, y: Array, x_ref: Array, y_ref: Array, psi_ref: Array) -> Array:
+    """``e_y = -sin(psi_ref) (x - x_ref) + cos(psi_ref) (y - y_ref)``: signed offset from the
+    reference point, left of the reference heading positive."""
+    return -jnp.sin(psi_ref) * (x - x_ref) + jnp.cos(psi_ref) * (y - y_ref)
+
+
 def shift_policy(sol: MPCSolution) -> MPCPolicy:
     """The previous solution one MPC step later: every sequence shifted by one (the last entry
     repeated), ``p0`` the input it planned for the step just taken."""
@@ -206,8 +214,7 @@ def mpc_cost(
     """J(U) of the module docstring (scalar)."""
     w = weights
     xs = rollout(state, U, config.dt, params, config.substeps)
-    sin_r, cos_r = jnp.sin(reference.psi), jnp.cos(reference.psi)
-    e_y = -sin_r * (xs.x - reference.x) + cos_r * (xs.y - reference.y)
+    e_y = cross_track_error(xs.x, xs.y, reference.x, reference.y, reference.psi)
     track = (
         w.q_y * e_y**2 + w.q_psi * (xs.psi - reference.psi) ** 2 + w.q_v * (xs.v - reference.v) ** 2
     )
@@ -249,9 +256,7 @@ def _box_qp2(P: Array, q: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
 def _gains(Quu: Array, Quz: Array, free: Array) -> Array:
     """Feedback ``K`` (2, nz) of the clamped stage QP: ``-Quu_FF^-1 Quz_F`` on the free rows."""
     both = free[0] & free[1]
-    det = Quu[0, 0] * Quu[1, 1] - Quu[0, 1] * Quu[1, 0]
-    inv = jnp.stack([jnp.stack([Quu[1, 1], -Quu[0, 1]]), jnp.stack([-Quu[1, 0], Quu[0, 0]])])
-    K_both = -_mm(inv / det, Quz)
+    K_both = -_mm(inv2(Quu), Quz)
     K_one = -Quz / jnp.diag(Quu)[:, None]  # row i alone free
     K = jnp.where(both, K_both, jnp.where(free[:, None], K_one, 0.0))
     return K
@@ -331,7 +336,7 @@ def solve_mpc(
         return jnp.stack(integrate(VehicleState(*s), u, config.dt, params, config.substeps))
 
     def track(s: Array, r: Array, ck: Array) -> Array:
-        e_y = -jnp.sin(r[2]) * (s[0] - r[0]) + jnp.cos(r[2]) * (s[1] - r[1])
+        e_y = cross_track_error(s[0], s[1], r[0], r[1], r[2])
         return ck * (w.q_y * e_y**2 + w.q_psi * (s[2] - r[2]) ** 2 + w.q_v * (s[3] - r[3]) ** 2)
 
     def total(X: Array, U: Array) -> Array:

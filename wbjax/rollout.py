@@ -40,7 +40,7 @@ from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
 from wbjax import fusion as fusion_lib
-from wbjax._small import mm, mv
+from wbjax._small import inv2, mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
@@ -49,6 +49,7 @@ from wbjax.mpc import (
     MPCConfig,
     MPCSolution,
     MPCWeights,
+    cross_track_error,
     shift_policy,
     solve_mpc,
 )
@@ -288,11 +289,6 @@ class _Tracker(NamedTuple):
     ready: Array  # bool: initialised at a first detection
 
 
-def _inv2(m: Array) -> Array:
-    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    return jnp.stack([jnp.stack([m[1, 1], -m[0, 1]]), jnp.stack([-m[1, 0], m[0, 0]])]) / det
-
-
 def _tracker_init(dtype) -> _Tracker:
     z, Z = jnp.zeros((2,), dtype), jnp.zeros((2, 2), dtype)
     return _Tracker(z, z, Z, Z, Z, jnp.asarray(False))
@@ -313,7 +309,7 @@ def _tracker_step(
     Ppv = tr.Ppv + dt * tr.Pvv + q * dt**2 / 2 * eye
     Pvv = tr.Pvv + q * dt * eye
     p = tr.p + dt * tr.v
-    S_inv = _inv2(Ppp + R)
+    S_inv = inv2(Ppp + R)
     Kp, Kv = mm(Ppp, S_inv), mm(Ppv.T, S_inv)
     nu = z - p
     upd = _Tracker(
@@ -337,9 +333,12 @@ def _fusion_rule(name: str, iters: int) -> Callable:
     return fusion_lib.FUSIONS[name]
 
 
-def _fuse(code: Array, iters: int, means, covs, weights, mask) -> fusion_lib.FusionResult:
-    """The method's fusion rule (``lax.switch`` on an unbatched code: only that rule runs)."""
-    branches = [functools.partial(fusion_lib.fuse, _fusion_rule(n, iters)) for n in FUSIONS]
+def _fuse(code: Array, wb: fusion_lib.FusionResult, means, covs, weights, mask):
+    """The method's fusion rule (``lax.switch`` on an unbatched code: only that rule runs);
+    ``wb`` is the barycenter, already computed for the tracker."""
+    branches = [
+        (lambda *_: wb) if n == "wb" else functools.partial(fusion_lib.fuse, n) for n in FUSIONS
+    ]
     return lax.switch(code, branches, means, covs, weights, mask)
 
 
@@ -361,7 +360,7 @@ def _cross_track(state: VehicleState, reference, plan_index: Array) -> Array:
     xr, yr, pr = (
         jax.lax.dynamic_index_in_dim(r, plan_index, keepdims=False) for r in reference[:3]
     )
-    return -jnp.sin(pr) * (state.x - xr) + jnp.cos(pr) * (state.y - yr)
+    return cross_track_error(state.x, state.y, xr, yr, pr)
 
 
 def simulate(
@@ -425,9 +424,9 @@ def simulate(
         readings = readings_from_noise(noise.sensors, suite, pos, obstacle)
         present = readings.present & (distance <= scenario.detect_range)
         args = (readings.obstacle, readings.obstacle_cov, method.weights, present)
-        fused = _fuse(method.fusion, config.fusion_iters, *args)
         # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
         wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
+        fused = _fuse(method.fusion, wb, *args)
         tracker = _tracker_step(carry.tracker, wb.mean, wb.cov, wb.valid, timing.dt, controller)
 
         plan_index = k // timing.replan_every
