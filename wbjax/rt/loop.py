@@ -337,19 +337,20 @@ class VehicleLoop:
             "encode_send_ms": 1e3 * encode_send,
             "cycle_ms": 1e3 * (time.perf_counter() - w0),
         }
-        self._write(
-            {
-                "type": "cycle",
-                "k": self.k,
-                "inputs": inputs.to_dict(),
-                "record": None if record is None else record.to_dict(),
-                "controller_error": error,
-                "sent": msgs.message_to_dict(sent),
-                "fault": fault,
-                "overrun": overrun,
-                "timings_ms": self.last_timings,
-            }
-        )
+        if self._log is not None:  # (the record is built only when it is written)
+            self._write(
+                {
+                    "type": "cycle",
+                    "k": self.k,
+                    "inputs": inputs.to_dict(),
+                    "record": None if record is None else record.to_dict(),
+                    "controller_error": error,
+                    "sent": msgs.message_to_dict(sent),
+                    "fault": fault,
+                    "overrun": overrun,
+                    "timings_ms": self.last_timings,
+                }
+            )
         self.k += 1
         return None if fault else sent
 

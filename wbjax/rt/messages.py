@@ -15,7 +15,7 @@ sensor name. The stamp's freshness is the controller's business (it knows the ti
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
 __all__ = [
@@ -261,7 +261,7 @@ _TYPES = {c.__name__: c for c in (Detection, GnssFix, VehicleFeedback, Command)}
 
 def message_to_dict(msg) -> dict[str, Any]:
     """``{"type": <class name>, **fields}`` (JSON-ready; floats round-trip exactly via repr)."""
-    d = asdict(msg)
+    d = {f.name: getattr(msg, f.name) for f in fields(msg)}  # (flat fields: no deep copy)
     for k, v in d.items():
         if isinstance(v, tuple):
             d[k] = [list(r) if isinstance(r, tuple) else r for r in v]
