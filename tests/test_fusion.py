@@ -451,6 +451,32 @@ def test_rt_twin_equals_jax(name, n, d):
             np.testing.assert_allclose(got.cov, want.cov, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("aniso", [False, True])
+def test_rt_float_path_equals_jax_and_the_numpy_iteration(aniso):
+    """rt's Python-float path for d = 2 (taken when ``S_0`` is already at the rounding floor: the
+    paper's isotropic readings, whose roots commute) equals the JAX path to 1e-10 and rt's own
+    numpy iteration to 1e-13; a non-commuting problem falls through to the numpy iteration."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        means = 10.0 * rng.normal(size=(3, 2))
+        covs = np.array([np.eye(2) * s * s for s in rng.uniform(0.1, 2.0, 3)])
+        if aniso:  # sensors 0 and 2 elongated along different axes: their roots do not commute
+            covs[0, 0, 1] = covs[0, 1, 0] = 0.5 * np.sqrt(covs[0, 0, 0] * covs[0, 1, 1])
+            covs[2, 0, 0] *= 4.0
+        w = rng.dirichlet(np.ones(3))
+        for mask in (None, np.array([True, False, True])):
+            fast = R._barycenter_at_start_2d(means, covs, w, mask)
+            assert (fast is None) == aniso
+            got = R.barycenter(means, covs, w, mask)
+            want = fuse("wb", means, covs, w, mask)
+            np.testing.assert_allclose(got.mean, want.mean, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(got.cov, want.cov, rtol=1e-10, atol=1e-12)
+            act = R._active(means, covs, w, mask)[0]
+            ref = R._solve_cov(act[1], act[2], "newton", R.DEFAULT_ITERS["newton"])
+            np.testing.assert_allclose(got.cov, ref, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(got.mean, act[2] @ act[0], rtol=1e-13, atol=1e-15)
+
+
 @pytest.mark.parametrize(("n", "d"), SHAPES)
 def test_rt_fixed_point_method_equals_jax(n, d):
     means, covs, w = problem(2, n, d)

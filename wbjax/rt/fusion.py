@@ -17,6 +17,7 @@ is the fallback ``N(0, FALLBACK_VARIANCE * I)``; :func:`fuse` also returns the f
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -38,6 +39,9 @@ __all__ = [
 
 DEFAULT_ITERS = {"newton": 10, "fixed_point": 50}
 """Default :func:`barycenter` step counts by method (why: :func:`wbjax.fusion.barycenter`)."""
+
+_TINY64 = float(np.finfo(np.float64).tiny)
+_EPS64 = float(np.finfo(np.float64).eps)
 
 FALLBACK_VARIANCE = 1.0e6
 """Per-axis variance (m^2) of the all-masked fallback ``N(0, 1e6 I)``: std 1 km, "unknown"."""
@@ -109,6 +113,20 @@ def _inv(m: np.ndarray) -> np.ndarray:
         adj = np.stack([np.stack([e, -b], -1), np.stack([-c, a], -1)], -2)
         return adj / (a * e - b * c)[..., None, None]
     return np.linalg.inv(m)
+
+
+def _float64_2d(means, covs, weights) -> bool:
+    """float64 arrays of d = 2 (the inputs of :func:`_barycenter_at_start_2d`)."""
+    return (
+        isinstance(means, np.ndarray)
+        and isinstance(covs, np.ndarray)
+        and isinstance(weights, np.ndarray)
+        and means.dtype == covs.dtype == weights.dtype == np.float64
+        and means.ndim == 2
+        and means.shape[1] == 2
+        and covs.shape == (means.shape[0], 2, 2)
+        and weights.shape == (means.shape[0],)
+    )
 
 
 def _sym(m: np.ndarray) -> np.ndarray:
@@ -225,6 +243,62 @@ def _solve_cov(covs, w, method: str, iters: int) -> np.ndarray:
     return cov
 
 
+def _sqrt2(a: float, b: float, e: float) -> tuple[float, float, float]:
+    """:func:`_sqrtm` of the symmetric 2x2 ``[[a, b], [b, e]]`` in floats: (a, b, e) of the root."""
+    s = math.sqrt(max(a * e - b * b, 0.0))
+    t = math.sqrt(max(a + e + 2.0 * s, _TINY64))
+    return (a + s) / t, b / t, (e + s) / t
+
+
+def _mul2(p: tuple, q: tuple) -> tuple[float, float, float, float]:
+    """2x2 product of row-major (p00, p01, p10, p11) tuples (symmetric ones as (a, b, b, e))."""
+    return (
+        p[0] * q[0] + p[1] * q[2],
+        p[0] * q[1] + p[1] * q[3],
+        p[2] * q[0] + p[3] * q[2],
+        p[2] * q[1] + p[3] * q[3],
+    )
+
+
+def _barycenter_at_start_2d(means, covs, weights, mask) -> Gaussian | None:
+    """:func:`barycenter` in Python floats for float64 d = 2 inputs, when its start
+    ``S_0 = (sum_s w_s C_s^1/2)^2`` already meets the rounding-floor test (one residual
+    evaluation; the paper's isotropic readings, whose roots commute); else None.
+
+    The same formulas as the numpy path (Cayley-Hamilton roots, ``F(S_0)``, ``_converged``), so
+    the same result to rounding; saves the numpy calls' overhead on 2x2 arrays.
+    """
+    ml, cl, wl = means.tolist(), covs.tolist(), weights.tolist()
+    on = range(len(wl)) if mask is None else [i for i, x in enumerate(mask) if x]
+    if not on:
+        return None
+    total = 0.0
+    for i in on:
+        total += wl[i]
+    w = [wl[i] / total for i in on]
+    cs = [(cl[i][0][0], 0.5 * (cl[i][0][1] + cl[i][1][0]), cl[i][1][1]) for i in on]
+    mean = [0.0, 0.0]
+    root = [0.0, 0.0, 0.0]
+    for wi, i, c in zip(w, on, cs, strict=True):
+        mean[0] += wi * ml[i][0]
+        mean[1] += wi * ml[i][1]
+        r = _sqrt2(*c)
+        root = [root[0] + wi * r[0], root[1] + wi * r[1], root[2] + wi * r[2]]
+    ra, rb, re = root
+    cov = _mul2((ra, rb, rb, re), (ra, rb, rb, re))
+    sa, sb, se = _sqrt2(cov[0], 0.5 * (cov[1] + cov[2]), cov[3])
+    half = (sa, sb, sb, se)
+    h = [0.0, 0.0, 0.0, 0.0]
+    for wi, (a, b, e) in zip(w, cs, strict=True):
+        m = _mul2(_mul2(half, (a, b, b, e)), half)
+        x = _sqrt2(m[0], 0.5 * (m[1] + m[2]), m[3])
+        h = [h[0] + wi * x[0], h[1] + wi * x[1], h[2] + wi * x[1], h[3] + wi * x[2]]
+    f2 = sum((ci - hi) ** 2 for ci, hi in zip(cov, h, strict=True))
+    if f2 > (32.0 * _EPS64) ** 2 * sum(ci * ci for ci in cov):
+        return None
+    return Gaussian(np.array(mean), np.array([[cov[0], cov[1]], [cov[2], cov[3]]]))
+
+
 def barycenter(
     means, covs, weights, mask=None, *, method: str = "newton", iters: int | None = None
 ) -> Gaussian:
@@ -235,12 +309,16 @@ def barycenter(
     ``S <- S^-1/2 (sum_s w_s (S^1/2 C_s S^1/2)^1/2)^2 S^-1/2``) from
     ``S_0 = (sum_s w_s C_s^1/2)^2``, as :func:`wbjax.fusion.barycenter`. Unlike the JAX path it
     stops early once ``|F(S)| <= 32 eps |S|`` (the rounding floor), so ``iters`` is an upper
-    bound: the paper's isotropic inputs take one residual evaluation. Results agree with the JAX
-    path to rounding.
+    bound: the paper's isotropic inputs take one residual evaluation (in Python floats for
+    float64 d = 2, :func:`_barycenter_at_start_2d`). Results agree with the JAX path to rounding.
     """
     if method not in DEFAULT_ITERS:
         raise ValueError(f"method must be one of {sorted(DEFAULT_ITERS)}, got {method!r}")
     iters = DEFAULT_ITERS[method] if iters is None else int(iters)
+    if iters >= 1 and _float64_2d(means, covs, weights):
+        fast = _barycenter_at_start_2d(means, covs, weights, mask)
+        if fast is not None:
+            return fast
     act, d, dtype = _active(means, covs, weights, mask)
     if act is None:
         return _fallback(d, dtype)
