@@ -15,6 +15,7 @@ from wbjax.dynamics import VehicleState as JState
 from wbjax.reference.mpc import solve_mpc_ipopt
 from wbjax.rt import mpc
 from wbjax.rt.dynamics import DEFAULT_PARAMS as P
+from wbjax.rt.dynamics import VehicleState, bicycle_step
 
 CFG = mpc.MPCConfig()
 W = mpc.MPCWeights()
@@ -147,3 +148,80 @@ def test_warm_iteration_cap_is_close_to_the_converged_plan():
         assert capped.iters <= 2
         full = mpc.MPC().solve(nxt, REF, sol.u0, U_init=mpc.shift_warm_start(sol.U))
         assert np.abs(capped.u0 - full.u0).max() < 1e-2, (capped.u0, full.u0)
+
+
+def _horizon_cases(rng, n: int):
+    """States and in-box inputs, every fourth braking to a stop within the horizon and every
+    eighth stopping mid-horizon (the stopping steps of the rollout)."""
+    for case in range(n):
+        s = np.array([rng.normal(), rng.normal(), 0.3 * rng.normal(), rng.uniform(0.0, 12.0)])
+        U = rng.uniform(LO, HI, (H, 2))
+        if case % 4 == 0:
+            s[3], U[:, 0] = rng.uniform(0.0, 1.0), P.a_min
+        if case % 8 == 1:
+            s[3], U[3:6, 0] = 1.5, P.a_min
+        yield s, U
+
+
+@pytest.mark.parametrize("substeps", [1, 2, 3])
+def test_vectorised_trajectory_equals_the_scalar_rollout(substeps):
+    """The solver's rollout (scalar heading/speed recursion, vectorised stages, prefix sums)
+    against the scalar RK4 ``rollout``: 1e-12 absolute (rounding of sums over 10 steps of
+    ~1 m; measured ~1e-14)."""
+    for s, U in _horizon_cases(np.random.default_rng(substeps), 40):
+        X, st = mpc._trajectory(tuple(s), U, CFG.dt, P.wheelbase, substeps)
+        np.testing.assert_allclose(X, mpc.rollout(s, U, CFG.dt, P, substeps), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(st.stops, st.tau < CFG.dt)
+
+
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_prefix_sum_sensitivities_equal_the_recursion(substeps):
+    """``d x_k / d u`` by prefix sums against ``G_{k+1} = A_k G_k + B_k E_k`` on the closed-form
+    Jacobians (themselves tested against forward mode above): 1e-13 (rounding)."""
+    for s, U in _horizon_cases(np.random.default_rng(10 + substeps), 40):
+        X, st = mpc._trajectory(tuple(s), U, CFG.dt, P.wheelbase, substeps)
+        A, B = mpc._jacobians(X[:-1], U, CFG.dt, P.wheelbase, substeps)
+        Gs = np.zeros((H + 1, 4, 2 * H))
+        for k in range(H):
+            Gs[k + 1] = A[k] @ Gs[k]
+            Gs[k + 1][:, 2 * k : 2 * k + 2] += B[k]
+        G = mpc._sensitivities(mpc._partials(st, P.wheelbase, substeps), H)
+        np.testing.assert_allclose(G.reshape(H + 1, 4, 2 * H), Gs, rtol=0, atol=1e-13)
+
+
+def test_predict_equals_bicycle_step():
+    """``predict`` (the rollout's scalar step) against ``rt.dynamics.bicycle_step``, braking to a
+    stop and inputs outside the box included: 1e-12."""
+    rng = np.random.default_rng(4)
+    for case in range(30):
+        s = VehicleState(rng.normal(), rng.normal(), 0.3 * rng.normal(), rng.uniform(0, 12))
+        u = rng.uniform(2 * LO, 2 * HI)
+        if case % 5 == 0:
+            s, u = s._replace(v=0.2), np.array([-5.0, 0.1])
+        dt = rng.uniform(0.01, 0.1)
+        got = mpc.predict(s, u, dt, P, CFG.substeps)
+        np.testing.assert_allclose(got, bicycle_step(s, u, dt, P), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("max_iter", [2, None])
+def test_split_solve_equals_the_whole_solve(max_iter):
+    """``begin`` / ``advance(1)`` / ``advance`` / ``result`` (the controller's replan begun a
+    step early) computes the same iterates as ``solve``: equal exactly, warm capped and cold."""
+    states, u_prev = _cases(10, seed=5)
+    for s, up in zip(states, u_prev, strict=True):
+        whole, split = mpc.MPC(), mpc.MPC()
+        for m in (whole, split):
+            m.solve(s + np.array([-1.0, 0.3, 0.05, 0.5]), REF, up)  # a previous plan to warm from
+        want = whole.solve(s, REF, up, max_iter=max_iter)
+        p = split.begin(s, REF, up, max_iter=max_iter)
+        split.advance(p, 1)
+        assert p.it == 1 and p.model is None  # the next model is the second part's
+        got = split.result(split.advance(p))
+        np.testing.assert_array_equal(got.U, want.U)
+        assert (got.iters, got.converged, got.cost, got.grad_norm) == (
+            want.iters,
+            want.converged,
+            want.cost,
+            want.grad_norm,
+        )
+        np.testing.assert_array_equal(split.U_prev, whole.U_prev)

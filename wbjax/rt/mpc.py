@@ -34,9 +34,16 @@ A fixed point is a KKT point of the box-constrained NLP (the gradient is exact),
 IPOPT's up to the stopping tolerance (tested: first input to 1e-3 and better). Why not the
 control-limited DDP the brief suggests: the same Gauss-Newton model, but the dense 2H x 2H
 system (40 x 40) is cheaper in numpy than H Python-level Riccati steps, and the active set is
-handled exactly as in the JAX solver. Rollouts are scalar Python (``math``), the Jacobians one
-vectorised numpy pass over the horizon. The no-reverse stop is in the rollout (the JAX path's
-cost); its Jacobian holds the stopping time fixed (a Gauss-Newton approximation, exact elsewhere).
+handled exactly as in the JAX solver. The solver's rollout (:func:`_trajectory`) runs the scalar
+heading/speed recursion (RK4 integrates both exactly) and then every RK4 stage of the horizon in
+one vectorised pass, which also gives the step Jacobians (:func:`_partials`); the state
+sensitivities ``d x_k / d u_j`` are prefix sums over the steps (:func:`_sensitivities`), not an
+H-step matrix recursion. :func:`rollout` (scalar Python) stays the reference. The no-reverse
+stop is in the rollout (the JAX path's cost); its Jacobian holds the stopping time fixed (a
+Gauss-Newton approximation, exact elsewhere).
+
+A solve can be split over calls (:meth:`MPC.begin`, :meth:`MPC.advance`, :meth:`MPC.result`)
+with the same iterates: the controller begins a replan one step early (``rt.controller``).
 
 :class:`MPCConfig` and :class:`MPCWeights` repeat ``wbjax.mpc``'s fields and defaults (a test
 checks they are equal), so that this module imports no JAX.
@@ -44,6 +51,7 @@ checks they are equal), so that this module imports no JAX.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import NamedTuple
@@ -58,10 +66,12 @@ __all__ = [
     "DEFAULT_WEIGHTS",
     "MPC",
     "MPCConfig",
+    "MPCProgress",
     "MPCSolution",
     "MPCWeights",
     "Reference",
     "mpc_cost",
+    "predict",
     "rollout",
     "shift_warm_start",
     "solve_mpc",
@@ -178,6 +188,21 @@ def _step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) 
     return (x, y, psi, 0.0 if stops else v)
 
 
+def predict(
+    state: ArrayLike,
+    u: ArrayLike,
+    dt: float,
+    params: BicycleParams = DEFAULT_PARAMS,
+    substeps: int = SUBSTEPS,
+) -> tuple[float, float, float, float]:
+    """The state ``(x, y, psi, v)`` after ``dt`` s under the held input ``u`` (clipped to the
+    box): ``rt.dynamics.bicycle_step`` in floats (the rollout's step; equal to rounding)."""
+    a = min(max(float(u[0]), params.a_min), params.a_max)
+    d = min(max(float(u[1]), params.delta_min), params.delta_max)
+    s = tuple(float(x) for x in state)
+    return _step(s, a, d, float(dt), 1.0 / params.wheelbase, substeps)
+
+
 def rollout(
     state: ArrayLike, U: ArrayLike, dt: float, params: BicycleParams, substeps: int
 ) -> np.ndarray:
@@ -195,12 +220,174 @@ _RK4_C = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0  # stage weights
 _RK4_E = np.array([0.0, 0.5, 0.5, 1.0])  # stage time offsets (in h)
 _RK4_N = np.array([0.0, 0.0, 0.25, 0.5])  # the h^2 coefficient of the stages' heading
 
+# rows 0-1 of a step's partials T (x and y by z = (psi_k, v_k, a_k, delta_k)) from the stage
+# sums S[a, b] (a: V sin P, V cos P, sin P, cos P; b: 1, w qv, w qa, Q, qv), flattened a * 5 + b;
+# the delta columns are then scaled by d w / d delta
+_T_FROM_S = np.zeros((20, 8))
+for _col, _terms in enumerate(
+    [
+        [(0, 0, -1.0)],
+        [(3, 0, 1.0), (0, 1, -1.0)],
+        [(3, 4, 1.0), (0, 2, -1.0)],
+        [(0, 3, -1.0)],
+        [(1, 0, 1.0)],
+        [(2, 0, 1.0), (1, 1, 1.0)],
+        [(2, 4, 1.0), (1, 2, 1.0)],
+        [(1, 3, 1.0)],
+    ]
+):
+    for _a, _b, _s in _terms:
+        _T_FROM_S[_a * 5 + _b, _col] = _s
+
 
 @functools.lru_cache(maxsize=8)
 def _rk4_grid(substeps: int):
-    """Per (substep, stage) column: substep index, time offset, weight, h^2 coefficient."""
+    """Per (substep, stage) column: weight c and the constants g1, g2 of the stage's time
+    ``qv = h g1`` and heading coefficient ``qa = h^2 g2`` (h the sub-step)."""
     ks = np.repeat(np.arange(substeps, dtype=float), 4)
-    return ks, np.tile(_RK4_E, substeps), np.tile(_RK4_C, substeps), np.tile(_RK4_N, substeps)
+    e = np.tile(_RK4_E, substeps)
+    return np.tile(_RK4_C, substeps), ks + e, ks * (0.5 * ks + e) + np.tile(_RK4_N, substeps)
+
+
+class _Stages(NamedTuple):
+    """A rollout's per-step values (H,) and RK4 stage values (H, 4 substeps); see
+    :func:`_trajectory`. ``w`` is (H, 1); V the stage speed, Q = v qv + a qa."""
+
+    a: np.ndarray
+    v: np.ndarray
+    tau: np.ndarray
+    stops: np.ndarray
+    tn: np.ndarray
+    w: np.ndarray
+    hs: np.ndarray
+    qv: np.ndarray
+    qa: np.ndarray
+    Q: np.ndarray
+    V: np.ndarray
+    cP: np.ndarray
+    sP: np.ndarray
+
+
+def _stage_values(psi, v, U, tau, stops, tn, wheelbase: float, substeps: int) -> _Stages:
+    """Every RK4 stage of every step from the steps' start heading and speed (H,), vectorised:
+    ``V = v + a qv``, ``P = psi + w (v qv + a qa)``, ``qv = h g1``, ``qa = h^2 g2``."""
+    c, g1, g2 = _rk4_grid(substeps)
+    a = U[:, 0]
+    hs = tau / substeps
+    h = hs[:, None]
+    qv = h * g1
+    qa = (h * h) * g2
+    w = (tn / wheelbase)[:, None]
+    av, vv = a[:, None], v[:, None]
+    V = vv + av * qv
+    Q = vv * qv + av * qa
+    P = psi[:, None] + w * Q
+    return _Stages(a, v, tau, stops, tn, w, hs, qv, qa, Q, V, np.cos(P), np.sin(P))
+
+
+def _trajectory(state, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
+    """:func:`rollout`'s states ``x_0 .. x_H`` (H + 1, 4) and its :class:`_Stages`, vectorised.
+
+    RK4 integrates speed and heading exactly (both polynomial in time within a step), so they
+    follow the scalar recursion ``psi_{k+1} = psi_k + w_k (v_k tau_k + a_k tau_k^2 / 2)``,
+    ``v_{k+1} = v_k + a_k tau_k`` (0 after a stop, ``tau_k`` the time to it, else dt); the
+    positions are then prefix sums over the steps of ``h sum_stages c V (cos P, sin P)``. Equal
+    to :func:`rollout` to rounding (tested).
+    """
+    x0, y0, psi, v = state
+    tn = np.tan(U[:, 1])
+    inv_l = 1.0 / wheelbase
+    n = U.shape[0]
+    psis, vs, taus, stops = [psi], [v], [dt] * n, [False] * n
+    for k, (a, t) in enumerate(zip(U[:, 0].tolist(), tn.tolist(), strict=True)):
+        tau = dt
+        if a < 0.0:
+            t_s = -v / a
+            if t_s < dt:
+                stops[k], tau = True, max(t_s, 0.0)
+                taus[k] = tau
+        psi += t * inv_l * (v * tau + 0.5 * a * tau * tau)
+        v = 0.0 if stops[k] else v + a * tau
+        psis.append(psi)
+        vs.append(v)
+    X = np.empty((n + 1, 4))
+    X[:, 2] = psis
+    X[:, 3] = vs
+    st = _stage_values(
+        X[:-1, 2], X[:-1, 3], U, np.array(taus), np.array(stops), tn, wheelbase, substeps
+    )
+    c = _rk4_grid(substeps)[0]
+    X[0, :2] = x0, y0
+    X[1:, 0] = (st.V * st.cP) @ c * st.hs
+    X[1:, 1] = (st.V * st.sP) @ c * st.hs
+    X[:, :2] = np.cumsum(X[:, :2], axis=0)
+    return X, st
+
+
+def _stages_at(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
+    """:class:`_Stages` of the steps from states X (H, 4) (each step's own start), U (H, 2)."""
+    a, v = U[:, 0], X[:, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_s = np.where(a < 0, -v / np.where(a < 0, a, -1.0), np.inf)
+    stops = t_s < dt
+    tau = np.where(stops, np.maximum(t_s, 0.0), dt)
+    return _stage_values(X[:, 2], v, U, tau, stops, np.tan(U[:, 1]), wheelbase, substeps)
+
+
+class _Partials(NamedTuple):
+    """A step's partial derivatives (each (H,)): ``T[i][j] = d x_{k+1, i} / d z_j`` for the
+    position rows i = x, y (``xy`` (H, 8), row-major) and the heading row
+    ``psi_{k+1} = psi_k + T21 v_k + T22 a_k + T23 delta_k``; the speed row is
+    ``v_{k+1} = (1 - stop) (v_k + tau a_k)``. z = (psi_k, v_k, a_k, delta_k)."""
+
+    xy: np.ndarray
+    T21: np.ndarray
+    T22: np.ndarray
+    T23: np.ndarray
+    keep: np.ndarray  # 1 - stop
+    tau: np.ndarray
+
+
+def _partials(st: _Stages, wheelbase: float, substeps: int) -> _Partials:
+    """The step partials of :class:`_Partials` in closed form.
+
+    ``x_{k+1} = x_k + sum c h V cos P`` (y with sin), V and P as in :func:`_stage_values`,
+    differentiated term by term in z: one einsum over the stages gives the sums S[a, b] of
+    ``c h base_a mult_b`` (base: V sin P, V cos P, sin P, cos P; mult: 1, w qv, w qa, Q, qv),
+    from which ``_T_FROM_S`` picks the entries; d w / d delta = (1 + tan^2 delta) / L. A
+    stopping step integrates over the fixed ``tau`` and zeroes the speed row.
+    """
+    c = _rk4_grid(substeps)[0]
+    w, tau, tn = st.w[:, 0], st.tau, st.tn
+    dw = (1.0 + tn * tn) / wheelbase
+    base = np.stack([st.V * st.sP, st.V * st.cP, st.sP, st.cP])
+    mult = np.stack([np.ones_like(st.Q), st.w * st.qv, st.w * st.qa, st.Q, st.qv])
+    S = np.einsum("ank,bnk,k->nab", base, mult, c) * st.hs[:, None, None]
+    xy = S.reshape(-1, 20) @ _T_FROM_S
+    xy[:, 3] *= dw
+    xy[:, 7] *= dw
+    keep = 1.0 - st.stops
+    return _Partials(
+        xy, w * tau, 0.5 * w * tau * tau, dw * (st.v * tau + 0.5 * st.a * tau * tau), keep, tau
+    )
+
+
+def _ab(p: _Partials) -> tuple[np.ndarray, np.ndarray]:
+    """``A_k`` (H, 4, 4) and ``B_k`` (H, 4, 2) from the step partials."""
+    n = p.tau.shape[0]
+    T = np.zeros((n, 4, 4))
+    T[:, :2, :] = p.xy.reshape(n, 2, 4)
+    T[:, 2, 0] = 1.0
+    T[:, 2, 1] = p.T21
+    T[:, 2, 2] = p.T22
+    T[:, 2, 3] = p.T23
+    T[:, 3, 1] = p.keep
+    T[:, 3, 2] = p.keep * p.tau
+    A = np.zeros((n, 4, 4))
+    A[:, 0, 0] = 1.0
+    A[:, 1, 1] = 1.0
+    A[:, :, 2:] = T[:, :, :2]
+    return A, T[:, :, 2:]
 
 
 def _jacobians(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
@@ -208,59 +395,59 @@ def _jacobians(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, subste
 
     Within a step the speed is affine in time and the yaw rate ``v w`` (``w = tan(delta) / L``)
     too, so RK4 integrates speed and heading exactly, and every RK4 stage of every sub-step has
-    ``V = v + a r``, ``P = psi + w (v q_v + a q_a)`` with constants ``r, q_v, q_a`` of the stage
-    and ``h = tau / substeps``. Then ``x_{k+1} = x_k + sum c h V cos P`` (y with sin) is
-    differentiated term by term with respect to z = (psi_k, v_k, a_k, delta_k): one vectorised
-    pass over (H, substeps * 4) with a single einsum, equal to the forward-mode
-    :func:`_jacobians_rk4` to rounding (tested), about 3x cheaper. A stopping step integrates
-    over the fixed ``tau`` and zeroes the speed row, as there.
+    ``V = v + a qv``, ``P = psi + w (v qv + a qa)`` with constants ``qv, qa`` of the stage and
+    ``h = tau / substeps`` (:func:`_stage_values`); :func:`_partials` differentiates
+    ``x_{k+1} = x_k + sum c h V cos P`` (y with sin) term by term. Equal to the forward-mode
+    :func:`_jacobians_rk4` to rounding (tested), about 3x cheaper.
     """
-    n = U.shape[0]
-    a, d = U[:, 0], U[:, 1]
-    psi, v = X[:, 2], X[:, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_s = np.where(a < 0, -v / np.where(a < 0, a, -1.0), np.inf)
-    stops = t_s < dt
-    tau = np.where(stops, np.maximum(t_s, 0.0), dt)
-    hs = tau / substeps
-    h = hs[:, None]
-    ks, e, c, nn = _rk4_grid(substeps)
-    ts = ks * h  # sub-step start times
-    qv = ts + e * h  # stage time: V = v + a qv
-    qa = ts * (0.5 * ts + e * h) + nn * h * h
-    tn = np.tan(d)
-    w = (tn / wheelbase)[:, None]
-    dw = (1.0 + tn * tn) / wheelbase
-    av, vv = a[:, None], v[:, None]
-    V = vv + av * qv
-    Q = vv * qv + av * qa
-    P = psi[:, None] + w * Q
-    cP, sP = np.cos(P), np.sin(P)
-    base = np.stack([V * sP, V * cP, sP, cP])
-    mult = np.stack([np.ones_like(Q), w * qv, w * qa, Q, qv])
-    S = np.einsum("ank,bnk,k->nab", base, mult, c) * hs[:, None, None]
-    T = np.empty((n, 4, 4))
-    T[:, 0, 0] = -S[:, 0, 0]
-    T[:, 0, 1] = S[:, 3, 0] - S[:, 0, 1]
-    T[:, 0, 2] = S[:, 3, 4] - S[:, 0, 2]
-    T[:, 0, 3] = -S[:, 0, 3] * dw
-    T[:, 1, 0] = S[:, 1, 0]
-    T[:, 1, 1] = S[:, 2, 0] + S[:, 1, 1]
-    T[:, 1, 2] = S[:, 2, 4] + S[:, 1, 2]
-    T[:, 1, 3] = S[:, 1, 3] * dw
-    T[:, 2, 0] = 1.0
-    T[:, 2, 1] = w[:, 0] * tau
-    T[:, 2, 2] = 0.5 * w[:, 0] * tau * tau
-    T[:, 2, 3] = dw * (v * tau + 0.5 * a * tau * tau)
-    T[:, 3, 0] = 0.0
-    T[:, 3, 1] = np.where(stops, 0.0, 1.0)
-    T[:, 3, 2] = np.where(stops, 0.0, tau)
-    T[:, 3, 3] = 0.0
-    A = np.zeros((n, 4, 4))
-    A[:, 0, 0] = 1.0
-    A[:, 1, 1] = 1.0
-    A[:, :, 2:] = T[:, :, :2]
-    return A, T[:, :, 2:]
+    return _ab(_partials(_stages_at(X, U, dt, wheelbase, substeps), wheelbase, substeps))
+
+
+@functools.lru_cache(maxsize=8)
+def _lower(horizon: int) -> np.ndarray:
+    """``L[k, j] = 1`` for k > j, (H + 1, H): state k depends on input j."""
+    return np.tril(np.ones((horizon + 1, horizon)), -1)
+
+
+def _prefix(W: np.ndarray) -> np.ndarray:
+    """``out[k] = sum_{i < k} W[i]``, (H + 1, H) from W (H, H)."""
+    out = np.empty((W.shape[0] + 1, W.shape[1]))
+    out[0] = 0.0
+    np.cumsum(W, axis=0, out=out[1:])
+    return out
+
+
+def _sensitivities(p: _Partials, horizon: int) -> np.ndarray:
+    """``G[k, i, j, m] = d x_{k,i} / d u_{j,m}``, (H + 1, 4, H, 2), by prefix sums.
+
+    The step's structure (position rows, the heading and speed rows of :class:`_Partials`)
+    turns ``G_{k+1} = A_k G_k + B_k E_k`` into closed forms over ``L[k, j] = [k > j]``:
+    ``dv_k/da_j = tau_j prod_{j <= i < k} keep_i``; ``dpsi_k/da_j = L T22_j + sum_{i<k} T21_i
+    dv_i/da_j``, ``dpsi_k/ddelta_j = L T23_j``; ``dx_k/du_j = L T02|T03_j + sum_{i<k} (T00_i
+    dpsi_i/du_j + T01_i dv_i/du_j)`` and y alike. Equal to the recursion to rounding (tested).
+    """
+    H = horizon
+    L = _lower(H)
+    if p.keep.all():
+        reach = L
+    else:  # prod_{j <= i < k} keep_i: no stop among the steps j .. k - 1
+        stops_before = np.concatenate([[0.0], np.cumsum(1.0 - p.keep)])
+        reach = L * (stops_before[:, None] == stops_before[None, :H])
+    G = np.zeros((H + 1, 4, H, 2))
+    gv = reach * p.tau
+    gpa = L * p.T22 + _prefix(p.T21[:, None] * gv[:H])
+    gpd = L * p.T23
+    G[:, 3, :, 0] = gv
+    G[:, 2, :, 0] = gpa
+    G[:, 2, :, 1] = gpd
+    T = p.xy
+    for i in (0, 1):
+        o = 4 * i
+        G[:, i, :, 0] = L * T[:, o + 2] + _prefix(
+            T[:, o, None] * gpa[:H] + T[:, o + 1, None] * gv[:H]
+        )
+        G[:, i, :, 1] = L * T[:, o + 3] + _prefix(T[:, o, None] * gpd[:H])
+    return G
 
 
 def _jacobians_rk4(X: np.ndarray, U: np.ndarray, dt: float, wheelbase: float, substeps: int):
@@ -355,6 +542,8 @@ def _second_order(X, U, p, dt: float, wheelbase: float, substeps: int) -> np.nda
 def _newton_or_gn(full, gn, free, g):
     """The free block's step: Newton (``full``) where its block is positive definite, else the
     Gauss-Newton model (always positive definite)."""
+    if full is None and free.all():
+        return np.linalg.solve(gn, g)
     ix = np.ix_(free, free)
     if full is not None:
         try:
@@ -389,6 +578,20 @@ def _input_residual_matrix(weights: MPCWeights, horizon: int) -> tuple[np.ndarra
     E[2 * H, 0] = ss[0]
     E[2 * H + 1, 1] = ss[1]
     return D, E
+
+
+def _tracking_rows(psi_ref: np.ndarray, weights: MPCWeights) -> np.ndarray:
+    """The tracking residuals' rows C (H, 3, 4), weights included: ``res_k = C_k (x_{k+1} -
+    r_k)`` with ``e_y = -sin(psi_ref) (x - x_ref) + cos(psi_ref) (y - y_ref)``."""
+    H = psi_ref.shape[0]
+    c = np.ones(H)
+    c[-1] = weights.terminal
+    sq = np.sqrt(c)[:, None] * np.sqrt([weights.q_y, weights.q_psi, weights.q_v])
+    C = np.zeros((H, 3, 4))
+    C[:, 0, 0], C[:, 0, 1] = -np.sin(psi_ref), np.cos(psi_ref)
+    C[:, 1, 2] = 1.0
+    C[:, 2, 3] = 1.0
+    return sq[:, :, None] * C
 
 
 def _tracking(X: np.ndarray, reference: Reference, weights: MPCWeights):
@@ -430,6 +633,39 @@ def mpc_cost(
 # ----------------------------------------------------------------------------- solver
 
 
+@dataclasses.dataclass
+class MPCProgress:
+    """A solve under way (:meth:`MPC.begin`); :meth:`MPC.advance` updates it in place.
+
+    Attributes:
+      state, target, u_prev: the problem (the target as :meth:`MPC._target` rows).
+      cap: iteration cap; capped_mode: a cap given by the caller (no model at the last iterate).
+      u: the current iterate, flat (2H,); cost: J(u) (None before the first model).
+      traj: the trajectory at u (from the line search), reused by the model.
+      model: (gradient, Gauss-Newton Hessian, exact Hessian or None) at u; None until evaluated.
+      it: iterations (steps) taken; done, converged, capped: the stop and its reason.
+    """
+
+    state: tuple
+    target: tuple
+    u_prev: np.ndarray
+    cap: int
+    capped_mode: bool
+    u: np.ndarray
+    cost: float | None = None
+    traj: tuple | None = None
+    model: tuple | None = None
+    it: int = 0
+    use_full: bool = False  # Gauss-Newton first; Newton once its rate is slow
+    pg_old: float = np.inf
+    step_size: float = np.inf
+    u_last: np.ndarray | None = None
+    g_last: np.ndarray | None = None
+    done: bool = False
+    converged: bool = False
+    capped: bool = False
+
+
 class MPC:
     """The nominal MPC, set up once (weights, vehicle, config), warm-started across calls.
 
@@ -459,44 +695,55 @@ class MPC:
         self._HD = 2.0 * self._D.T @ self._D
         self._lo = np.tile([params.a_min, params.delta_min], H)
         self._hi = np.tile([params.a_max, params.delta_max], H)
+        self._target_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.U_prev: np.ndarray | None = None
 
     def reset(self) -> None:
         self.U_prev = None
 
-    def _cost(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray):
-        """(J(u), the states) at the flat inputs u (2H,)."""
-        cfg = self.config
-        X = rollout(state, u.reshape(-1, 2), cfg.dt, self.params, cfg.substeps)
-        res, _ = _tracking(X, ref, self.weights)
-        r_u = self._D @ u - self._E @ u_prev
-        return float(np.sum(res * res) + r_u @ r_u), X
+    def _target(self, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
+        """The reference as states R (H, 4) and the weighted tracking rows C (H, 3, 4), with
+        residuals ``res_k = C_k (x_{k+1} - R_k)``; cached for the last reference seen."""
+        H = self.config.horizon
+        R = np.column_stack([np.broadcast_to(np.asarray(r, float), (H,)) for r in reference])
+        cached = self._target_cache
+        if cached is None or not np.array_equal(cached[0], R):
+            cached = self._target_cache = (R, _tracking_rows(R[:, 2], self.weights))
+        return cached
 
-    def _model(self, u: np.ndarray, state, ref: Reference, u_prev: np.ndarray, X=None, full=False):
-        """Cost, exact gradient and Gauss-Newton Hessian at the flat inputs u (2H,)."""
+    def _cost(self, u: np.ndarray, state, target, u_prev: np.ndarray):
+        """(J(u), the trajectory ``(X, stages)``) at the flat inputs u (2H,)."""
+        cfg = self.config
+        traj = _trajectory(state, u.reshape(-1, 2), cfg.dt, self.params.wheelbase, cfg.substeps)
+        R, C = target
+        res = np.einsum("kri,ki->kr", C, traj[0][1:] - R).ravel()
+        r_u = self._D @ u - self._E @ u_prev
+        return float(res @ res + r_u @ r_u), traj
+
+    def _model(self, u: np.ndarray, state, target, u_prev: np.ndarray, traj=None, full=False):
+        """Cost, exact gradient and Gauss-Newton Hessian at the flat inputs u (2H,); with
+        ``full``, also the exact Hessian (``None`` otherwise). ``traj``: the trajectory at u
+        from :meth:`_cost` (the accepted line-search trial), reused."""
         cfg, H = self.config, self.config.horizon
         U = u.reshape(H, 2)
-        if X is None:
-            X = rollout(state, U, cfg.dt, self.params, cfg.substeps)
-        A, B = _jacobians(X[:-1], U, cfg.dt, self.params.wheelbase, cfg.substeps)
-        res, C = _tracking(X, ref, self.weights)
-        Jt = np.empty((H, 3, 2 * H))
-        Gs = np.empty((H + 1, 4, 2 * H))  # Gs[k] = d x_k / d u
-        Gs[0] = 0.0
-        for k in range(H):
-            Gs[k + 1] = A[k] @ Gs[k]
-            Gs[k + 1][:, 2 * k : 2 * k + 2] += B[k]
-            Jt[k] = C[k] @ Gs[k + 1]
-        Jt = Jt.reshape(3 * H, 2 * H)
+        if traj is None:
+            traj = _trajectory(state, U, cfg.dt, self.params.wheelbase, cfg.substeps)
+        X, st = traj
+        R, C = target
+        parts = _partials(st, self.params.wheelbase, cfg.substeps)
+        G = _sensitivities(parts, H)  # (H + 1, 4, H, 2): d x_k / d u
+        res = np.einsum("kri,ki->kr", C, X[1:] - R)
+        Jt = np.einsum("kri,kijm->krjm", C, G[1:]).reshape(3 * H, 2 * H)
         rt = res.ravel()
         r_u = self._D @ u - self._E @ u_prev
         cost = float(rt @ rt + r_u @ r_u)
         g = 2.0 * (Jt.T @ rt + self._D.T @ r_u)
-        hess = 2.0 * Jt.T @ Jt + self._HD
+        hess = 2.0 * (Jt.T @ Jt) + self._HD
         if not full:
             return cost, g, hess, None
         # costates p_{k+1} = dJ/dx_{k+1} (total), then the second-order dynamics term
         # sum_k Z_k^T (p_{k+1} . d2f/dz2) Z_k over z = (psi_k, v_k, a_k, delta_k)
+        A, _ = _ab(parts)
         direct = 2.0 * np.einsum("kij,ki->kj", C, res)  # (H, 4)
         p = np.empty((H, 4))
         p[-1] = direct[-1]
@@ -504,11 +751,111 @@ class MPC:
             p[k] = direct[k] + A[k + 1].T @ p[k + 1]
         M = _second_order(X[:-1], U, p, cfg.dt, self.params.wheelbase, cfg.substeps)
         Z = np.zeros((H, 4, 2 * H))
-        Z[:, :2] = Gs[:-1, 2:]
+        Z[:, :2] = G[:-1, 2:].reshape(H, 2, 2 * H)
         Z[np.arange(H), 2, 2 * np.arange(H)] = 1.0
         Z[np.arange(H), 3, 2 * np.arange(H) + 1] = 1.0
         second = np.einsum("kia,kij,kjb->ab", Z, M, Z)
         return cost, g, hess, hess + 0.5 * (second + second.T)
+
+    def begin(
+        self,
+        state: ArrayLike,
+        reference: Reference,
+        u_prev: ArrayLike,
+        U_init: ArrayLike | None = None,
+        max_iter: int | None = None,
+    ) -> MPCProgress:
+        """Start a solve (no work yet): :meth:`advance` iterates it, :meth:`result` ends it.
+
+        ``solve(...)`` is ``result(advance(begin(...)))``; splitting the iterations over several
+        calls (the controller's planning ahead) computes exactly the same iterates.
+        """
+        H = self.config.horizon
+        if U_init is not None:
+            U0 = np.asarray(U_init, dtype=float).reshape(H, 2)
+        elif self.U_prev is not None:
+            U0 = shift_warm_start(self.U_prev)
+        else:
+            U0 = np.zeros((H, 2))
+        return MPCProgress(
+            state=tuple(float(x) for x in state),
+            target=self._target(reference),
+            u_prev=np.asarray(u_prev, dtype=float),
+            cap=self.max_iter if max_iter is None else int(max_iter),
+            capped_mode=max_iter is not None,
+            u=np.minimum(np.maximum(U0.ravel(), self._lo), self._hi),
+        )
+
+    def advance(self, p: MPCProgress, iterations: int | None = None) -> MPCProgress:
+        """Run up to ``iterations`` more iterations of ``p`` (None: to the end), in place.
+
+        An iteration is the model at the current iterate (deferred from the step that reached
+        it; then the convergence tests) followed by one projected step with its line search.
+        """
+        done = 0
+        while not p.done and (iterations is None or done < iterations):
+            self._iteration(p)
+            done += 1
+        return p
+
+    def _iteration(self, p: MPCProgress) -> None:
+        lo, hi = self._lo, self._hi
+        if p.model is None:
+            p.cost, g, hess, full = self._model(
+                p.u, p.state, p.target, p.u_prev, p.traj, p.use_full
+            )
+            p.model = (g, hess, full)
+            if p.it > 0:  # after a step: switch to Newton if Gauss-Newton is slow; converged?
+                pg = np.max(np.abs(p.u - np.minimum(np.maximum(p.u - g, lo), hi)))
+                if self.exact_hessian and not p.use_full and pg > 0.1 * p.pg_old:
+                    p.use_full = True
+                    full = self._model(p.u, p.state, p.target, p.u_prev, p.traj, True)[3]
+                    p.model = (g, hess, full)
+                p.pg_old = pg
+                if pg <= self.tol or p.step_size <= 1e-12:
+                    p.converged = p.done = True
+                    return
+        if p.it >= p.cap:
+            p.done = True
+            return
+        p.it += 1
+        g, hess, full = p.model
+        u = p.u
+        near = 1e-9 * (hi - lo)
+        active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
+        free = ~active
+        d = g / np.maximum(np.diag(hess), 1e-12)
+        if free.any():
+            d[free] = _newton_or_gn(full, hess, free, g)
+        alpha = 1.0
+        for _ in range(30):
+            trial = np.minimum(np.maximum(u - alpha * d, lo), hi)
+            du = u - trial
+            decrease = alpha * (g[free] @ d[free]) + g[active] @ du[active]
+            c_trial, traj = self._cost(trial, p.state, p.target, p.u_prev)
+            if c_trial <= p.cost - 1e-4 * decrease:
+                break
+            alpha *= 0.5
+        else:
+            p.converged = p.done = True  # no descent left at rounding level
+            return
+        p.u_last, p.u, p.cost, p.traj = u, trial, c_trial, traj
+        p.step_size = float(np.max(np.abs(du)))
+        p.g_last, p.model = g, None  # the model at the new iterate: the next iteration's start
+        if p.it == p.cap and p.capped_mode:  # no model at the last iterate (report only)
+            p.capped = p.done = True
+
+    def result(self, p: MPCProgress) -> MPCSolution:
+        """The :class:`MPCSolution` of a finished solve (or of one stopped early: then the last
+        iterate, ``grad_norm`` that of the iterate before); it warm-starts the next
+        :meth:`begin`."""
+        H = self.config.horizon
+        lo, hi = self._lo, self._hi
+        U = p.u.reshape(H, 2)
+        self.U_prev = U
+        at, g = (p.u_last, p.g_last) if p.model is None else (p.u, p.model[0])
+        grad_norm = float(np.linalg.norm(at - np.minimum(np.maximum(at - g, lo), hi)))
+        return MPCSolution(U[0].copy(), U, p.cost, grad_norm, p.it, p.converged)
 
     def solve(
         self,
@@ -530,63 +877,7 @@ class MPC:
             last iterate (saves a Jacobian pass; ``converged`` False, ``grad_norm`` that of the
             previous iterate). Default ``self.max_iter``, with the model evaluated throughout.
         """
-        H = self.config.horizon
-        ref = Reference(*(np.broadcast_to(np.asarray(r, float), (H,)) for r in reference))
-        u_prev = np.asarray(u_prev, dtype=float)
-        state = tuple(float(s) for s in state)
-        if U_init is not None:
-            U0 = np.asarray(U_init, dtype=float).reshape(H, 2)
-        elif self.U_prev is not None:
-            U0 = shift_warm_start(self.U_prev)
-        else:
-            U0 = np.zeros((H, 2))
-        u = np.clip(U0.ravel(), self._lo, self._hi)
-        lo, hi = self._lo, self._hi
-        near = 1e-9 * (hi - lo)
-        cap = self.max_iter if max_iter is None else int(max_iter)
-        converged, it, capped = False, 0, False
-        use_full = False  # Gauss-Newton first; Newton once its rate is slow (large residuals)
-        cost, g, hess, full = self._model(u, state, ref, u_prev)
-        pg_old = np.inf
-        while it < cap:
-            it += 1
-            active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
-            free = ~active
-            d = g / np.maximum(np.diag(hess), 1e-12)
-            if free.any():
-                d[free] = _newton_or_gn(full, hess, free, g)
-            step_ok = False
-            alpha = 1.0
-            for _ in range(30):
-                trial = np.clip(u - alpha * d, lo, hi)
-                du = u - trial
-                decrease = alpha * (g[free] @ d[free]) + g[active] @ du[active]
-                c_trial, X_trial = self._cost(trial, state, ref, u_prev)
-                if c_trial <= cost - 1e-4 * decrease:
-                    step_ok = True
-                    break
-                alpha *= 0.5
-            if not step_ok:
-                converged = True  # no descent left at rounding level
-                break
-            u_last, u = u, trial
-            if it == cap and max_iter is not None:  # no model at the last iterate (report only)
-                cost, capped = c_trial, True
-                break
-            cost, g, hess, full = self._model(u, state, ref, u_prev, X_trial, use_full)
-            pg = np.max(np.abs(u - np.clip(u - g, lo, hi)))
-            if self.exact_hessian and not use_full and pg > 0.1 * pg_old:
-                use_full = True
-                full = self._model(u, state, ref, u_prev, X_trial, True)[3]
-            pg_old = pg
-            if pg <= self.tol or np.max(np.abs(du)) <= 1e-12:
-                converged = True
-                break
-        U = u.reshape(H, 2)
-        self.U_prev = U
-        at = u_last if capped else u  # g is the gradient at `at`
-        grad_norm = float(np.linalg.norm(at - np.clip(at - g, lo, hi)))
-        return MPCSolution(U[0].copy(), U, cost, grad_norm, it, converged)
+        return self.result(self.advance(self.begin(state, reference, u_prev, U_init, max_iter)))
 
 
 def solve_mpc(
