@@ -20,6 +20,7 @@ from wbjax.rt.controller import (
     track_update,
 )
 from wbjax.rt.cvar_qp import solve
+from wbjax.rt.dynamics import VehicleState, bicycle_step
 from wbjax.rt.messages import (
     Detection,
     GnssFix,
@@ -28,6 +29,7 @@ from wbjax.rt.messages import (
     reject_reason,
     validate,
 )
+from wbjax.rt.mpc import MPC, shift_warm_start, straight_lane
 
 
 def _inputs(world: World, sensors=("lidar", "camera", "v2x")) -> StepInputs:
@@ -225,6 +227,107 @@ def test_avoids_the_crossing_vru_in_closed_loop():
         w.advance([cmd.accel, cmd.steer])
         dmin = min(dmin, w.distance())
     assert dmin > 2.8, dmin  # the paper's success criterion
+
+
+def _closed_loop(ctl: Controller, world: World, steps: int, on_step=None):
+    """``steps`` steps of 0.05 s with the commands applied; ``on_step(k, inputs, cmd)`` after
+    each."""
+    steer = 0.0
+    for k in range(steps):
+        inputs = StepInputs(world.t, world.detections(), world.gnss(), world.feedback(steer))
+        cmd = ctl.step(inputs)
+        if on_step is not None:
+            on_step(k, inputs, cmd)
+        steer = cmd.steer
+        world.advance([cmd.accel, cmd.steer])
+
+
+def _measured(inputs: StepInputs) -> VehicleState:
+    return VehicleState(*inputs.gnss.position, inputs.feedback.heading, inputs.feedback.speed)
+
+
+def test_plan_ahead_is_the_replan_from_the_predicted_state():
+    """At 20 Hz every warm replan (k = 2, 4, ...) finishes the solve begun at step k - 1, and its
+    plan is the whole warm solve posed there from the predicted state
+    ``bicycle_step(measured state, command, t_r - t)`` with ``u_prev`` the command, by an
+    independent MPC from the same warm start: equal to 1e-9 (``rt.dynamics.bicycle_step`` and the
+    controller's float ``predict`` agree to rounding, ~1e-15; the split solve itself is exact,
+    ``test_rt_mpc.py``)."""
+    ctl = Controller()
+    ref = straight_lane(ctl.config.v_ref, ctl.config.y_ref, ctl.config.mpc.horizon)
+    posed, checked = {}, []
+
+    def on_step(k, inputs, cmd):
+        rec = ctl.last
+        assert rec.mpc_planned_ahead == (k >= 2 and k % 2 == 0), k
+        assert (rec.mpc_iters > 0) == (k % 2 == 0), k  # replans at 10 Hz
+        if k in posed:
+            x_pred, u_prev, warm = posed.pop(k)
+            want = MPC().solve(x_pred, ref, u_prev, U_init=warm, max_iter=2)
+            np.testing.assert_allclose(ctl.state.plan, want.U, rtol=0, atol=1e-9)
+            checked.append(k)
+        assert (ctl.ahead is not None) == (k % 2 == 1), k
+        if ctl.ahead is not None:
+            t_r = ctl.state.plan_time + ctl.config.mpc.dt
+            assert abs(ctl.ahead.time - t_r) < 1e-12
+            x_pred = bicycle_step(_measured(inputs), [cmd.accel, cmd.steer], t_r - inputs.time)
+            warm = shift_warm_start(ctl.state.plan)
+            posed[k + 1] = (np.asarray(x_pred), np.array([cmd.accel, cmd.steer]), warm)
+
+    _closed_loop(ctl, World(seed=3), 40, on_step)
+    assert checked == list(range(2, 40, 2))
+
+
+def test_without_plan_ahead_the_replan_uses_the_measured_state():
+    """``mpc_plan_ahead = False``: each replan is the warm solve from the step's own measured
+    state (the controller before planning ahead), exactly."""
+    ctl = Controller(ControllerConfig(mpc_plan_ahead=False))
+    ref = straight_lane(ctl.config.v_ref, ctl.config.y_ref, ctl.config.mpc.horizon)
+    twin = MPC()
+
+    def on_step(k, inputs, cmd):
+        assert ctl.ahead is None and not ctl.last.mpc_planned_ahead
+        if k % 2 == 0:
+            u_prev = np.asarray(u_before[0])
+            want = twin.solve(_measured(inputs), ref, u_prev, max_iter=2 if k else None)
+            np.testing.assert_array_equal(ctl.state.plan, want.U)
+        u_before[0] = (cmd.accel, cmd.steer)
+
+    u_before = [(0.0, 0.0)]
+    _closed_loop(ctl, World(seed=3), 20, on_step)
+
+
+def test_a_missed_step_or_a_stop_discards_the_plan_ahead():
+    ctl = Controller(ControllerConfig(max_age=0.04))  # a detection is stale after one step
+    w = World(seed=4)
+    for _ in range(2):  # step 1 begins the replan for t = 0.1
+        cmd = ctl.step(_inputs(w))
+        w.advance([cmd.accel, cmd.steer])
+    assert ctl.ahead is not None and abs(ctl.ahead.time - 0.1) < 1e-12
+    w.advance([cmd.accel, cmd.steer])  # the tick at t = 0.1 is missed
+    ctl.step(_inputs(w))
+    assert not ctl.last.mpc_planned_ahead and ctl.last.mpc_iters > 0  # solved here instead
+    assert ctl.ahead is not None  # (t = 0.15 + 0.05 reaches the next replan time, 0.25)
+    w.advance([cmd.accel, cmd.steer])
+    cmd = ctl.step(_inputs(w, ()))  # no obstacle sensor: a cautious stop
+    assert cmd.status == "stop:no_obstacle_sensor" and ctl.ahead is None
+    w.advance([cmd.accel, cmd.steer])
+    ctl.step(_inputs(w))
+    assert not ctl.last.mpc_planned_ahead and ctl.last.mpc_iters > 0  # a cold plan
+
+
+def test_plan_ahead_keeps_the_closed_loop_close_to_replanning_in_the_step():
+    """The same world with and without planning ahead: both avoid the crossing VRU and their
+    closest approaches differ by less than 0.25 m (the plans differ by 50 ms of GNSS noise; the
+    SIL's 100 runs against JAX are the statistical check)."""
+    dmin = {}
+    for ahead in (True, False):
+        ctl, w = Controller(ControllerConfig(mpc_plan_ahead=ahead)), World(seed=2)
+        distances = []
+        _closed_loop(ctl, w, 100, lambda k, i, c, w=w, d=distances: d.append(w.distance()))
+        dmin[ahead] = min(distances)
+    assert min(dmin.values()) > 2.8, dmin
+    assert abs(dmin[True] - dmin[False]) < 0.25, dmin
 
 
 def test_config_round_trip_and_errors_name_the_key():

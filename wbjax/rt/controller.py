@@ -26,6 +26,17 @@ are thin callers. Per step, in order:
    solves and the plan's first input is held for two steps (as the batch path). A warm replan
    runs at most ``mpc_warm_iterations`` iterations (2, the batch path's budget); a cold one
    (first plan, after a stop) runs to the tolerance or ``mpc.iterations``.
+   **Planning ahead** (``mpc_plan_ahead``, on by default): a warm replan is begun in the step
+   before it, after that step's filter, so that its two iterations fall into two steps. With
+   ``p`` the step period and ``t_r = plan_time + mpc.dt`` the replan time, a step at ``t`` with
+   ``t + p >= t_r`` poses the replan from the **predicted state**
+   ``x(t_r) = bicycle_step((gps, heading, speed)(t), u_cmd(t), t_r - t)`` (its measured state,
+   driven by the command it sends, which the actuators hold until ``t_r``) and
+   ``u_prev = u_cmd(t)``, and runs the first iteration; the step at ``t_r`` (within ``p / 2``,
+   with that ``u_prev``) runs the rest. The plan is exactly the one-step solve from
+   ``x(t_r)`` (tested), i.e. planned from the fix 50 ms older, predicted forward, instead of
+   the fix at ``t_r``; a stop, a missed step or another time discards it (then the step solves
+   as without planning ahead).
 6. **Rows.** ``WB-CVaR-CBF``: I AV samples ``gps + sigma_gps z`` and J obstacle samples
    ``m + chol(S) z`` from ``Generator(PCG64([seed, k]))`` (k the step number: a step's draws do not
    depend on the history, so a log replays step by step; ``Controller(normals=...)`` replaces
@@ -51,7 +62,7 @@ from wbjax.rt import messages as msgs
 from wbjax.rt.cvar_qp import CvarCuts, QPSolution, solve
 from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams, input_box
 from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
-from wbjax.rt.mpc import MPC, MPCConfig, MPCWeights, straight_lane
+from wbjax.rt.mpc import MPC, MPCConfig, MPCProgress, MPCWeights, predict, straight_lane
 
 __all__ = [
     "DEFAULT_CONFIG",
@@ -68,6 +79,7 @@ __all__ = [
 ]
 
 METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
+_EYE2 = ((1.0, 0.0), (0.0, 1.0))  # the covariance slot of an absent sensor (masked out)
 
 
 class ControllerConfig(NamedTuple):
@@ -89,6 +101,8 @@ class ControllerConfig(NamedTuple):
       seed: seed of the sample draws.
       mpc_warm_iterations: iteration cap of a warm MPC replan (the batch path's 2); 0: no cap
         below ``mpc.iterations``.
+      mpc_plan_ahead: begin each warm replan one step early, from the predicted state (step 5
+        of the module docstring), so that no single step carries the whole solve.
       barrier, vehicle, mpc, mpc_weights: ``rt.cbf.BarrierParams``, ``rt.dynamics.BicycleParams``,
         ``rt.mpc.MPCConfig``, ``rt.mpc.MPCWeights``.
     """
@@ -111,6 +125,7 @@ class ControllerConfig(NamedTuple):
     track_timeout: float = 1.0
     seed: int = 0
     mpc_warm_iterations: int = 2
+    mpc_plan_ahead: bool = True
     barrier: cbf.BarrierParams = cbf.BarrierParams()
     vehicle: BicycleParams = DEFAULT_PARAMS
     mpc: MPCConfig = MPCConfig()
@@ -283,6 +298,17 @@ def track_update(track: Track | None, z, R, t: float, accel_std: float, v0_std: 
     return Track(x, 0.5 * (P + P.T), float(t))
 
 
+class PlanAhead(NamedTuple):
+    """A warm replan begun one step early (step 5): for the step at ``time`` (within
+    ``tolerance``), from the predicted state, with the input ``u_prev``; its first iteration
+    done."""
+
+    time: float
+    tolerance: float
+    u_prev: tuple[float, float]
+    progress: MPCProgress
+
+
 class ControllerState(NamedTuple):
     """What a step carries to the next (besides the MPC's and the filter's warm starts)."""
 
@@ -314,6 +340,7 @@ class StepRecord(NamedTuple):
     status: str
     qp: QPSolution | None
     mpc_iters: int
+    mpc_planned_ahead: bool
     timings_ms: dict[str, float]
     command: Command
 
@@ -370,6 +397,9 @@ class Controller:
         self.weights = w / w.sum()
         self.normals = normals
         self.state = ControllerState(0, {}, None, None, None, (0.0, 0.0), {})
+        self.ahead: PlanAhead | None = None  # the replan begun a step early (with the MPC's state)
+        self._last_time: float | None = None
+        self.used_ahead = False  # this step's plan was begun a step early
         self.last: StepRecord | None = None
 
     # ------------------------------------------------------------------ stages
@@ -409,12 +439,11 @@ class Controller:
 
     def _fuse(self, s: ControllerState, present) -> tuple[fusion.Gaussian, fusion.Gaussian]:
         """Step 3: (barycenter, the method's obstacle Gaussian)."""
-        means = np.zeros((3, 2))
-        covs = np.tile(np.eye(2), (3, 1, 1))
-        for i, name in enumerate(msgs.SENSORS):
-            if present[i]:
-                means[i] = s.detections[name].position
-                covs[i] = s.detections[name].covariance
+        dets = [
+            s.detections[n] if on else None for n, on in zip(msgs.SENSORS, present, strict=True)
+        ]
+        means = np.array([(0.0, 0.0) if d is None else d.position for d in dets])
+        covs = np.array([_EYE2 if d is None else d.covariance for d in dets])
         mask = np.asarray(present)
         wb = fusion.barycenter(means, covs, self.weights, mask)
         if self.config.method == "CBF":
@@ -453,20 +482,57 @@ class Controller:
     def nominal(self, s: ControllerState, t: float, gps: np.ndarray, heading: float):
         """Step 5: ``(u_nom, plan, plan_time, mpc_iters)`` from the state ``s`` at time ``t``.
 
-        The override point for a caller with its own planner (the parity tests feed the batch
-        path's ``u_nom`` through it).
+        A replan finishes the solve begun a step early (:meth:`plan_ahead`) when there is one for
+        this step (its time within the tolerance, the same ``u_prev``), else solves here. The
+        override point for a caller with its own planner (the parity tests feed the batch path's
+        ``u_nom`` through it).
         """
         c = self.config
         plan, plan_time, mpc_iters = s.plan, s.plan_time, 0
         age = t - plan_time
         if plan is None or age >= c.mpc.dt * (1.0 - 1e-9) or age < 0:
-            state = (gps[0], gps[1], heading, s.feedback.speed)
-            warm = plan is not None and self.mpc.U_prev is not None
-            cap = c.mpc_warm_iterations if warm and c.mpc_warm_iterations > 0 else None
-            sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev), max_iter=cap)
+            ahead, self.ahead = self.ahead, None
+            if (
+                ahead is not None
+                and plan is not None
+                and abs(t - ahead.time) <= ahead.tolerance
+                and ahead.u_prev == tuple(s.u_prev)
+            ):
+                sol = self.mpc.result(self.mpc.advance(ahead.progress))
+                self.used_ahead = True
+            else:
+                state = (gps[0], gps[1], heading, s.feedback.speed)
+                warm = plan is not None and self.mpc.U_prev is not None
+                cap = c.mpc_warm_iterations if warm and c.mpc_warm_iterations > 0 else None
+                sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev), max_iter=cap)
             plan, plan_time, mpc_iters, age = sol.U, t, sol.iters, 0.0
         u_nom = plan[min(int(age / c.mpc.dt + 1e-9), len(plan) - 1)].copy()
         return u_nom, plan, plan_time, mpc_iters
+
+    def plan_ahead(
+        self, t: float, plan, plan_time: float, state: tuple, u_applied: tuple[float, float]
+    ) -> PlanAhead | None:
+        """Begin the next warm replan now if the next step will need it (step 5).
+
+        With the step period ``p = t - t_prev``: when the next step (``t + p``) reaches the
+        replan time ``t_r = plan_time + mpc.dt``, the replan's problem is posed from the
+        predicted state ``x(t_r) = bicycle_step(state, u_applied, t_r - t)`` (the measured
+        ``(gps, heading, speed)`` now, driven by the command just computed, which the actuators
+        hold until then; ``rt.mpc.predict``) and ``u_prev = u_applied``, and its first iteration
+        runs; the step at ``t_r`` (within ``p / 2``) runs the rest. Returns the begun replan.
+        """
+        c = self.config
+        t_prev, self._last_time = self._last_time, t
+        if not c.mpc_plan_ahead or plan is None or self.mpc.U_prev is None or t_prev is None:
+            return None
+        period, t_replan = t - t_prev, plan_time + c.mpc.dt
+        if not period > 0 or t + period < t_replan - 1e-9 * c.mpc.dt or t_replan <= t:
+            return None
+        x_pred = predict(state, u_applied, t_replan - t, c.vehicle, c.mpc.substeps)
+        cap = c.mpc_warm_iterations if c.mpc_warm_iterations > 0 else None
+        progress = self.mpc.begin(x_pred, self.reference, np.asarray(u_applied), max_iter=cap)
+        self.mpc.advance(progress, 1)
+        return PlanAhead(t_replan, 0.5 * period, tuple(u_applied), progress)
 
     # ------------------------------------------------------------------ the step
 
@@ -490,6 +556,7 @@ class Controller:
             u_nom=None,
             qp=None,
             mpc_iters=0,
+            mpc_planned_ahead=False,
         )
         gnss_ok = s.gnss is not None and t - s.gnss.stamp <= c.gnss_max_age
         fb_ok = s.feedback is not None and t - s.feedback.stamp <= c.feedback_max_age
@@ -516,6 +583,7 @@ class Controller:
             u_safe = np.array([cmd.accel, cmd.steer])
             feasible, status = True, cmd.status
             self.mpc.reset()
+            self.ahead = None
             plan, plan_time = None, -np.inf
         else:
             t1 = time.perf_counter()
@@ -526,6 +594,7 @@ class Controller:
 
             t1 = time.perf_counter()
             gps = np.asarray(s.gnss.position, float)
+            self.used_ahead = False
             u_nom, plan, plan_time, mpc_iters = self.nominal(s, t, gps, heading)
             timings["mpc_ms"] = 1e3 * (time.perf_counter() - t1)
 
@@ -564,8 +633,21 @@ class Controller:
                 u_nom=u_nom,
                 qp=qp,
                 mpc_iters=mpc_iters,
+                mpc_planned_ahead=self.used_ahead,
             )
         cmd = Command(t, cmd.accel, cmd.steer, cmd.brake, cmd.enable, cmd.feasible, cmd.status)
+        if why is None:
+            t1 = time.perf_counter()
+            self.ahead = self.plan_ahead(
+                t,
+                plan,
+                plan_time,
+                (gps[0], gps[1], heading, s.feedback.speed),
+                (cmd.accel, cmd.steer),
+            )
+            timings["mpc_ahead_ms"] = 1e3 * (time.perf_counter() - t1)
+        else:
+            self._last_time = t
         self.state = s._replace(
             k=k + 1, track=track, u_prev=(cmd.accel, cmd.steer), plan=plan, plan_time=plan_time
         )
