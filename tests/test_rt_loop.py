@@ -6,9 +6,11 @@ slow controller (0.25 s per step against a 0.15 s timeout) or the ``now`` argume
 so they do not depend on the machine's speed.
 """
 
+import gc
 import json
 import time
 import uuid
+import weakref
 
 import can
 import pytest
@@ -18,6 +20,7 @@ from wbjax.rt.controller import Controller
 from wbjax.rt.loop import (
     DEFAULT_VEHICLE_TOML,
     ConfigError,
+    CycleGC,
     VehicleLoop,
     load_vehicle_config,
     read_log,
@@ -215,3 +218,46 @@ def test_cli_vehicle_and_replay(cfg, tmp_path, capsys):
     bad.write_text("[loop]\nrate_hz = 'fast'\n")
     assert cli_main(["vehicle", "--config", str(bad)]) == 2
     assert "loop.rate_hz" in capsys.readouterr().err
+
+
+class _Node:
+    """A reference cycle (``self.me = self``): only the cyclic collector frees it."""
+
+    def __init__(self) -> None:
+        self.me = self
+
+
+def test_cycle_gc_collects_between_cycles_and_restores_the_collector():
+    """Inside ``CycleGC`` no automatic collection runs, ``collect()`` frees every garbage cycle
+    made since (nothing accumulates over 50 "cycles" of 2,000), and leaving restores the
+    collector (enabled, nothing frozen)."""
+    was_enabled = gc.isenabled()
+    alive = weakref.WeakSet()
+    with CycleGC() as collector:
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        for _ in range(50):
+            for _ in range(2000):
+                alive.add(_Node())
+            assert len(alive) == 2000  # no collection inside the "cycle"
+            assert collector.collect() >= 2000
+            assert len(alive) == 0
+    assert gc.isenabled() == was_enabled and gc.get_freeze_count() == 0
+
+
+@pytest.mark.parametrize("between", [True, False])
+def test_run_restores_the_collector(cfg, between):
+    cfg = cfg._replace(loop=cfg.loop._replace(gc_between_cycles=between))
+    world = World()
+    states = []
+
+    class Probe(Controller):
+        def step(self, inputs):
+            states.append((gc.isenabled(), gc.get_freeze_count() > 0))
+            return super().step(inputs)
+
+    with VehicleLoop(cfg, controller=Probe(cfg.controller), sleep=lambda s: None) as loop:
+        _post_world(loop, world, time.monotonic())
+        res = loop.run(cycles=3)
+    assert res.cycles == 3
+    assert states == [(not between, between)] * 3
+    assert gc.isenabled() and gc.get_freeze_count() == 0

@@ -24,6 +24,8 @@ logged commands exactly (the controller is deterministic: its draws come from ``
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import queue
@@ -51,6 +53,7 @@ __all__ = [
     "DEFAULT_VEHICLE_TOML",
     "ConfigError",
     "CanConfig",
+    "CycleGC",
     "LoopConfig",
     "VehicleConfig",
     "LoopResult",
@@ -80,12 +83,14 @@ class CanConfig(NamedTuple):
 
 
 class LoopConfig(NamedTuple):
-    """``[loop]``: rate (Hz), watchdog timeout (s), optional duration (s) and log path."""
+    """``[loop]``: rate (Hz), watchdog timeout (s), optional duration (s) and log path, and
+    ``gc_between_cycles`` (:class:`CycleGC` in :meth:`VehicleLoop.run`; false: Python's own)."""
 
     rate_hz: float = 20.0
     command_timeout_s: float = 0.15
     duration_s: float | None = None
     log: str | None = None
+    gc_between_cycles: bool = True
 
 
 class VehicleConfig(NamedTuple):
@@ -152,6 +157,10 @@ def load_vehicle_config(path: str | Path) -> VehicleConfig:
             lp[k] = float(v)
     if "log" in lp:
         _typed("loop.log", lp["log"], (str,), "a path string")
+    if "gc_between_cycles" in lp and not isinstance(lp["gc_between_cycles"], bool):
+        raise ConfigError(
+            f"loop.gc_between_cycles: expected true or false, got {lp['gc_between_cycles']!r}"
+        )
     loop_cfg = LoopConfig(**lp)
     if loop_cfg.command_timeout_s < 1.0 / loop_cfg.rate_hz:
         raise ConfigError(
@@ -173,6 +182,36 @@ def load_vehicle_config(path: str | Path) -> VehicleConfig:
 def _mapping_path(cfg: VehicleConfig) -> str | Path:
     m = cfg.can.mapping
     return m if m in BUILTIN_MAPPINGS else cfg.base_dir / m
+
+
+class CycleGC:
+    """Python's cyclic garbage collector kept out of the cycles (a standard real-time measure).
+
+    Entering: one full collection, ``gc.freeze()`` (everything alive then, the imported modules
+    and the set-up objects, moves to the permanent generation, which no collection scans) and
+    ``gc.disable()``, so that no automatic collection can start inside a cycle (a full one
+    scans ~50,000 objects here, 10-20 ms). :meth:`collect` is then a full collection of what
+    is not frozen, i.e. of the objects made since (the garbage cycles of the last cycle, if
+    any): the loop runs it after each cycle's send, in the slack before the next tick, so
+    nothing accumulates. Reference counting still frees everything else at once. Leaving:
+    ``gc.unfreeze()`` and the collector's previous state.
+    """
+
+    def __enter__(self) -> CycleGC:
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def collect(self) -> int:
+        """Collect the unfrozen objects now; returns the number of unreachable ones found."""
+        return gc.collect()
+
+    def __exit__(self, *exc) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
 
 
 class LoopResult(NamedTuple):
@@ -356,32 +395,38 @@ class VehicleLoop:
 
     def run(self, duration: float | None = None, cycles: int | None = None) -> LoopResult:
         """Tick at the configured rate until ``duration`` (s), ``cycles``, a send failure or
-        Ctrl-C; missed ticks (after an overrun) are skipped, not caught up."""
+        Ctrl-C; missed ticks (after an overrun) are skipped, not caught up. With
+        ``loop.gc_between_cycles`` (default) the garbage collector runs only between cycles
+        (:class:`CycleGC`)."""
         duration = self.config.loop.duration_s if duration is None else duration
-        start = self.clock()
-        next_tick = start
         reason = "interrupted"
-        try:
-            while True:
-                if duration is not None and self.clock() - start >= duration:
-                    reason = "duration"
-                    break
-                if cycles is not None and self.k >= cycles:
-                    reason = "cycles"
-                    break
-                self.cycle()
-                if self.stopped is not None:
-                    reason = self.stopped
-                    break
-                next_tick += self.period
-                late = self.clock() - next_tick
-                if late > 0:
-                    skipped = int(late // self.period) + 1
-                    self.stats["missed_ticks"] += skipped
-                    next_tick += skipped * self.period
-                self.sleep(max(next_tick - self.clock(), 0.0))
-        except KeyboardInterrupt:
-            reason = "interrupted"
+        gc_policy = CycleGC() if self.config.loop.gc_between_cycles else contextlib.nullcontext()
+        with gc_policy as collector:
+            start = self.clock()  # (after CycleGC's first full collection)
+            next_tick = start
+            try:
+                while True:
+                    if duration is not None and self.clock() - start >= duration:
+                        reason = "duration"
+                        break
+                    if cycles is not None and self.k >= cycles:
+                        reason = "cycles"
+                        break
+                    self.cycle()
+                    if self.stopped is not None:
+                        reason = self.stopped
+                        break
+                    if collector is not None:  # after the send, in the slack before the tick
+                        collector.collect()
+                    next_tick += self.period
+                    late = self.clock() - next_tick
+                    if late > 0:
+                        skipped = int(late // self.period) + 1
+                        self.stats["missed_ticks"] += skipped
+                        next_tick += skipped * self.period
+                    self.sleep(max(next_tick - self.clock(), 0.0))
+            except KeyboardInterrupt:
+                reason = "interrupted"
         return self._finish(reason)
 
     def _finish(self, reason: str) -> LoopResult:
