@@ -422,9 +422,9 @@ def _sensitivities(p: _Partials, horizon: int) -> np.ndarray:
 
     The step's structure (position rows, the heading and speed rows of :class:`_Partials`)
     turns ``G_{k+1} = A_k G_k + B_k E_k`` into closed forms over ``L[k, j] = [k > j]``:
-    ``dv_k/da_j = tau_j prod_{j <= i < k} keep_i``; ``dpsi_k/da_j = L T22_j + sum_{i<k} T21_i
-    dv_i/da_j``, ``dpsi_k/ddelta_j = L T23_j``; ``dx_k/du_j = L T02|T03_j + sum_{i<k} (T00_i
-    dpsi_i/du_j + T01_i dv_i/du_j)`` and y alike. Equal to the recursion to rounding (tested).
+    ``dv_k/da_j = tau_j prod_{j <= i < k} keep_i``; ``dpsi_k/du_j = L (T22, T23)_j + sum_{i<k}
+    T21_i dv_i/du_j``; ``dx_k/du_j = L (T02, T03)_j + sum_{i<k} (T00_i dpsi_i/du_j + T01_i
+    dv_i/du_j)`` and y alike. Equal to the recursion to rounding (tested).
     """
     H = horizon
     L = _lower(H)
@@ -434,19 +434,15 @@ def _sensitivities(p: _Partials, horizon: int) -> np.ndarray:
         stops_before = np.concatenate([[0.0], np.cumsum(1.0 - p.keep)])
         reach = L * (stops_before[:, None] == stops_before[None, :H])
     G = np.zeros((H + 1, 4, H, 2))
-    gv = reach * p.tau
-    gpa = L * p.T22 + _prefix(p.T21[:, None] * gv[:H])
-    gpd = L * p.T23
-    G[:, 3, :, 0] = gv
-    G[:, 2, :, 0] = gpa
-    G[:, 2, :, 1] = gpd
-    T = p.xy
-    for i in (0, 1):
-        o = 4 * i
-        G[:, i, :, 0] = L * T[:, o + 2] + _prefix(
-            T[:, o, None] * gpa[:H] + T[:, o + 1, None] * gv[:H]
-        )
-        G[:, i, :, 1] = L * T[:, o + 3] + _prefix(T[:, o, None] * gpd[:H])
+    gv = G[:, 3, :, 0]
+    np.multiply(reach, p.tau, out=gv)
+    gpsi = G[:, 2]  # (H + 1, H, 2)
+    np.multiply(L[:, :, None], np.column_stack([p.T22, p.T23]), out=gpsi)
+    gpsi[1:, :, 0] += np.cumsum(p.T21[:, None] * gv[:H], axis=0)  # (delta: no speed term)
+    xy = p.xy.reshape(H, 2, 4)  # (step, row x|y, z)
+    coupled = xy[:, :, 0, None, None] * gpsi[:H, None] + xy[:, :, 1, None, None] * G[:H, None, 3]
+    G[1:, :2] = np.cumsum(coupled, axis=0)
+    G[:, :2] += L[:, None, :, None] * xy[None, :, :, 2:].transpose(0, 2, 1, 3)
     return G
 
 
