@@ -217,6 +217,32 @@ def test_tracker_recovers_a_constant_velocity():
     np.testing.assert_allclose(track.x[2:], v, atol=0.05)  # 2 s of exact positions
 
 
+def test_track_update_equals_the_matrix_kalman_filter():
+    """The float-by-float tracker against the textbook matrix form (``F P F^T + Q``,
+    ``K = P H^T (H P H^T + R)^-1``) over 30 updates at random intervals: 1e-12 relative."""
+    rng = np.random.default_rng(8)
+    q, I2, O2 = 1.0, np.eye(2), np.zeros((2, 2))
+    H = np.hstack([I2, O2])
+    track, x, P, t = None, None, None, 0.0
+    for k in range(30):
+        z, A = 10.0 * rng.normal(size=2), rng.normal(size=(2, 2))
+        R = A @ A.T + 0.01 * I2
+        if k == 0:
+            x, P = np.r_[z, 0.0, 0.0], np.block([[R, O2], [O2, 25.0 * I2]])
+        else:
+            dt = t - track.t
+            F = np.block([[I2, dt * I2], [O2, I2]])
+            Q = q * np.block([[dt**3 / 3 * I2, dt**2 / 2 * I2], [dt**2 / 2 * I2, dt * I2]])
+            x, P = F @ x, F @ P @ F.T + Q
+            K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            x, P = x + K @ (z - H @ x), (np.eye(4) - K @ H) @ P
+            P = 0.5 * (P + P.T)
+        track = track_update(track, z, R, t, 1.0, 5.0)
+        np.testing.assert_allclose(track.x, x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(track.P, P, rtol=1e-12, atol=1e-12 * np.abs(P).max())
+        t += rng.uniform(0.0, 0.2)
+
+
 def test_avoids_the_crossing_vru_in_closed_loop():
     ctl = Controller()
     w = World(seed=2)

@@ -270,32 +270,41 @@ def track_update(track: Track | None, z, R, t: float, accel_std: float, v0_std: 
         return Track(np.concatenate([z, [0.0, 0.0]]), P, float(t))
     dt = max(float(t) - track.t, 0.0)
     q = accel_std**2
-    P0 = track.P
-    Ppv0, Pvv0 = P0[:2, 2:], P0[2:, 2:]
-    # predict, block by block: F = [[I, dt I], [0, I]], Q as in the module docstring
-    P = np.empty((4, 4))
-    P[:2, :2] = P0[:2, :2] + dt * (Ppv0 + Ppv0.T) + dt * dt * Pvv0
-    P[:2, 2:] = Ppv0 + dt * Pvv0
-    P[2:, :2] = P[:2, 2:].T
-    P[2:, 2:] = Pvv0
-    P[0, 0] += q * dt**3 / 3
-    P[1, 1] += q * dt**3 / 3
-    P[0, 2] += q * dt**2 / 2
-    P[1, 3] += q * dt**2 / 2
-    P[2, 0] += q * dt**2 / 2
-    P[3, 1] += q * dt**2 / 2
-    P[2, 2] += q * dt
-    P[3, 3] += q * dt
-    x = track.x.copy()
-    x[:2] += dt * x[2:]
-    # update with H = [I 0]: K = P H^T S^-1, S = P_pp + R (2 x 2, closed-form inverse)
-    S = P[:2, :2] + R
-    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-    S_inv = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
-    K = P[:, :2] @ S_inv
-    x = x + K @ (z - x[:2])
-    P = P - K @ P[:2, :]
-    return Track(x, 0.5 * (P + P.T), float(t))
+    P = _predict_cov(track.P.tolist(), dt, q)
+    x = track.x.tolist()
+    x = [x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]]
+    # update with H = [I 0]: K = P H^T S^-1, S = P_pp + R (2 x 2, closed-form inverse);
+    # x += K (z - x_p), P -= K P_p. (Python floats: numpy's per-call cost dominates at 4 x 4.)
+    (r00, r01), (r10, r11) = R.tolist()
+    s00, s01, s10, s11 = P[0][0] + r00, P[0][1] + r01, P[1][0] + r10, P[1][1] + r11
+    det = s00 * s11 - s01 * s10
+    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+    K = [(p[0] * i00 + p[1] * i10, p[0] * i01 + p[1] * i11) for p in P]
+    e0, e1 = float(z[0]) - x[0], float(z[1]) - x[1]
+    x = [xi + k0 * e0 + k1 * e1 for xi, (k0, k1) in zip(x, K, strict=True)]
+    P = [[P[i][j] - K[i][0] * P[0][j] - K[i][1] * P[1][j] for j in range(4)] for i in range(4)]
+    P = np.array(P)
+    return Track(np.array(x), 0.5 * (P + P.T), float(t))
+
+
+def _predict_cov(P0: list, dt: float, q: float) -> list:
+    """``F P F^T + Q`` (4 x 4 lists) for ``F = [[I, dt I], [0, I]]`` and the white-acceleration
+    ``Q`` of step 4, block by block: ``P_pp + dt (P_pv + P_vp) + dt^2 P_vv``, ``P_pv + dt P_vv``,
+    ``P_vv``, plus ``q (dt^3/3, dt^2/2, dt)`` on the blocks' diagonals."""
+    out = [[0.0] * 4 for _ in range(4)]
+    for i in range(2):
+        for j in range(2):
+            pv, vp, vv = P0[i][j + 2], P0[i + 2][j], P0[i + 2][j + 2]
+            out[i][j] = P0[i][j] + dt * (pv + P0[j][i + 2]) + dt * dt * vv
+            out[i][j + 2] = pv + dt * vv
+            out[i + 2][j] = vp + dt * vv
+            out[i + 2][j + 2] = vv
+    for i in range(2):
+        out[i][i] += q * dt**3 / 3
+        out[i][i + 2] += q * dt**2 / 2
+        out[i + 2][i] += q * dt**2 / 2
+        out[i + 2][i + 2] += q * dt
+    return out
 
 
 class PlanAhead(NamedTuple):
