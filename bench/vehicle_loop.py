@@ -19,8 +19,12 @@ checks, fusion, tracker, MPC, samples, rows, filter; watchdog; encode and send):
 * beside it, the IPOPT CVaR filter (``wbjax.reference.cvar_qp.solve_ipopt``, the paper's NLP)
   on the first ``--ipopt`` cycles' filter problems (the same rows, u_nom and eps).
 
-The JSON log is off (``--log`` times it too). Python's garbage collector is left on (as in
-``wbjax vehicle``). Prints the figures and writes ``bench/results/vehicle_loop.json``.
+The JSON log is off (``--log`` times it too). Python's garbage collector is handled as in
+``wbjax vehicle`` (``rt.loop.CycleGC``: frozen after set-up, no automatic collection inside a
+cycle, a collection after each cycle, outside the timed region as the loop runs it in the slack;
+its time is reported, and any collection that still runs inside a cycle is counted);
+``--python-gc`` leaves Python's own collector on instead. The load average is recorded at the
+start and the end. Prints the figures and writes ``bench/results/vehicle_loop.json``.
 
     .venv/bin/python bench/vehicle_loop.py [--cycles 10000] [--ipopt 200] [--out FILE.json]
 """
@@ -28,6 +32,8 @@ The JSON log is off (``--log`` times it too). Python's garbage collector is left
 from __future__ import annotations
 
 import argparse
+import contextlib
+import gc
 import json
 import os
 import platform
@@ -46,7 +52,12 @@ from rt_world import World  # noqa: E402
 
 from wbjax.rt import cbf  # noqa: E402
 from wbjax.rt.can import load_mapping  # noqa: E402
-from wbjax.rt.loop import DEFAULT_VEHICLE_TOML, VehicleLoop, load_vehicle_config  # noqa: E402
+from wbjax.rt.loop import (  # noqa: E402
+    DEFAULT_VEHICLE_TOML,
+    CycleGC,
+    VehicleLoop,
+    load_vehicle_config,
+)
 from wbjax.rt.sil_bus import SimPeer  # noqa: E402
 
 EPISODE = 120
@@ -69,6 +80,9 @@ def main() -> None:
     p.add_argument("--ipopt", type=int, default=200, help="IPOPT filter solves (0: none)")
     p.add_argument("--log", action="store_true", help="write the JSON Lines log as well")
     p.add_argument(
+        "--python-gc", action="store_true", help="Python's own GC instead of rt.loop.CycleGC"
+    )
+    p.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "vehicle_loop.json"
     )
     args = p.parse_args()
@@ -82,7 +96,23 @@ def main() -> None:
     period = 1.0 / cfg.loop.rate_hz
     logdir = tempfile.TemporaryDirectory(dir="/tmp") if args.log else None
 
-    wall, cpu, cold, replan = [], [], [], []
+    load_start = os.getloadavg()
+    wall, cpu, cold, replan, ahead, gc_ms = [], [], [], [], [], []
+    in_cycle_gc = {"collections": 0, "max_ms": 0.0}
+    timing = [False]
+
+    def gc_watch(phase, info):  # a collection inside a timed cycle
+        if not timing[0]:
+            return
+        if phase == "start":
+            gc_watch.t0 = time.perf_counter()
+        else:
+            in_cycle_gc["collections"] += 1
+            ms = 1e3 * (time.perf_counter() - gc_watch.t0)
+            in_cycle_gc["max_ms"] = max(in_cycle_gc["max_ms"], ms)
+
+    gc.callbacks.append(gc_watch)
+    gc_policy = collector = None
     stages: dict[str, list[float]] = {}
     problems = []
     loop = None
@@ -92,20 +122,31 @@ def main() -> None:
         if k % EPISODE == 0:
             if loop is not None:
                 loop.close()
+                gc_policy.__exit__(None, None, None)
             world, steer = World(seed=k // EPISODE), 0.0
             log = None if logdir is None else Path(logdir.name) / f"e{k // EPISODE}.jsonl"
             loop = VehicleLoop(cfg, bus=car, log_path=log, simulated=True)
+            # as VehicleLoop.run, once per episode: after the loop's set-up
+            gc_policy = contextlib.nullcontext() if args.python_gc else CycleGC()
+            collector = gc_policy.__enter__()
         fb = world.feedback(steer)
         for f in peer.report_frames(world.detections(), world.gnss(), fb):
             sim.send(f)
+        timing[0] = True
         w0, c0 = time.perf_counter(), time.thread_time()
         loop.cycle(now=world.t)
         c1, w1 = time.thread_time(), time.perf_counter()
+        timing[0] = False
+        if collector is not None:  # as VehicleLoop.run: after the send, before the next tick
+            g0 = time.perf_counter()
+            collector.collect()
+            gc_ms.append(1e3 * (time.perf_counter() - g0))
         wall.append(1e3 * (w1 - w0))
         cpu.append(1e3 * (c1 - c0))
         cold.append(k % EPISODE == 0)
         rec = loop.controller.last
         replan.append(rec.mpc_iters > 0)
+        ahead.append(rec.mpc_planned_ahead)
         statuses[rec.status] = statuses.get(rec.status, 0) + 1
         for name, v in {**rec.timings_ms, **loop.last_timings}.items():
             stages.setdefault(name, []).append(v)
@@ -131,6 +172,8 @@ def main() -> None:
     loop.close()
     sim.shutdown()
     car.shutdown()
+    gc_policy.__exit__(None, None, None)
+    gc.callbacks.remove(gc_watch)
 
     warm = ~np.asarray(cold)
     out = {
@@ -140,10 +183,16 @@ def main() -> None:
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
             "load_avg": os.getloadavg(),
+            "load_avg_start": load_start,
         },
         "samples": c.n_av * c.n_obs,
         "method": c.method,
         "mpc_warm_iterations": c.mpc_warm_iterations,
+        "mpc_plan_ahead": c.mpc_plan_ahead,
+        "replans_planned_ahead": int(np.sum(ahead)),
+        "replans": int(np.sum(replan)),
+        "gc": "python" if args.python_gc else "CycleGC",
+        "gc_collections_inside_cycles": in_cycle_gc,
         "log": bool(args.log),
         "target_p99_ms": TARGET_P99_MS,
         **_stats(wall),
@@ -153,6 +202,7 @@ def main() -> None:
         "cycle_cpu_replan": _stats(np.asarray(cpu)[np.asarray(replan)]),
         "cycle_cpu_hold": _stats(np.asarray(cpu)[~np.asarray(replan)]),
         "stages_wall": {k: _stats(v) for k, v in stages.items()},
+        **({"gc_between_cycles_wall": _stats(gc_ms)} if gc_ms else {}),
         "statuses": statuses,
     }
     if problems:
@@ -183,11 +233,19 @@ def main() -> None:
     line("  plan-hold cycles", out["cycle_cpu_hold"])
     for name, s in out["stages_wall"].items():
         line(f"  {name}", s)
+    if gc_ms:
+        line("GC between cycles", out["gc_between_cycles_wall"])
+    print(
+        f"replans {out['replans']} ({out['replans_planned_ahead']} planned ahead); GC "
+        f"{out['gc']}: {in_cycle_gc['collections']} collections inside cycles "
+        f"(max {in_cycle_gc['max_ms']:.2f} ms)"
+    )
     if "ipopt_filter" in out:
         line("IPOPT filter", out["ipopt_filter"])
     print(
         f"target p99 <= {TARGET_P99_MS} ms: {'met' if out['meets_target'] else 'MISSED'} "
-        f"(load average {out['machine']['load_avg'][0]:.2f} on {os.cpu_count()} CPUs)"
+        f"(load average {load_start[0]:.2f} at the start, {out['machine']['load_avg'][0]:.2f} "
+        f"at the end, on {os.cpu_count()} CPUs)"
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
