@@ -691,6 +691,7 @@ class MPC:
         self._HD = 2.0 * self._D.T @ self._D
         self._lo = np.tile([params.a_min, params.delta_min], H)
         self._hi = np.tile([params.a_max, params.delta_max], H)
+        self._near = 1e-9 * (self._hi - self._lo)  # "at a bound"
         self._target_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.U_prev: np.ndarray | None = None
 
@@ -817,17 +818,22 @@ class MPC:
         p.it += 1
         g, hess, full = p.model
         u = p.u
-        near = 1e-9 * (hi - lo)
-        active = ((u <= lo + near) & (g > 0)) | ((u >= hi - near) & (g < 0))
-        free = ~active
-        d = g / np.maximum(np.diag(hess), 1e-12)
-        if free.any():
-            d[free] = _newton_or_gn(full, hess, free, g)
+        active = ((u <= lo + self._near) & (g > 0)) | ((u >= hi - self._near) & (g < 0))
+        any_active = bool(active.any())
+        if any_active:
+            free = ~active
+            d = g / np.maximum(np.diag(hess), 1e-12)
+            if free.any():
+                d[free] = _newton_or_gn(full, hess, free, g)
+            g_d = g[free] @ d[free]
+        else:  # (the common case: the same numbers without the masks)
+            d = _newton_or_gn(full, hess, ~active, g)
+            g_d = g @ d
         alpha = 1.0
         for _ in range(30):
             trial = np.minimum(np.maximum(u - alpha * d, lo), hi)
             du = u - trial
-            decrease = alpha * (g[free] @ d[free]) + g[active] @ du[active]
+            decrease = alpha * g_d + (g[active] @ du[active] if any_active else 0.0)
             c_trial, traj = self._cost(trial, p.state, p.target, p.u_prev)
             if c_trial <= p.cost - 1e-4 * decrease:
                 break
