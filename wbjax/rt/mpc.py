@@ -713,7 +713,7 @@ class MPC:
         cfg = self.config
         traj = _trajectory(state, u.reshape(-1, 2), cfg.dt, self.params.wheelbase, cfg.substeps)
         R, C = target
-        res = np.einsum("kri,ki->kr", C, traj[0][1:] - R).ravel()
+        res = (C @ (traj[0][1:] - R)[:, :, None]).ravel()  # res_k = C_k (x_{k+1} - r_k)
         r_u = self._D @ u - self._E @ u_prev
         return float(res @ res + r_u @ r_u), traj
 
@@ -729,8 +729,8 @@ class MPC:
         R, C = target
         parts = _partials(st, self.params.wheelbase, cfg.substeps)
         G = _sensitivities(parts, H)  # (H + 1, 4, H, 2): d x_k / d u
-        res = np.einsum("kri,ki->kr", C, X[1:] - R)
-        Jt = np.einsum("kri,kijm->krjm", C, G[1:]).reshape(3 * H, 2 * H)
+        res = (C @ (X[1:] - R)[:, :, None])[:, :, 0]
+        Jt = (C @ G[1:].reshape(H, 4, 2 * H)).reshape(3 * H, 2 * H)
         rt = res.ravel()
         r_u = self._D @ u - self._E @ u_prev
         cost = float(rt @ rt + r_u @ r_u)
