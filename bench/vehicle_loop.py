@@ -1,7 +1,8 @@
 """Cycle latency of the whole vehicle loop (issue 8): CAN in, controller, CAN out.
 
 The loop (``wbjax.rt.loop.VehicleLoop``, WB-CVaR-CBF, N = n_av x n_obs = 10 x 10 = 100
-samples, the MPC replanning every other cycle with its warm budget) runs on python-can's
+samples, the MPC replanning every other cycle with its warm budget, each warm replan begun in
+the cycle before from the predicted state: ``mpc_plan_ahead``) runs on python-can's
 ``virtual`` interface against an in-process simulator (``wbjax.rt.sil_bus.SimPeer``) that plays
 the paper's crossing (``tests/rt_world.py``: AV at 8 m/s, VRU at 4.5 m/s, GPS std 0.5 m) and
 sends the three detections, the GNSS fix and the odometry as ``wbjax.dbc`` frames each cycle.
@@ -14,7 +15,8 @@ checks, fusion, tracker, MPC, samples, rows, filter; watchdog; encode and send):
 * wall clock (``time.perf_counter``): what the loop sees, preemption by other processes on a
   shared machine included; the headline ``p50_ms, p99_ms, max_ms``;
 * CPU time of the thread (``time.thread_time``): the loop's own cost, also split into the
-  cycles that replan the MPC (every other one) and those that hold the plan;
+  cycles that finish an MPC replan (every other one; ``cycle_cpu_replan``) and the others, which
+  hold the plan and begin the next replan (``cycle_cpu_hold``);
 * the stages (the controller's ``timings_ms`` and the loop's encode/send), wall clock;
 * beside it, the IPOPT CVaR filter (``wbjax.reference.cvar_qp.solve_ipopt``, the paper's NLP)
   on the first ``--ipopt`` cycles' filter problems (the same rows, u_nom and eps).
@@ -229,8 +231,8 @@ def main() -> None:
     line("cycle (wall)", out["cycle_wall"])
     line("cycle (wall, warm MPC)", out["cycle_wall_warm"])
     line("cycle (thread CPU)", out["cycle_cpu"])
-    line("  MPC replan cycles", out["cycle_cpu_replan"])
-    line("  plan-hold cycles", out["cycle_cpu_hold"])
+    line("  finishing a replan", out["cycle_cpu_replan"])
+    line("  holding (begin next)", out["cycle_cpu_hold"])
     for name, s in out["stages_wall"].items():
         line(f"  {name}", s)
     if gc_ms:
