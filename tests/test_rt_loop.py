@@ -45,6 +45,13 @@ def _post_world(loop, world, now):
         loop.post(m)
 
 
+def _clock_from_zero():
+    """The monotonic clock started at 0 (the world's obstacle moves with its time: on the host's
+    uptime, ~6 h, it would be 100 km away and its detections absurd)."""
+    t0 = time.monotonic()
+    return lambda: time.monotonic() - t0
+
+
 def _sent_commands(bus, adapter):
     out = []
     while (f := bus.recv(timeout=0.0)) is not None:
@@ -164,7 +171,7 @@ def test_run_counts_bad_frames_logs_and_replays_exactly(cfg, tmp_path):
     world = World(seed=4)
     injector = _listener(cfg)
 
-    with VehicleLoop(cfg, log_path=log) as loop:
+    with VehicleLoop(cfg, log_path=log, clock=_clock_from_zero()) as loop:
 
         def sleep(s):  # the "world": sensors posted in-process, junk frames on the bus
             _post_world(loop, world, loop.clock())
@@ -255,8 +262,11 @@ def test_run_restores_the_collector(cfg, between):
             states.append((gc.isenabled(), gc.get_freeze_count() > 0))
             return super().step(inputs)
 
-    with VehicleLoop(cfg, controller=Probe(cfg.controller), sleep=lambda s: None) as loop:
-        _post_world(loop, world, time.monotonic())
+    clock = _clock_from_zero()
+    with VehicleLoop(
+        cfg, controller=Probe(cfg.controller), clock=clock, sleep=lambda s: None
+    ) as loop:
+        _post_world(loop, world, clock())
         res = loop.run(cycles=3)
     assert res.cycles == 3
     assert states == [(not between, between)] * 3
