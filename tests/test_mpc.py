@@ -150,3 +150,44 @@ def test_closed_loop_converges_to_lane():
     )(s0)
     assert abs(float(s.y)) < 0.05 and abs(float(s.v) - 8.0) < 0.05
     assert np.all(np.asarray(us) >= LO) and np.all(np.asarray(us) <= HI)
+
+
+def test_costate_curvature_is_dt_times_the_vector_fields_hessian():
+    """``_costate_curvature`` (closed form) against forward-over-reverse autodiff of
+    ``dt * vs . F(s, u)`` for the continuous bicycle, float64, to 1e-12 relative."""
+    L, dt = P.wheelbase, 0.1
+
+    def field(w):  # F(s, u) of the kinematic bicycle
+        x, y, psi, v, a, delta = w
+        return jnp.stack([v * jnp.cos(psi), v * jnp.sin(psi), v * jnp.tan(delta) / L, a])
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        vs = jnp.asarray(rng.normal(0, 50, 4))
+        w = jnp.asarray(np.r_[rng.normal(0, 5, 2), rng.uniform(-1, 1), rng.uniform(0, 12),
+                              rng.uniform(-6, 3), rng.uniform(-0.5, 0.5)])  # fmt: skip
+        full = dt * jax.hessian(lambda w, vs=vs: jnp.dot(vs, field(w)))(w)
+        Hss, Hus = mpc._costate_curvature(vs, w[:4], w[4:], dt, L)
+        scale = np.abs(full).max()
+        np.testing.assert_allclose(Hss, full[:4, :4], atol=1e-12 * scale)
+        np.testing.assert_allclose(Hus, full[4:, :4], atol=1e-12 * scale)
+
+
+def test_second_order_and_gauss_newton_reach_the_same_plan(agreement):
+    """Both backward passes converge to the same KKT point from U = 0 (30 iterations, float64):
+    the second-order term changes the path, not the answer."""
+    states, u_prev, *_ = agreement
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def plans(states, u_prev, second_order):
+        def one(s, u):
+            U0 = jnp.zeros((H, 2))
+            sol = mpc.solve_mpc(
+                VehicleState(*s), REF, U0, u, W, P, CFG, 30, second_order=second_order
+            )
+            return sol.U
+
+        return jax.vmap(one)(states, u_prev)
+
+    args = jnp.asarray(states[:50]), jnp.asarray(u_prev[:50])
+    np.testing.assert_allclose(plans(*args, True), plans(*args, False), atol=1e-6)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
 from wbjax import fusion, mpc, rollout, scenarios, sensors
 from wbjax.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
@@ -145,36 +146,59 @@ def test_late_detection_gates_the_filter():
 
 
 def test_closed_loop_mpc_accuracy(runs, scen2):
-    """At replanning steps, u_nom (2 warm iLQR iterations from the shifted plan with feedback)
-    against the converged MPC from the same state and previous input (40 iterations from U = 0,
-    float32). While the filter leaves the steering alone the warm plan is converged (1e-3).
-    During the avoidance, with the car ~8 m off the lane and the steering overridden, the
-    Gauss-Newton model converges linearly and 2 iterations leave a measured error of up to
-    0.085 m/s^2 (README, "MPC"); the bound 0.1 guards that figure."""
+    """At replanning steps, u_nom (``mpc_warm_iterations`` iLQR iterations from the shifted plan
+    with feedback) against the same solve run to convergence (30 iterations from the same warm
+    start, same state and previous input). The chain of plans is replayed in float64 along the
+    recorded (float32) trajectory; it reproduces the recorded u_nom to float32 accuracy (in
+    float32 the projected-gradient residual stalls near 0.04, so convergence is measured in
+    float64, as ``wbjax crossval`` does). With the second-order
+    state term (``solve_mpc(second_order=True)``) the default 4 warm iterations reach the
+    converged plan to 1e-3 also during the avoidance, the car ~8 m off the lane with the steering
+    overridden (measured ~3e-4; Gauss-Newton alone: up to ~0.1 m/s^2 after 2 iterations;
+    README, "MPC")."""
     _, tr = runs[1]["WB-CVaR-CBF"]
     H, every = CFG.mpc.horizon, CFG.timing.replan_every
-    ks = np.arange(every, CFG.timing.n_steps, every)
+    ks = np.arange(0, CFG.timing.n_steps, every)
+    f64 = jnp.float64
+    states = jnp.asarray(tr.state[:, ks], f64)
+    u_prev = jnp.concatenate([jnp.zeros_like(tr.u_safe[:, :1]), tr.u_safe[:, ks[1:] - 1]], 1)
+    u_prev = jnp.asarray(u_prev, f64)
+    reference = jax.tree.map(lambda x: jnp.asarray(x, f64), scen2.reference)
+
+    def solve(state, u_p, j, previous, iterations):
+        ref = scenarios.reference_window(reference, j, H)
+        policy = mpc.shift_policy(previous)
+        return mpc.solve_mpc(
+            VehicleState(*state), ref, policy.U, u_p, mpc.MPCWeights(), DEFAULT_PARAMS, CFG.mpc,
+            iterations, policy=policy,
+        )  # fmt: skip
 
     @jax.jit
-    def converged(state, u_prev, plan):
-        ref = scenarios.reference_window(scen2.reference, plan, H)
-        U0 = jnp.zeros((H, 2), state.dtype)
-        sol = mpc.solve_mpc(
-            VehicleState(*state), ref, U0, u_prev, mpc.MPCWeights(), DEFAULT_PARAMS, CFG.mpc,
-            iterations=40,
+    @jax.vmap
+    def replay(states, u_prev):
+        """The rollout's chain of plans, and each plan run to convergence from its warm start."""
+        dtype = states.dtype
+        z = jnp.zeros((), dtype)
+        plan0 = mpc.MPCSolution(
+            u0=jnp.zeros(2, dtype), U=jnp.zeros((H, 2), dtype), cost=z, grad_norm=z,
+            X=jnp.zeros((H + 1, 4), dtype), K=jnp.zeros((H, 2, 6), dtype),
         )  # fmt: skip
-        return sol.u0
 
-    got = tr.u_nom[:, ks]
-    want = jax.vmap(jax.vmap(converged))(
-        tr.state[:, ks], tr.u_safe[:, ks - 1], jnp.broadcast_to(ks // every, got.shape[:2])
-    )
-    err = np.abs(got - np.asarray(want)).max(axis=-1)
-    quiet = np.abs(tr.u_safe[:, ks - 1] - tr.u_nom[:, ks - 1]).max(axis=-1) < 1e-6
-    quiet &= np.abs(tr.state[:, ks, 1]) < 0.5  # on the lane, filter not acting
-    assert quiet.sum() > 10
-    assert err[quiet].max() < 1e-3, err[quiet].max()
-    assert err.max() < 0.1, err.max()
+        def body(previous, xs):
+            state, u_p, j = xs
+            warm = solve(state, u_p, j, previous, CFG.mpc_warm_iterations)
+            converged = solve(state, u_p, j, previous, 30)
+            return warm, (warm.u0, converged.u0, converged.grad_norm)
+
+        return lax.scan(body, plan0, (states, u_prev, jnp.arange(len(ks))))[1]
+
+    got, want, residual = jax.device_get(replay(states, u_prev))
+    np.testing.assert_allclose(got, tr.u_nom[:, ks], atol=5e-3)  # the rollout's chain
+    assert residual.max() < 1e-5  # converged
+    err = np.abs(got - want).max(axis=-1)
+    avoiding = np.abs(tr.state[:, ks, 1]) > 4.0
+    assert avoiding.sum() > 10
+    assert err.max() < 1e-3, err.max()
 
 
 def test_rollout_barycenter_is_exact_for_sensor_covariances():

@@ -17,13 +17,16 @@ with ``c_k = 1`` for k < H - 1 and ``c_{H-1} = terminal`` (the terminal weight m
 last state's tracking cost). On the straight lane (psi_ref = 0) ``e_y = y - y_ref`` and x_ref does
 not enter. The NLP is ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` (the actuator box).
 
-Solver: box-constrained iLQR (control-limited DDP, Gauss-Newton model) with a fixed iteration
-count, warm-started from the shifted previous solution; see ``solve_mpc``. Two other schemes were
-tried and measured first: projected gradient / projected Nesterov with a diagonal per-channel step
-(the steering block's curvature spans ~1e3, the delta -> psi -> y chain growing like v^4; max
-|du0| vs IPOPT stayed 0.2-0.3 after 200 iterations), and projected Newton on the condensed
-problem with the exact Hessian (accurate, but ~11 ms per solve in a vmapped batch, ~100x too slow
-for the Monte Carlo study). iLQR's stage-wise Riccati sweep costs O(H) small matrix products.
+Solver: box-constrained iLQR (control-limited DDP) with a fixed iteration count, warm-started
+from the shifted previous solution; see ``solve_mpc``. The backward pass is Gauss-Newton plus
+DDP's second-order dynamics term on the state block (``_costate_curvature``): pure Gauss-Newton
+converges only linearly where the residuals are large (the car ~8 m off the lane after an
+avoidance), ~0.3-0.5 per iteration. Two other schemes were tried and measured first: projected
+gradient / projected Nesterov with a diagonal per-channel step (the steering block's curvature
+spans ~1e3, the delta -> psi -> y chain growing like v^4; max |du0| vs IPOPT stayed 0.2-0.3 after
+200 iterations), and projected Newton on the condensed problem with the exact Hessian (accurate,
+but ~11 ms per solve in a vmapped batch, ~100x too slow for the Monte Carlo study). iLQR's
+stage-wise Riccati sweep costs O(H) small matrix products.
 """
 
 from typing import NamedTuple
@@ -134,7 +137,7 @@ class MPCSolution(NamedTuple):
         U: (H, 2) optimised input sequence (warm start for the next step: ``shift_warm_start``).
         cost: J(U).
         grad_norm: projected-gradient residual ``||U - clip(U - grad J(U))||`` (0 exactly at a
-            KKT point of the box-constrained NLP).
+            KKT point of the box-constrained NLP); NaN when solved with ``residual=False``.
         X: (H + 1, 4) the predicted states ``x_0 .. x_H``.
         K: (H, 2, 6) the last iLQR feedback gains on ``z = (x, u_prev)`` (see ``MPCPolicy``).
     """
@@ -253,6 +256,40 @@ def _box_qp2(P: Array, q: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
     return cands[best], frees[best]
 
 
+def _floor_eigenvalues(P: Array, floor: Array) -> Array:
+    """``P + max(0, floor - lambda_min(P)) I`` for a symmetric 2x2 P: positive definite with
+    every eigenvalue at least ``floor`` (the Levenberg-Marquardt shift of DDP)."""
+    P = 0.5 * (P + P.T)
+    half_tr = 0.5 * (P[0, 0] + P[1, 1])
+    half_gap = jnp.sqrt(0.25 * (P[0, 0] - P[1, 1]) ** 2 + P[0, 1] ** 2)
+    shift = jnp.maximum(floor - (half_tr - half_gap), 0.0)
+    return P + shift * jnp.eye(2, dtype=P.dtype)
+
+
+def _costate_curvature(
+    vs: Array, s: Array, u: Array, dt: float, wheelbase: ArrayLike
+) -> tuple[Array, Array]:
+    """``dt d2/d(s,u)2 [vs . F(s, u)]``, blocks (s, s) (4, 4) and (u, s) (2, 4): the curvature of
+    the dynamics weighted by the next state's value gradient ``vs``, to first order in dt
+    (``F = (v cos psi, v sin psi, v tan(delta) / L, a)``, the bicycle's vector field).
+
+    Nonzero: ``(psi, psi) = -v (vx cos psi + vy sin psi)``, ``(psi, v) = -vx sin psi +
+    vy cos psi``, ``(delta, v) = vpsi sec^2(delta) / L``.
+    """
+    vx, vy, vpsi = vs[0], vs[1], vs[2]
+    c, sn = jnp.cos(s[2]), jnp.sin(s[2])
+    pp = -s[3] * (vx * c + vy * sn)
+    pv = -vx * sn + vy * c
+    dv = vpsi / (jnp.cos(u[1]) ** 2 * wheelbase)
+    z = jnp.zeros_like(pp)
+    Hss = dt * jnp.stack(
+        [jnp.stack([z, z, z, z]), jnp.stack([z, z, z, z]),
+         jnp.stack([z, z, pp, pv]), jnp.stack([z, z, pv, z])]
+    )  # fmt: skip
+    Hus = dt * jnp.stack([jnp.stack([z, z, z, z]), jnp.stack([z, z, z, dv])])
+    return Hss, Hus
+
+
 def _gains(Quu: Array, Quz: Array, free: Array) -> Array:
     """Feedback ``K`` (2, nz) of the clamped stage QP: ``-Quu_FF^-1 Quz_F`` on the free rows."""
     both = free[0] & free[1]
@@ -272,32 +309,38 @@ def solve_mpc(
     config: MPCConfig = DEFAULT_CONFIG,
     iterations: int | None = None,
     policy: MPCPolicy | None = None,
+    second_order: bool = True,
+    residual: bool = True,
 ) -> MPCSolution:
     """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by box-constrained iLQR.
 
-    Control-limited DDP with the Gauss-Newton model (Tassa, Mansard & Todorov 2014). The state
-    is augmented with the previous input, ``z = (x, y, psi, v, a_prev, delta_prev)``, so the
-    rate terms are stage costs; the costs are quadratic in z and u, the dynamics are linearised
-    along the current trajectory (``F_z, F_u`` by forward-mode autodiff of
-    ``dynamics.integrate``, all stages at once; it equals the plant's step while v > 0, and where
-    the car stops within a step the linearisation is only a model: the rollouts and the costs
-    always use the exact ``bicycle_step``, so the line search stays exact).
-    Per iteration (a fixed number, ``lax.fori_loop``, so a vmapped batch runs evenly):
+    Control-limited DDP (Tassa, Mansard & Todorov 2014). The state is augmented with the
+    previous input, ``z = (x, y, psi, v, a_prev, delta_prev)``, so the rate terms are stage
+    costs; the costs are quadratic in z and u, the dynamics are linearised along the current
+    trajectory (``F_z, F_u`` by forward-mode autodiff of ``dynamics.integrate``, all stages at
+    once; it equals the plant's step while v > 0, and where the car stops within a step the
+    linearisation is only a model: the rollouts and the costs always use the exact
+    ``bicycle_step``, so the line search stays exact). Per iteration (a fixed number,
+    ``lax.fori_loop``, so a vmapped batch runs evenly):
 
-    * backward: ``Q_uu = l_uu + F_u^T V_zz F_u`` (positive definite: r, s > 0), ``Q_u``,
-      ``Q_uz``; the stage QP ``min_d 1/2 d^T Q_uu d + Q_u^T d`` over the box shifted by ``u_k``
-      is solved exactly (``_box_qp2``), ``K = -Q_uu,FF^-1 Q_uz,F`` on its free components
-      (zero on the clamped ones), and V is propagated with the clamped policy;
-    * forward: ``u_k = clip(u_k + alpha d_k + K_k (z_k - zbar_k))`` for alpha in
-      {1, 1/4, 0}, rolled out together; the cheapest is kept (alpha = 0 keeps U, so
-      the cost never increases).
+    * backward: ``Q_uu = l_uu + F_u^T V_zz F_u``, ``Q_u``, ``Q_uz``; with ``second_order`` the
+      state blocks also get DDP's term ``V_s' . f_ss`` and ``V_s' . f_us`` (the dynamics'
+      curvature weighted by the next state's value gradient, to first order in dt:
+      ``_costate_curvature``), while ``Q_uu`` keeps the Gauss-Newton form, floored to
+      eigenvalues >= min(r + s) (the exact ``V_s' . f_uu`` is strongly negative for the
+      saturated steering of an avoidance and, measured, slowed convergence where it was
+      included). The stage QP ``min_d 1/2 d^T Q_uu d + Q_u^T d`` over the box shifted by
+      ``u_k`` is solved exactly (``_box_qp2``), ``K = -Q_uu,FF^-1 Q_uz,F`` on its free
+      components (zero on the clamped ones), and V is propagated with the clamped policy;
+    * forward: ``u_k = clip(u_k + alpha d_k + K_k (z_k - zbar_k))`` for alpha in {1, 1/4},
+      rolled out together; the cheapest of them and the current iterate is kept, so the cost
+      never increases.
 
-    Near the solution alpha = 1 and the active set settles; the rate is fast linear to
-    quadratic (the cost is quadratic, only the dynamics are nonlinear). From U = 0 about 10
-    iterations reach IPOPT's answer to ~1e-7; warm-started from the shifted previous solution
-    by one step with no disturbance, 2 iterations put u0 within 1e-3 of the converged plan
-    (``test_mpc``). Far from the reference (large residuals, a saturated input) the Gauss-Newton
-    model makes the rate linear, ~0.3-0.5 per iteration (``test_rollout``).
+    Measured on the replanning steps of closed-loop avoidances (float64, against the same
+    solve run to convergence from the same warm start, ``test_rollout``): Gauss-Newton alone
+    leaves up to ~0.09 m/s^2 in u0 after 2 iterations and ~0.05 after 3; with the second-order
+    term 2 iterations leave ~1e-2, 3 leave ~2e-3 and 4 ~1e-4. From U = 0 about 10 iterations
+    reach IPOPT's answer to ~1e-7 (``test_mpc``).
 
     Args:
         state: current VehicleState (scalar leaves).
@@ -310,6 +353,9 @@ def solve_mpc(
         iterations: static override of ``config.iterations`` (e.g. fewer when warm).
         policy: optional feedback warm start (``shift_policy`` of the previous solution); the
             cheaper of it and ``U_warm`` starts the iterations.
+        second_order: add DDP's state-block curvature term (default; False: Gauss-Newton).
+        residual: compute ``grad_norm`` (one reverse pass through the rollout); the closed
+            loop passes False and gets NaN.
 
     Returns:
         MPCSolution; dtype follows ``U_warm``.
@@ -369,11 +415,12 @@ def solve_mpc(
     jac = jax.vmap(jax.jacfwd(smooth, argnums=(0, 1)))
     alphas = jnp.asarray(_ALPHAS, dtype)
     I2 = jnp.eye(2, dtype=dtype)
+    quu_floor = jnp.min(R + S)  # second order: V_ss may be indefinite; Q_uu kept >= this
 
     def backward(V, xs):
         """One DDP stage on z = (s, p): s' = f(s, u) (A, B), p' = u; see the docstring."""
         vs, vp, Vss, Vsp, Vpp = V
-        A, B, ls, lss, u_k, p_k = xs
+        A, B, ls, lss, u_k, p_k, s_k = xs
         lu = 2 * R * u_k + 2 * S * (u_k - p_k)
         Qs = ls + _mtv(A, vs)
         Qp = -2 * S * (u_k - p_k)
@@ -385,6 +432,10 @@ def solve_mpc(
         Qpp = 2 * S[:, None] * I2
         BVsp = _mtm(B, Vsp)
         Quu = 2 * (R + S)[:, None] * I2 + _mtm(B, VssB) + BVsp + BVsp.T + Vpp
+        if second_order:  # DDP's curvature of the dynamics on the state block (docstring)
+            Hss, Hus = _costate_curvature(vs, s_k, u_k, config.dt, params.wheelbase)
+            Qss, Qus = Qss + Hss, Qus + Hus
+            Quu = _floor_eigenvalues(Quu, quu_floor)
         d, free = _box_qp2(Quu, Qu, u_min - u_k, u_max - u_k)
         K = _gains(Quu, jnp.concatenate([Qus, Qup], axis=1), free)
         Ks, Kp = K[:, :4], K[:, 4:]
@@ -397,19 +448,23 @@ def solve_mpc(
         Vpp = Qpp + _mtm(Kp, QuuKp) + _mtm(Kp, Qup) + _mtm(Qup, Kp)
         return (vs, vp, 0.5 * (Vss + Vss.T), Vsp, 0.5 * (Vpp + Vpp.T)), (d, K)
 
+    # the tracking cost is quadratic in the state: its Hessian is the same at every iterate
+    lss_t = track_hess(jnp.zeros((H, 4), dtype), refs, c)
+    lss = jnp.concatenate([jnp.zeros((1, 4, 4), dtype), lss_t[:-1]])
+
     def iteration(_, carry):
         U, X, J, _ = carry
         A, B = jac(X[:-1], U)  # (H, 4, 4), (H, 4, 2)
         ls_t = track_grad(X[1:], refs, c)  # (H, 4): tracking cost of s_1..s_H
-        lss_t = track_hess(X[1:], refs, c)
         # stage k carries the tracking cost of s_k (none for s_0); s_H's is the terminal V
         ls = jnp.concatenate([jnp.zeros((1, 4), dtype), ls_t[:-1]])
-        lss = jnp.concatenate([jnp.zeros((1, 4, 4), dtype), lss_t[:-1]])
         P = jnp.concatenate([u_prev[None], U[:-1]])
         z2, z42 = jnp.zeros((2,), dtype), jnp.zeros((4, 2), dtype)
         V_H = (ls_t[-1], z2, lss_t[-1], z42, jnp.zeros((2, 2), dtype))
-        _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P), reverse=True)
+        _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P, X[:-1]), reverse=True)
         Xs, Us, Js = jax.vmap(lambda a: forward(U, X, d, K, a))(alphas)
+        # alpha = 0 reproduces the current iterate: kept unless a step lowers the cost
+        Xs, Us, Js = (jnp.concatenate([a, b[None]]) for a, b in ((Xs, X), (Us, U), (Js, J)))
         best = jnp.argmin(Js)
         return Us[best], Xs[best], Js[best], K
 
@@ -427,9 +482,12 @@ def solve_mpc(
     def cost(U: Array) -> Array:
         return mpc_cost(U, state, reference, u_prev, weights, params, config)
 
-    g = jax.grad(cost)(U)
-    residual = U - jnp.clip(U - g, u_min, u_max)
-    return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=jnp.linalg.norm(residual), X=X, K=K)
+    grad_norm = jnp.full((), jnp.nan, dtype)
+    if residual:
+        g = jax.grad(cost)(U)
+        grad_norm = jnp.linalg.norm(U - jnp.clip(U - g, u_min, u_max))
+    return MPCSolution(u0=U[0], U=U, cost=J, grad_norm=grad_norm, X=X, K=K)
 
 
-_ALPHAS = (1.0, 0.25, 0.0)
+_ALPHAS = (1.0, 0.25)
+"""Line-search steps tried besides alpha = 0 (the current iterate)."""

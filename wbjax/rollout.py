@@ -149,11 +149,11 @@ class RolloutConfig(NamedTuple):
     Attributes:
         timing: run length, control period, MPC replanning period.
         mpc: the MPC's static config (its horizon and step).
-        mpc_warm_iterations: iLQR iterations per replan from the shifted plan with feedback. 2:
-            while the filter leaves the car on its plan, u0 is the converged MPC's to 1e-3; during
-            an evasion (steering overridden, the car ~8 m off the lane) the Gauss-Newton model
-            converges linearly and 2 iterations leave up to ~0.1 m/s^2 in u_nom (15 iterations:
-            1e-4, at 4-5x the cost). The README's "MPC" section has the measurements.
+        mpc_warm_iterations: iLQR iterations per replan from the shifted plan with feedback
+            (4). Along closed-loop avoidances (steering overridden, the car ~8 m off the lane)
+            u0 is then within ~3e-4 of the converged MPC's (2 iterations: ~1e-2; 3: ~3e-3);
+            ``wbjax crossval`` checks the closed loop against IPOPT's. The README's "MPC"
+            section has the measurements.
         samples: (I, J), AV-position and obstacle samples of the ``cvar`` filter.
         qp: the CVaR-CBF solver's static options.
         params: vehicle parameters.
@@ -166,7 +166,7 @@ class RolloutConfig(NamedTuple):
 
     timing: Timing = Timing()
     mpc: MPCConfig = DEFAULT_CONFIG
-    mpc_warm_iterations: int = 2
+    mpc_warm_iterations: int = 4
     samples: tuple[int, int] = (10, 10)
     qp: SolverOptions = DEFAULT_OPTIONS
     params: BicycleParams = DEFAULT_PARAMS
@@ -386,11 +386,10 @@ def simulate(
     def plan_mpc(state, previous: MPCSolution, u_prev, plan_index):
         ref = reference_window(scenario.reference, plan_index, H)
         policy = shift_policy(previous)
-        sol = solve_mpc(
+        return solve_mpc(
             state, ref, policy.U, u_prev, weights, params, cfg_mpc,
-            config.mpc_warm_iterations, policy=policy,
+            config.mpc_warm_iterations, policy=policy, residual=False,
         )  # fmt: skip
-        return sol
 
     def filt_none(u_nom, gps, fused, v_o, state, u_prev, noise):
         return u_nom, jnp.asarray(True)
