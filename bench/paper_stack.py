@@ -16,10 +16,10 @@ steps of 0.05 s per run, every run from ``rollout.run_keys(0)``:
   covers the whole loop (messages, step, plant), and the controller step alone is reported too;
 * **JAX batch path**: ``jax.jit(vmap(simulate))`` of ``rollout.batch_simulator`` on
   ``--jax-runs`` runs (2,000) at once, in float32 (the rollout's default dtype; this process
-  keeps x64 off) with 2 (the rollout's default) and 15 MPC warm iterations (``--jax-warm``, the
-  latter on a quarter of the runs: the 2-iteration MPC is off IPOPT's plan by up to ~0.25 in
-  closed loop, 15 iterations by 4e-4, see ``wbjax crossval``), and, unless ``--no-f64``, in
-  float64 (2 iterations) in a subprocess with x64 on. Compiled ahead
+  keeps x64 off) with 4 (the rollout's default) and 2 MPC warm iterations (``--jax-warm``, the
+  latter on a quarter of the runs: at 4 the closed loop's u_safe agrees with the reference's
+  to 1e-3, at 2 u_nom is up to ~1e-2 off during avoidances, see ``wbjax crossval``), and,
+  unless ``--no-f64``, in float64 (4 iterations) in a subprocess with x64 on. Compiled ahead
   of time (``lower().compile()``, timed and reported apart), run once untimed, then timed
   ``--repeats`` times; steps/s = runs * 120 / median wall time.
 
@@ -89,7 +89,7 @@ def machine_info() -> dict:
 # ----------------------------------------------------------------------------- JAX batch
 
 
-def jax_batch(scenario: int, method: str, runs: int, repeats: int, warm: int = 2) -> dict:
+def jax_batch(scenario: int, method: str, runs: int, repeats: int, warm: int = 4) -> dict:
     """Compile time and steps/s of ``batch_simulator`` on ``runs`` runs (this process's dtype),
     ``warm`` iLQR iterations per MPC replan."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -237,10 +237,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument(
         "--jax-warm",
-        default="2,15",
+        default="4,2",
         help="the float32 batch's MPC warm iterations, one batch per value (the first on "
-        "--jax-runs runs and also in float64, the others on a quarter of them); default: 2 (the "
-        "rollout's) and 15 (u_safe within 4e-4 of the reference in closed loop)",
+        "--jax-runs runs and also in float64, the others on a quarter of them); default: 4 (the "
+        "rollout's: u_safe within 1e-3 of the reference in closed loop) and 2 (faster, u_nom "
+        "up to ~1e-2 off during avoidances)",
     )
     p.add_argument("--no-f64", action="store_true", help="skip the float64 batch run")
     p.add_argument("--jax-only", action="store_true", help=argparse.SUPPRESS)

@@ -2,11 +2,11 @@
 
 Both paths run the same scenario, method and keys in float64. The JAX path here runs its MPC to
 convergence (``mpc_warm_iterations=50``) so that the comparison checks the rest of the loop
-(readings, fusion, tracker, barrier rows, filter, plant): with the default 2 warm iterations the
-truncated iLQR alone moves u_nom by up to ~3e-2 in the evasive manoeuvre (measured by
-``wbjax crossval``, see its note), which would hide everything else. Runs are shortened to 80
-steps (4 s: the crossing and the evasion happen at 3-4 s), and every test shares one compiled
-batch simulator.
+(readings, fusion, tracker, barrier rows, filter, plant) at 1e-4: with the default 4 warm
+iterations the truncated iLQR alone moves u_nom by up to ~1e-3 in the evasive manoeuvre
+(measured by ``wbjax crossval`` over 50 runs per scenario, README), which would hide the rest.
+Runs are shortened to 80 steps (4 s: the crossing and the evasion happen at 3-4 s), and every
+test shares one compiled batch simulator.
 """
 
 from __future__ import annotations

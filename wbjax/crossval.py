@@ -94,7 +94,7 @@ def jax_runs(
     method: str,
     seed: int,
     runs: int,
-    mpc_warm_iterations: int = 2,
+    mpc_warm_iterations: int = 4,
     n_steps: int = 120,
 ) -> tuple[dict, dict]:
     """The batch path's runs ``0 .. runs - 1`` of ``run_keys(seed)``, in this process's dtype.
@@ -216,7 +216,7 @@ def crossval(
     runs: int,
     seed: int = 0,
     *,
-    warm_iterations: tuple[int, ...] = (2,),
+    warm_iterations: tuple[int, ...] = (4,),
     dtypes: tuple[str, ...] = ("float64",),
     diverge_m: float = DIVERGE_M,
     n_steps: int = 120,
@@ -404,10 +404,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mpc-warm-iterations",
         type=_int_list,
-        default=(2,),
+        default=(4,),
         metavar="W[,W...]",
         help="the JAX path's iLQR iterations per replan, one batch run per value "
-        "(the reference MPC is IPOPT-converged); default: 2 (the rollout's)",
+        "(the reference MPC is IPOPT-converged); default: 4 (the rollout's)",
     )
     p.add_argument(
         "--dtypes",
