@@ -1,0 +1,211 @@
+"""Gradient-based tuning (wbjax.tune): the gradient against finite differences, the gradient
+through an active CVaR-CBF filter, and ``wbjax tune`` end to end on a tiny setting.
+
+Everything runs in float64 on one short setting (30 control steps, 4 runs per call), so the
+module compiles the gradient and the forward closed loop once each, and the CLI tests reuse both
+(same config and shapes; the scenario's values are traced).
+
+The FD setting: scenario 3 with the AV 2.5 s from the crossing (20 m), so the filter acts from
+the first steps; the poor start (0.1, 0.1, 0.8); eps = 0.0625 and gains (1, 1.5). eps is kept
+off the values where N eps is an integer (N = 100 samples; the paper's 0.05 is one): there the
+CVaR gains a tail sample and is only one-sided differentiable in eps (a kink: the two one-sided
+derivatives differ, and central differences average them). The step h = 1e-5 in the raw
+coordinates: truncation ~h^2 |J'''| ~ 1e-10 and rounding ~1e-16 |J| / h ~ 1e-11, both far below
+the 1e-3 bar; the objective is piecewise smooth (tail patterns, active sets and the MPC's line
+search switch at isolated parameter values), and a kink within h of the point would show.
+"""
+
+import contextlib
+import io
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from wbjax import cli, rollout, scenarios, tune
+
+N_STEPS = 30
+RUNS = 4
+CONFIG = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=N_STEPS))
+POOR = (0.1, 0.1, 0.8)
+H_FD = 1e-5
+TINY = ["--horizon", str(N_STEPS), "--runs-per-step", str(RUNS), "--held-out", str(RUNS)]
+TINY += ["--dtype", "float64", "--steps", "2"]
+
+
+def _scenario(**kw):
+    return scenarios.paper_scenario(3, timing=CONFIG.timing, dtype=jnp.float64, **kw)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """(raw, scenario, method, keys) of the FD setting (see the module docstring)."""
+    knobs = tune.Knobs(jnp.asarray(POOR), 0.0625, jnp.asarray([1.0, 1.5]))
+    raw = tune.to_raw(knobs, jnp.float64)
+    method = rollout.method("WB-CVaR-CBF", dtype=jnp.float64)
+    keys = rollout.run_keys(0, RUNS, tune.TRAIN_OFFSET)
+    return raw, _scenario(time_to_collision=2.5), method, keys
+
+
+def _grad(raw, scenario, method, keys):
+    fn = tune.objective_and_grad(CONFIG)
+    return jax.device_get(
+        fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER, tune.DEFAULT_LOSS)
+    )
+
+
+@pytest.fixture(scope="module")
+def gradient(problem):
+    return _grad(*problem)
+
+
+def _objective(raw, scenario, method, keys) -> float:
+    fn = tune.run_figures(CONFIG)
+    terms, _ = fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER, tune.DEFAULT_LOSS)
+    return float(np.sum(np.mean(np.asarray(terms), axis=0)))
+
+
+def test_knobs_round_trip():
+    knobs = tune.Knobs(np.array([0.1, 0.3, 0.6]), 0.2, np.array([0.5, 2.0]))
+    back = tune.from_raw(tune.to_raw(knobs, jnp.float64))
+    for a, b in zip(knobs, back, strict=True):
+        np.testing.assert_allclose(np.asarray(b), a, rtol=1e-12)
+    assert abs(float(jnp.sum(back.weights)) - 1.0) < 1e-15
+
+
+def test_forward_value_matches_the_gradient_pass(problem, gradient):
+    J = gradient[0]
+    assert abs(_objective(*problem) - float(J)) <= 1e-12 * abs(float(J))
+
+
+def test_gradient_matches_central_differences(problem, gradient):
+    """dJ/d(raw) against central differences with common random numbers (the same keys), all
+    six coordinates: the weights' three logits (the issue's check), eps and the two gains."""
+    raw, scenario, method, keys = problem
+    g = np.asarray(ravel_pytree(gradient[3])[0])
+    theta, unravel = ravel_pytree(raw)
+    fd = np.array(
+        [
+            (
+                _objective(unravel(theta.at[i].add(H_FD)), scenario, method, keys)
+                - _objective(unravel(theta.at[i].add(-H_FD)), scenario, method, keys)
+            )
+            / (2 * H_FD)
+            for i in range(theta.size)
+        ]
+    )
+    rel = np.abs(g - fd) / np.abs(fd)
+    print("relative errors (logits x3, eps, gains x2):", rel)
+    assert np.all(np.abs(fd) > 1e-6)  # every coordinate acts on this setting
+    assert np.all(rel[:3] <= 1e-3), rel
+    assert np.all(rel <= 1e-3), rel
+
+
+def test_gradient_through_an_active_filter_is_finite_and_nonzero(gradient):
+    """eps and the gains act only through the CVaR-CBF filter (the barrier rows and the QP), so
+    their gradients are the filter's; the filter changed u_nom on most steps of every run."""
+    J, _, m, g = gradient
+    assert np.all(m.active_steps >= N_STEPS // 2), m.active_steps
+    assert np.all(m.filter_steps == N_STEPS)
+    flat = np.asarray(ravel_pytree(g)[0])
+    assert np.all(np.isfinite(flat)) and np.isfinite(J)
+    assert abs(float(g.eps)) > 1e-6 and np.all(np.abs(np.asarray(g.gains)) > 1e-6)
+    assert np.linalg.norm(np.asarray(g.logits)) > 1e-6
+
+
+def test_gradient_is_exactly_zero_when_the_obstacle_is_never_seen(problem):
+    """The control for the test above: the same runs with the obstacle never detected (the
+    filter never runs) give a zero gradient in every coordinate."""
+    raw, _, method, keys = problem
+    _, _, m, g = _grad(raw, _scenario(time_to_collision=2.5, detect_range=0.5), method, keys)
+    assert np.all(m.filter_steps == 0) and np.all(m.active_steps == 0)
+    np.testing.assert_array_equal(np.asarray(ravel_pytree(g)[0]), 0.0)
+
+
+# ----------------------------------------------------------------------------- tune, CLI
+
+
+def test_tune_writes_json_as_it_goes(tmp_path, problem, gradient):
+    """tune.json is rewritten after every step (read back from inside the progress callback)."""
+    spec = tune.TuneSpec(
+        init=POOR, tune=("weights", "eps"), steps=2, runs_per_step=RUNS, held_out=RUNS,
+        n_steps=N_STEPS, dtype="float64",
+    )  # fmt: skip
+    seen, lines = [], []
+
+    def log(line):
+        lines.append(line)
+        if line.startswith("step"):
+            record = json.loads((tmp_path / "tune.json").read_text())
+            seen.append((len(record["objective"]), record["complete"]))
+
+    record = tune.tune(spec, tmp_path, log=log)
+    assert seen == [(1, False), (2, False)]
+    assert any("left" in ln and "eps" in ln and "objective" in ln for ln in lines)
+    assert record["complete"] and len(record["history"]) == 2
+    h0, h1 = record["history"][0]["knobs"], record["final"]
+    assert h1["gains"] == h0["gains"] == {"alpha1": 1.0, "alpha2": 1.0}  # frozen group
+    assert h1["eps"] != h0["eps"] and h1["weights"] != h0["weights"]
+
+
+def test_cli_tune_writes_json_and_png(tmp_path, problem, gradient):
+    out = tmp_path / "tune"
+    argv = ["tune", "--init", "0.1,0.1,0.8", "--tune", "weights,eps,gains", *TINY]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert cli.main([*argv, "--out", str(out)]) == 0
+    printed = buf.getvalue()
+    record = json.loads((out / "tune.json").read_text())
+    assert {"initial", "final", "objective", "held_out"} <= set(record)
+    assert len(record["objective"]) == 2 and all(np.isfinite(record["objective"]))
+    np.testing.assert_allclose(list(record["initial"]["weights"].values()), POOR, rtol=1e-12)
+    for name in ("before", "after", "paper"):
+        cell = record["held_out"][name]
+        for key in ("success_rate", "sr_ci_low", "sr_ci_high", "mdp_m"):
+            assert np.isfinite(cell[key]), (name, key)
+        assert cell["sr_ci_low"] <= cell["success_rate"] <= cell["sr_ci_high"]
+        assert cell["runs"] == RUNS
+    assert record["final"] != record["initial"]
+    png = (out / "tune.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "step   2/2" in printed and "held-out after" in printed and "tune.png" in printed
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        (["--init", "0.1,0.9"], ["--init", "3 comma-separated positive numbers"]),
+        (["--init", "0.1,0,0.9"], ["--init", "positive", "'0.1,0,0.9'"]),
+        (["--init", "a,b,c"], ["--init", "'a,b,c'"]),
+        (["--tune", "weights,speed"], ["--tune", "unknown: speed"]),
+        (["--tune", "eps,eps"], ["--tune", "once each"]),
+        (["--steps", "0"], ["--steps", ">= 1"]),
+        (["--runs-per-step", "-2"], ["--runs-per-step", ">= 1"]),
+        (["--held-out", "x"], ["--held-out", "integer"]),
+        (["--eps", "0.7"], ["--eps", "must lie in (0.01, 0.5)"]),
+        (["--gains", "1"], ["--gains", "2 comma-separated positive numbers"]),
+        (["--scenario", "4"], ["--scenario", "invalid choice"]),
+        (["--method", "CBF"], ["--method", "invalid choice"]),
+    ],
+)
+def test_cli_bad_flags_exit_2_naming_the_problem(argv, needles, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["tune", *argv, "--out", str(tmp_path / "never")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    for needle in needles:
+        assert needle in err
+    assert not (tmp_path / "never").exists()  # refused before any work
+
+
+def test_spec_validates_at_the_edge():
+    with pytest.raises(ValueError, match="init"):
+        tune.TuneSpec(init=(0.5, 0.5))
+    with pytest.raises(ValueError, match="tune must name"):
+        tune.TuneSpec(tune=("bias",))
+    with pytest.raises(ValueError, match="held_out"):
+        tune.TuneSpec(held_out=tune.TRAIN_OFFSET + 1)
+    assert tune.TuneSpec(init=(1, 1, 8)).init == pytest.approx((0.1, 0.1, 0.8))

@@ -1,0 +1,869 @@
+"""``wbjax tune``: gradient-based tuning of the sensor weights, risk level and barrier gains.
+
+The closed loop is differentiable end to end (reparameterised noise, implicit gradients through
+the CVaR-CBF filter, a fixed-iteration MPC), so a smooth surrogate of its outcome can be
+minimised by gradient descent over six unconstrained coordinates (:class:`Raw`):
+
+* the sensor weights on the simplex, ``w = softmax(logits)`` (lidar, camera, v2x);
+* the risk level ``eps = lo + (hi - lo) sigmoid(z)`` with ``(lo, hi) = EPS_RANGE``;
+* the class-K gains ``alpha_i = softplus(z_i)`` (positive; the clearance D stays fixed).
+
+**Objective** (minimised). Per run, over its control steps ``k = 0..T-1``, with the true centre
+distance ``d_k``, the cross-track error ``e_k``, the speed ``v_k`` against the lane's
+``v_ref``, and the applied input ``u_k = (a_k, delta_k)``::
+
+    J = c_clear mean_k s(2.8 - d_k)^2 + c_margin mean_k s(D - d_k)^2
+      + c_lateral mean_k e_k^2 + c_speed mean_k (v_k - v_ref)^2
+      + c_accel mean_k a_k^2 + c_steer mean_k delta_k^2,
+
+with the smooth hinge ``s(x) = tau softplus(x / tau)`` (tau = 0.1 m) and D the barrier's margin
+(5.8 m). The distance terms penalise coming closer than the success clearance and the margin,
+the tracking terms make swerving far and braking to a stop costly, the input terms reward
+comfort. The batch objective is the mean of J over the runs.
+
+**Gradient.** Forward mode: one ``jax.jvp`` per coordinate, vmapped over the six basis
+directions with the primal run shared (``jacfwd``'s layout). For 6 parameters and a 120-step
+``lax.scan`` it is as fast as reverse mode here, stores no residuals, and compiles in about half
+the time. Frozen groups (not in ``--tune``) keep their value (``optax.set_to_zero``); their
+gradient is still computed and recorded.
+
+**Keys.** Optimiser step s uses the training runs ``TRAIN_OFFSET + s R + r`` (r < R) of the seed:
+fresh runs every step, shared by the value and the gradient (common random numbers within a
+step). The held-out runs are ``0 .. H - 1`` of the same seed: disjoint from every training run,
+and the same for the ``before``, ``after`` and ``paper`` evaluations (a paired comparison).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "EPS_RANGE",
+    "TRAIN_OFFSET",
+    "GROUPS",
+    "TERMS",
+    "Knobs",
+    "Raw",
+    "LossWeights",
+    "to_raw",
+    "from_raw",
+    "apply_knobs",
+    "run_terms",
+    "run_figures",
+    "objective_and_grad",
+    "TuneSpec",
+    "setup",
+    "held_out",
+    "tune",
+    "HELP",
+    "DESCRIPTION",
+    "add_arguments",
+    "run",
+]
+
+EPS_RANGE = (0.01, 0.5)
+"""The interval eps is mapped into: at N = 100 samples, eps N >= 1 keeps a sample in the tail."""
+
+TRAIN_OFFSET = 1_000_000
+"""Training runs have keys ``fold_in(PRNGKey(seed), TRAIN_OFFSET + i)``; held-out ``0..H-1``."""
+
+GROUPS = ("weights", "eps", "gains")
+"""The parameter groups ``--tune`` may name."""
+
+TERMS = ("clear", "margin", "lateral", "speed", "accel", "steer")
+"""The objective's terms, in :func:`run_terms`' order."""
+
+SMOOTH_M = 0.1
+"""tau of the smooth hinge ``tau softplus(x / tau)``, metres."""
+
+PAPER_EPS = 0.05
+PAPER_GAINS = (1.0, 1.0)
+
+Array = Any  # jax.Array; JAX is imported inside the functions (``wbjax --help`` stays fast)
+
+
+class Knobs(NamedTuple):
+    """The tuned quantities in their own units.
+
+    Attributes:
+        weights: (3,) sensor weights (lidar, camera, v2x), positive, summing to 1.
+        eps: CVaR risk level in ``EPS_RANGE``.
+        gains: (2,) class-K gains (alpha1, alpha2), 1/s.
+    """
+
+    weights: Array
+    eps: Array
+    gains: Array
+
+
+class Raw(NamedTuple):
+    """Unconstrained coordinates of :class:`Knobs` (what the optimiser moves)."""
+
+    logits: Array  # (3,)  weights = softmax(logits)
+    eps: Array  # ()  eps = lo + (hi - lo) sigmoid(eps)
+    gains: Array  # (2,)  gains = softplus(gains)
+
+
+class LossWeights(NamedTuple):
+    """Coefficients of the objective's terms (traced; see the module docstring).
+
+    Units: ``clear``, ``margin`` per m^2 of hinge; ``lateral`` per m^2; ``speed`` per (m/s)^2;
+    ``accel`` per (m/s^2)^2; ``steer`` per rad^2.
+    """
+
+    clear: float = 1000.0
+    margin: float = 100.0
+    lateral: float = 0.1
+    speed: float = 0.5
+    accel: float = 0.05
+    steer: float = 1.0
+
+
+DEFAULT_LOSS = LossWeights()
+
+
+def to_raw(knobs: Knobs, dtype=None) -> Raw:
+    """The inverse of :func:`from_raw` (logits centred: ``log w - mean(log w)``)."""
+    import jax.numpy as jnp
+
+    lo, hi = EPS_RANGE
+    logw = jnp.log(jnp.asarray(knobs.weights, dtype))
+    p = (jnp.asarray(knobs.eps, dtype) - lo) / (hi - lo)
+    g = jnp.asarray(knobs.gains, dtype)
+    return Raw(
+        logits=logw - jnp.mean(logw),
+        eps=jnp.log(p) - jnp.log1p(-p),
+        gains=g + jnp.log(-jnp.expm1(-g)),  # softplus^-1(g) = log(e^g - 1)
+    )
+
+
+def from_raw(raw: Raw) -> Knobs:
+    """``weights = softmax(logits)``, ``eps = lo + (hi - lo) sigmoid(z)``, ``gains = softplus``."""
+    import jax
+
+    lo, hi = EPS_RANGE
+    return Knobs(
+        weights=jax.nn.softmax(raw.logits),
+        eps=lo + (hi - lo) * jax.nn.sigmoid(raw.eps),
+        gains=jax.nn.softplus(raw.gains),
+    )
+
+
+def apply_knobs(scenario, method, knobs: Knobs):
+    """``(scenario, method)`` with the knobs' gains, weights and eps (all traced leaves)."""
+    barrier = scenario.barrier._replace(alpha1=knobs.gains[0], alpha2=knobs.gains[1])
+    return scenario._replace(barrier=barrier), method._replace(weights=knobs.weights, eps=knobs.eps)
+
+
+def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
+    """The objective's terms (6,) of one recorded run (``rollout.Trajectory``); J is their sum."""
+    import jax
+    import jax.numpy as jnp
+
+    from wbjax.mpc import cross_track_error
+    from wbjax.scenarios import CLEARANCE_SUCCESS
+
+    def hinge(x):
+        return SMOOTH_M * jax.nn.softplus(x / SMOOTH_M)
+
+    d = traj.distance
+    plan = jnp.arange(timing.n_steps) // timing.replan_every  # as the rollout indexes it
+    ref = scenario.reference
+    x, y, v = traj.state[:, 0], traj.state[:, 1], traj.state[:, 3]
+    e = cross_track_error(x, y, ref.x[plan], ref.y[plan], ref.psi[plan])
+    a, delta = traj.u_safe[:, 0], traj.u_safe[:, 1]
+    terms = (
+        loss.clear * hinge(CLEARANCE_SUCCESS - d) ** 2,
+        loss.margin * hinge(scenario.barrier.clearance - d) ** 2,
+        loss.lateral * e**2,
+        loss.speed * (v - ref.v[plan]) ** 2,
+        loss.accel * a**2,
+        loss.steer * delta**2,
+    )
+    return jnp.stack([jnp.mean(t) for t in terms])
+
+
+def _figures(raw, scenario, method, keys, controller, loss, *, config):
+    """Per-run terms (B, 6) and ``rollout.RunMetrics`` (B,) of the runs with ``keys``."""
+    import jax
+
+    from wbjax.rollout import simulate
+
+    sc, me = apply_knobs(scenario, method, from_raw(raw))
+
+    def one(key):
+        metrics, traj = simulate(sc, me, key, config, controller)
+        return run_terms(sc, traj, config.timing, loss), metrics
+
+    return jax.vmap(one)(keys)
+
+
+@functools.cache
+def run_figures(config) -> Callable:
+    """Jitted ``(raw, scenario, method, keys (B,), controller, loss) -> (terms (B, 6), metrics)``.
+
+    ``config``: the ``rollout.RolloutConfig`` (``record`` is forced on; cached per config).
+    """
+    import jax
+
+    return jax.jit(functools.partial(_figures, config=config._replace(record=True)))
+
+
+@functools.cache
+def objective_and_grad(config) -> Callable:
+    """Jitted ``(raw, scenario, method, keys, controller, loss) -> (J, terms (6,), metrics, dJ)``.
+
+    ``J`` is the batch mean of the per-run objective, ``terms`` its parts, ``dJ`` (a
+    :class:`Raw`) its gradient in all six coordinates by forward mode (see the module docstring).
+    """
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    config = config._replace(record=True)
+
+    def value_and_grad(raw, scenario, method, keys, controller, loss):
+        theta, unravel = ravel_pytree(raw)
+
+        def objective(th):
+            terms, metrics = _figures(
+                unravel(th), scenario, method, keys, controller, loss, config=config
+            )
+            terms = jnp.mean(terms, axis=0)
+            return jnp.sum(terms), (terms, metrics)
+
+        def directional(t):
+            return jax.jvp(objective, (theta,), (t,))
+
+        basis = jnp.eye(theta.size, dtype=theta.dtype)
+        (J, (terms, metrics)), (dJ, _) = jax.vmap(directional, out_axes=((None, None), 0))(basis)
+        return J, terms, metrics, unravel(dJ)
+
+    return jax.jit(value_and_grad)
+
+
+# ----------------------------------------------------------------------------- the study
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """What ``wbjax tune`` runs (validated at construction).
+
+    Attributes:
+        scenario: the paper's scenario 1, 2 or 3.
+        method: ``WB-CVaR-CBF`` (weights, eps and gains act) or ``WB-CBF`` (eps does not).
+        init: starting sensor weights (lidar, camera, v2x), positive; normalised to sum 1.
+        eps: starting risk level, inside ``EPS_RANGE``.
+        gains: starting class-K gains (alpha1, alpha2), positive, 1/s.
+        tune: the groups that move (a subset of :data:`GROUPS`); the others stay fixed.
+        steps: optimiser steps.
+        runs_per_step: training runs per step (fresh keys each step).
+        held_out: held-out runs for the before/after/paper evaluations.
+        learning_rate: the optimiser's step size in the raw coordinates.
+        optimizer: ``adam`` or ``sgd`` (optax).
+        seed: the key seed of training and held-out runs.
+        n_steps: control steps per run (0.05 s each).
+        detect_range: late detection: the sensors see the obstacle only within this range, m.
+        dtype: ``float32`` or ``float64``.
+        chunk_size: held-out runs per compiled call.
+    """
+
+    scenario: int = 3
+    method: str = "WB-CVaR-CBF"
+    init: tuple[float, float, float] = (0.4, 0.4, 0.2)
+    eps: float = PAPER_EPS
+    gains: tuple[float, float] = PAPER_GAINS
+    tune: tuple[str, ...] = ("weights",)
+    steps: int = 30
+    runs_per_step: int = 32
+    held_out: int = 1000
+    learning_rate: float = 0.1
+    optimizer: str = "adam"
+    seed: int = 0
+    n_steps: int = 120
+    detect_range: float = math.inf
+    dtype: str = "float32"
+    chunk_size: int = 500
+
+    def __post_init__(self):
+        w = np.asarray(self.init, float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise ValueError(
+                f"init must be 3 positive numbers (lidar, camera, v2x), got {self.init}"
+            )
+        object.__setattr__(self, "init", tuple(float(x) for x in w / w.sum()))
+        lo, hi = EPS_RANGE
+        if not lo < self.eps < hi:
+            raise ValueError(f"eps must lie in ({lo}, {hi}), got {self.eps}")
+        g = np.asarray(self.gains, float)
+        if g.shape != (2,) or not np.all(np.isfinite(g)) or np.any(g <= 0):
+            raise ValueError(f"gains must be 2 positive numbers (alpha1, alpha2), got {self.gains}")
+        bad = [t for t in self.tune if t not in GROUPS]
+        if bad or not self.tune or len(set(self.tune)) != len(self.tune):
+            raise ValueError(f"tune must name some of {list(GROUPS)} once each, got {self.tune}")
+        if self.scenario not in (1, 2, 3):
+            raise ValueError(f"scenario must be 1, 2 or 3, got {self.scenario}")
+        if self.method not in ("WB-CBF", "WB-CVaR-CBF"):
+            raise ValueError(f"method must be WB-CBF or WB-CVaR-CBF, got {self.method!r}")
+        for name in ("steps", "runs_per_step", "held_out", "n_steps", "chunk_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.held_out > TRAIN_OFFSET:
+            raise ValueError(f"held_out must be <= {TRAIN_OFFSET} (disjoint from training runs)")
+        if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {list(OPTIMIZERS)}, got {self.optimizer!r}")
+        if not self.detect_range > 0:
+            raise ValueError(f"detect_range must be > 0 m, got {self.detect_range}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+
+    @property
+    def initial(self) -> Knobs:
+        return Knobs(np.asarray(self.init), self.eps, np.asarray(self.gains))
+
+
+OPTIMIZERS = ("adam", "sgd")
+
+
+def _optimizer(spec: TuneSpec):
+    """optax's ``spec.optimizer`` on the tuned groups, ``set_to_zero`` on the frozen ones."""
+    import optax
+
+    base = {"adam": optax.adam, "sgd": optax.sgd}[spec.optimizer](spec.learning_rate)
+    label = lambda group: "train" if group in spec.tune else "freeze"  # noqa: E731
+    labels = Raw(logits=label("weights"), eps=label("eps"), gains=label("gains"))
+    return optax.multi_transform({"train": base, "freeze": optax.set_to_zero()}, labels)
+
+
+def setup(spec: TuneSpec):
+    """``(scenario, method, config)`` of the spec, in its dtype."""
+    import jax.numpy as jnp
+
+    from wbjax import rollout, scenarios
+
+    dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
+    config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
+    scenario = scenarios.paper_scenario(
+        spec.scenario, timing=config.timing, detect_range=spec.detect_range, dtype=dtype
+    )
+    return scenario, rollout.method(spec.method, dtype=dtype), config
+
+
+def knobs_record(knobs: Knobs) -> dict:
+    """Plain-JSON form of :class:`Knobs`."""
+    w, g = np.asarray(knobs.weights, float), np.asarray(knobs.gains, float)
+    return {
+        "weights": dict(zip(("lidar", "camera", "v2x"), map(float, w), strict=True)),
+        "eps": float(knobs.eps),
+        "gains": {"alpha1": float(g[0]), "alpha2": float(g[1])},
+    }
+
+
+def _mean_ci(x: np.ndarray, z: float) -> tuple[float, float, float]:
+    """Mean and its normal-approximation interval ``mean -/+ z sd / sqrt(n)`` (nan if n < 2)."""
+    x = np.asarray(x, float)
+    m = float(x.mean()) if x.size else math.nan
+    if x.size < 2:
+        return m, math.nan, math.nan
+    half = z * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return m, m - half, m + half
+
+
+def held_out(
+    raw: Raw, scenario, method, config, spec: TuneSpec, loss: LossWeights, controller=None
+) -> tuple[dict, dict]:
+    """Runs ``0 .. spec.held_out - 1`` with the knobs of ``raw``: (summary, per-run arrays).
+
+    The summary holds ``success_rate, sr_ci_low, sr_ci_high`` (95% Wilson), ``mdp_m`` with its
+    95% interval (normal approximation over the successful runs), the objective's mean with its
+    95% interval and its terms, and ``metrics.summarize``'s other figures.
+    """
+    import jax
+    import pandas as pd
+
+    from wbjax import metrics, rollout
+
+    controller = rollout.DEFAULT_CONTROLLER if controller is None else controller
+    fn = run_figures(config)
+    chunk = min(spec.chunk_size, spec.held_out)
+    terms, runs = [], []
+    for start in range(0, spec.held_out, chunk):
+        count = min(chunk, spec.held_out - start)
+        keys = rollout.run_keys(spec.seed, chunk, start)  # full chunk: one compiled shape
+        t, m = jax.device_get(fn(raw, scenario, method, keys, controller, loss))
+        terms.append(np.asarray(t)[:count])
+        runs.append(pd.DataFrame({f: np.asarray(v)[:count] for f, v in m._asdict().items()}))
+    terms = np.concatenate(terms)
+    frame = pd.concat(runs, ignore_index=True).assign(set="held_out")
+    row = metrics.summarize(frame, by=("set",)).iloc[0].to_dict()
+    objective = terms.sum(axis=1)
+    ok = frame["success"].to_numpy(bool)
+    mdp, mdp_lo, mdp_hi = _mean_ci(frame["min_distance"].to_numpy()[ok], metrics.Z95)
+    j, j_lo, j_hi = _mean_ci(objective, metrics.Z95)
+    keep = ("success_rate", "sr_ci_low", "sr_ci_high", "mdp_std_m", "min_distance_all_m")
+    keep += ("infeasible_steps", "infeasible_runs", "filter_active_steps", "max_decel_mps2")
+    keep += ("max_lateral_m", "progress_m")
+    summary = {"runs": int(spec.held_out), **{k: float(row[k]) for k in keep}}
+    summary.update(mdp_m=mdp, mdp_ci_low=mdp_lo, mdp_ci_high=mdp_hi)
+    summary.update(objective=j, objective_ci_low=j_lo, objective_ci_high=j_hi)
+    summary["terms"] = dict(zip(TERMS, map(float, terms.mean(axis=0)), strict=True))
+    summary["min_distance_min_m"] = float(frame["min_distance"].min())
+    per_run = {"objective": objective, "min_distance": frame["min_distance"].to_numpy()}
+    return summary, per_run
+
+
+def _paired(after: dict, before: dict) -> dict:
+    """After minus before on the same held-out runs: mean differences with 95% intervals."""
+    from wbjax.metrics import Z95
+
+    out = {}
+    for name in ("objective", "min_distance"):
+        m, lo, hi = _mean_ci(after[name] - before[name], Z95)
+        out[name] = {"mean": m, "ci_low": lo, "ci_high": hi}
+    return out
+
+
+def _knobs_line(k: Knobs) -> str:
+    w, g = np.asarray(k.weights, float), np.asarray(k.gains, float)
+    return (
+        f"w ({w[0]:.3f}, {w[1]:.3f}, {w[2]:.3f}) eps {float(k.eps):.4f} "
+        f"gains ({g[0]:.3f}, {g[1]:.3f})"
+    )
+
+
+def _held_line(name: str, s: dict) -> str:
+    return (
+        f"held-out {name}: SR {100 * s['success_rate']:.2f}% "
+        f"({100 * s['sr_ci_low']:.2f}-{100 * s['sr_ci_high']:.2f}%), "
+        f"MDP {s['mdp_m']:.3f} m ({s['mdp_ci_low']:.3f}-{s['mdp_ci_high']:.3f}), "
+        f"objective {s['objective']:.4f} ({s['objective_ci_low']:.4f}-{s['objective_ci_high']:.4f})"
+    )
+
+
+def _write_json(path: Path, record: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.replace(path)  # atomic: a crash never leaves a half-written tune.json
+
+
+def tune(
+    spec: TuneSpec,
+    out: Path,
+    *,
+    loss: LossWeights = DEFAULT_LOSS,
+    log: Callable[[str], None] = print,
+    argv: Sequence[str] | None = None,
+) -> dict:
+    """Tunes the spec's groups by ``spec.steps`` optimiser steps; writes ``out/tune.json``
+    (rewritten after every step and evaluation) and ``out/tune.png``; returns the record.
+
+    Order: held-out evaluation of the initial knobs and of the paper's (0.4, 0.4, 0.2, eps 0.05,
+    gains 1), the training steps, the held-out evaluation of the final knobs.
+    """
+    import jax
+    import optax
+
+    from wbjax import rollout
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "tune.json"
+    scenario, method, config = setup(spec)
+    dtype = scenario.obstacle.dtype
+    controller = rollout.DEFAULT_CONTROLLER
+    raw = to_raw(spec.initial, dtype)
+    paper = to_raw(
+        Knobs(np.asarray(rollout.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
+    )
+    t_start = time.perf_counter()
+    record = {
+        "command": list(argv) if argv is not None else None,
+        "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},
+        "loss_weights": loss._asdict(),
+        "initial": knobs_record(from_raw(raw)),
+        "final": None,
+        "objective": [],
+        "history": [],
+        "held_out": {"runs": spec.held_out, "run_indices": [0, spec.held_out]},
+        "training_runs": f"{TRAIN_OFFSET} + step * {spec.runs_per_step} + r",
+        "complete": False,
+        "versions": {"jax": jax.__version__, "optax": optax.__version__},
+    }
+
+    def save():
+        record["seconds"] = time.perf_counter() - t_start
+        _write_json(path, record)
+
+    save()
+    per_run = {}
+    for name, r in (("before", raw), ("paper", paper)):
+        t0 = time.perf_counter()
+        log(f"held-out {name}: {spec.held_out} runs ({_knobs_line(from_raw(r))}) ...")
+        record["held_out"][name], per_run[name] = held_out(
+            r, scenario, method, config, spec, loss, controller
+        )
+        record["held_out"][name]["seconds"] = time.perf_counter() - t0
+        log(_held_line(name, record["held_out"][name]))
+        save()
+    eval_seconds = record["held_out"]["paper"]["seconds"]  # compiled by then
+
+    step_fn = objective_and_grad(config)
+    opt = _optimizer(spec)
+    state = opt.init(raw)
+    R = spec.runs_per_step
+    for s in range(spec.steps):
+        t0 = time.perf_counter()
+        keys = rollout.run_keys(spec.seed, R, TRAIN_OFFSET + s * R)
+        J, terms, m, grad = jax.device_get(step_fn(raw, scenario, method, keys, controller, loss))
+        knobs = from_raw(raw)
+        updates, state = opt.update(grad, state, raw)
+        raw = optax.apply_updates(raw, updates)
+        dt_step = time.perf_counter() - t0
+        record["objective"].append(float(J))
+        record["history"].append(
+            {
+                "step": s,
+                "objective": float(J),
+                "terms": dict(zip(TERMS, map(float, np.asarray(terms)), strict=True)),
+                "knobs": knobs_record(knobs),
+                "grad": {k: np.asarray(v, float).tolist() for k, v in grad._asdict().items()},
+                "train_sr": float(np.mean(m.success)),
+                "train_min_distance_m": float(np.min(m.min_distance)),
+                "seconds": dt_step,
+            }
+        )
+        record["final"] = knobs_record(from_raw(raw))
+        save()
+        done = s + 1
+        # the first step includes compiling the gradient: project from the later ones
+        later = [h["seconds"] for h in record["history"][1:]] or [dt_step]
+        left = float(np.mean(later)) * (spec.steps - done) + eval_seconds
+        log(
+            f"step {done:>3}/{spec.steps}  objective {float(J):.5f}  {_knobs_line(knobs)}  "
+            f"{dt_step:.1f} s  ~{_duration(left)} left"
+        )
+
+    final = from_raw(raw)
+    record["final"] = knobs_record(final)
+    t0 = time.perf_counter()
+    log(f"held-out after: {spec.held_out} runs ({_knobs_line(final)}) ...")
+    record["held_out"]["after"], per_run["after"] = held_out(
+        raw, scenario, method, config, spec, loss, controller
+    )
+    record["held_out"]["after"]["seconds"] = time.perf_counter() - t0
+    log(_held_line("after", record["held_out"]["after"]))
+    record["held_out"]["after_minus_before"] = _paired(per_run["after"], per_run["before"])
+    record["held_out"]["after_minus_paper"] = _paired(per_run["after"], per_run["paper"])
+    record["complete"] = True
+    save()
+    plot(record, out / "tune.png")
+    return record
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
+
+
+def plot(record: dict, path: Path) -> None:
+    """``path``: the training objective, the weights, and eps and the gains against the step,
+    with the held-out objectives (mean and 95% interval) before (step 0) and after (step S)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hist = record["history"]
+    steps = np.arange(len(hist))
+    S = len(hist)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    ax = axes[0]
+    ax.plot(steps, record["objective"], color="tab:blue", lw=1.2, label="training batch")
+    held = record["held_out"]
+    for name, x, color in (
+        ("before", 0, "tab:red"),
+        ("after", S, "tab:green"),
+        ("paper", S, "0.4"),
+    ):
+        h = held.get(name)
+        if h:
+            err = [
+                [h["objective"] - h["objective_ci_low"]],
+                [h["objective_ci_high"] - h["objective"]],
+            ]
+            ax.errorbar([x], [h["objective"]], yerr=err, fmt="o", color=color, capsize=3,
+                        label=f"held-out {name} ({h['runs']} runs)")  # fmt: skip
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective J")
+    ax.set_title("objective")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    knobs = [h["knobs"] for h in hist] + ([record["final"]] if record["final"] else [])
+    xs = np.arange(len(knobs))
+    for s in ("lidar", "camera", "v2x"):
+        ax.plot(xs, [k["weights"][s] for k in knobs], label=s)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("step")
+    ax.set_title("sensor weights")
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    ax.plot(xs, [k["eps"] for k in knobs], color="tab:purple", label="eps")
+    ax.set_ylabel("eps", color="tab:purple")
+    ax.set_xlabel("step")
+    ax2 = ax.twinx()
+    for g, ls in (("alpha1", "-"), ("alpha2", "--")):
+        ax2.plot(xs, [k["gains"][g] for k in knobs], color="tab:brown", ls=ls, label=g)
+    ax2.set_ylabel("class-K gains (1/s)", color="tab:brown")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8)
+    ax.set_title("risk level and barrier gains")
+    spec = record["spec"]
+    tuned = ",".join(spec["tune"])
+    fig.suptitle(f"wbjax tune: scenario {spec['scenario']}, {spec['method']}, tuning {tuned}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- command line
+
+HELP = "tune the sensor weights (and eps, the barrier gains) by gradient descent through the loop"
+
+DESCRIPTION = (
+    "Gradient-based tuning through the differentiable closed loop. Minimises a smooth surrogate "
+    "objective (soft penalties on true distances below the 2.8 m clearance and below the 5.8 m "
+    "barrier margin, plus lateral and speed tracking and input terms, so that braking to a stop "
+    "is not optimal) over the sensor weights (softmax on the simplex) and optionally eps "
+    "(sigmoid into (0.01, 0.5)) and the class-K gains (softplus), with optax (Adam by default). "
+    "Each step draws R fresh training runs shared by the value and the forward-mode gradient "
+    "(common random numbers); held-out runs 0..H-1 of the seed, disjoint from every training "
+    "run, are evaluated before, after, and with the paper's hand-set weights. Writes "
+    "DIR/tune.json (keys initial, final, objective (one value per step), history, held_out "
+    "with before, after and paper, each with success_rate, sr_ci_low, sr_ci_high, mdp_m; "
+    "rewritten after every step) and DIR/tune.png, and prints progress as it runs."
+)
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    import argparse
+
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(0 < v < math.inf for v in values):
+        raise argparse.ArgumentTypeError(
+            f"expected {n} comma-separated positive numbers ({what}), got {text!r}"
+        )
+    return values
+
+
+def init_weights(text: str) -> tuple[float, float, float]:
+    """Three comma-separated positive numbers (lidar,camera,v2x), normalised to sum 1."""
+    w = _floats(text, 3, "lidar,camera,v2x")
+    return tuple(x / sum(w) for x in w)
+
+
+def gain_pair(text: str) -> tuple[float, float]:
+    """Two comma-separated positive numbers (alpha1,alpha2)."""
+    return _floats(text, 2, "alpha1,alpha2")
+
+
+def group_list(text: str) -> tuple[str, ...]:
+    """Comma-separated groups out of weights,eps,gains, each at most once."""
+    import argparse
+
+    values = tuple(p.strip() for p in text.split(","))
+    bad = [v for v in values if v not in GROUPS]
+    if bad or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(
+            f"--tune takes some of {','.join(GROUPS)} once each, got {text!r}"
+            + (f" (unknown: {', '.join(bad)})" if bad else "")
+        )
+    return values
+
+
+def risk_level(text: str) -> float:
+    """A number inside EPS_RANGE."""
+    import argparse
+
+    lo, hi = EPS_RANGE
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number in ({lo}, {hi}), got {text!r}"
+        ) from None
+    if not lo < value < hi:
+        raise argparse.ArgumentTypeError(f"must lie in ({lo}, {hi}), got {text!r}")
+    return value
+
+
+def add_arguments(p) -> None:
+    """The flags of ``wbjax tune`` (help texts end with their defaults)."""
+    from wbjax.cli import out_dir, positive_float, positive_int
+
+    d = TuneSpec()
+    p.add_argument(
+        "--scenario",
+        type=int,
+        choices=(1, 2, 3),
+        default=d.scenario,
+        metavar="K",
+        help="the paper's scenario 1, 2 or 3; default: %(default)s",
+    )
+    p.add_argument(
+        "--method",
+        choices=("WB-CBF", "WB-CVaR-CBF"),
+        default=d.method,
+        help="the filter whose knobs are tuned; default: %(default)s",
+    )
+    p.add_argument(
+        "--init",
+        type=init_weights,
+        default=d.init,
+        metavar="L,C,V",
+        help="starting sensor weights (lidar, camera, v2x), positive, normalised to "
+        "sum 1; default: 0.4,0.4,0.2 (the paper's)",
+    )
+    p.add_argument(
+        "--eps",
+        type=risk_level,
+        default=d.eps,
+        metavar="E",
+        help=f"starting CVaR risk level in {EPS_RANGE}; default: %(default)s",
+    )
+    p.add_argument(
+        "--gains",
+        type=gain_pair,
+        default=d.gains,
+        metavar="A1,A2",
+        help="starting class-K gains alpha1,alpha2 (1/s); default: 1,1",
+    )
+    p.add_argument(
+        "--tune",
+        type=group_list,
+        default=d.tune,
+        metavar="G,..",
+        help="what moves: some of weights,eps,gains; default: weights",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=d.steps,
+        metavar="S",
+        help="optimiser steps (>= 1); default: %(default)s",
+    )
+    p.add_argument(
+        "--runs-per-step",
+        type=positive_int,
+        default=d.runs_per_step,
+        metavar="R",
+        help="fresh training runs per step (>= 1); default: %(default)s",
+    )
+    p.add_argument(
+        "--held-out",
+        type=positive_int,
+        default=d.held_out,
+        metavar="H",
+        help="held-out runs 0..H-1 for before/after/paper (>= 1); default: %(default)s",
+    )
+    p.add_argument(
+        "--lr",
+        type=positive_float,
+        default=d.learning_rate,
+        metavar="LR",
+        help="learning rate in the raw coordinates; default: %(default)s",
+    )
+    p.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default=d.optimizer,
+        help="optax optimiser; default: %(default)s",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=d.seed,
+        help="key seed of training and held-out runs; default: %(default)s",
+    )
+    p.add_argument(
+        "--horizon",
+        type=positive_int,
+        default=d.n_steps,
+        metavar="T",
+        help="control steps per run (0.05 s each); default: %(default)s",
+    )
+    p.add_argument(
+        "--detect-range",
+        type=positive_float,
+        default=d.detect_range,
+        metavar="M",
+        help="late detection: the obstacle is seen only within M metres; "
+        "default: inf (the paper's setting)",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        default=d.dtype,
+        help="floating-point type (float64 turns on JAX's x64 mode); default: %(default)s",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=positive_int,
+        default=d.chunk_size,
+        metavar="B",
+        help="held-out runs per compiled call; default: %(default)s",
+    )
+    p.add_argument("--out", type=out_dir, default=Path("out/tune"), metavar="DIR",
+                   help="output directory, created if missing; default: %(default)s")  # fmt: skip
+
+
+def run(args) -> int:
+    """``wbjax tune``: builds the :class:`TuneSpec`, runs :func:`tune`, prints where it wrote."""
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    spec = TuneSpec(
+        scenario=args.scenario,
+        method=args.method,
+        init=args.init,
+        eps=args.eps,
+        gains=args.gains,
+        tune=args.tune,
+        steps=args.steps,
+        runs_per_step=args.runs_per_step,
+        held_out=args.held_out,
+        learning_rate=args.lr,
+        optimizer=args.optimizer,
+        seed=args.seed,
+        n_steps=args.horizon,
+        detect_range=args.detect_range,
+        dtype=args.dtype,
+        chunk_size=args.chunk_size,
+    )
+    print(
+        f"tune: scenario {spec.scenario}, {spec.method}, tuning {','.join(spec.tune)}; "
+        f"{spec.steps} steps x {spec.runs_per_step} runs, {spec.held_out} held-out runs, "
+        f"{spec.optimizer} lr {spec.learning_rate:g}, {spec.dtype}; compiling the closed loop "
+        "and its gradient first (a few minutes on 2 cores)",
+        flush=True,
+    )
+    tune(spec, args.out, log=lambda line: print(line, flush=True), argv=sys.argv)
+    print(f"wrote {args.out / 'tune.json'}")
+    print(f"wrote {args.out / 'tune.png'}")
+    return 0
