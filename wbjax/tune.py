@@ -254,6 +254,9 @@ def objective_and_grad(config) -> Callable:
 
 # ----------------------------------------------------------------------------- the study
 
+OPTIMIZERS = ("adam", "sgd")
+"""The optax optimisers ``--optimizer`` offers."""
+
 
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
@@ -334,9 +337,6 @@ class TuneSpec:
         return Knobs(np.asarray(self.init), self.eps, np.asarray(self.gains))
 
 
-OPTIMIZERS = ("adam", "sgd")
-
-
 def _optimizer(spec: TuneSpec):
     """optax's ``spec.optimizer`` on the tuned groups, ``set_to_zero`` on the frozen ones."""
     import optax
@@ -410,7 +410,8 @@ def held_out(
     row = metrics.summarize(frame, by=("set",)).iloc[0].to_dict()
     objective = terms.sum(axis=1)
     ok = frame["success"].to_numpy(bool)
-    mdp, mdp_lo, mdp_hi = _mean_ci(frame["min_distance"].to_numpy()[ok], metrics.Z95)
+    _, mdp_lo, mdp_hi = _mean_ci(frame["min_distance"].to_numpy()[ok], metrics.Z95)
+    mdp = float(row["mdp_m"])  # metrics.summarize's MDP (the mean over successful runs)
     j, j_lo, j_hi = _mean_ci(objective, metrics.Z95)
     keep = ("success_rate", "sr_ci_low", "sr_ci_high", "mdp_std_m", "min_distance_all_m")
     keep += ("infeasible_steps", "infeasible_runs", "filter_active_steps", "max_decel_mps2")
@@ -548,11 +549,12 @@ def tune(
         save()
         done = s + 1
         # the first step includes compiling the gradient: project from the later ones
-        later = [h["seconds"] for h in record["history"][1:]] or [dt_step]
-        left = float(np.mean(later)) * (spec.steps - done) + eval_seconds
+        later = [h["seconds"] for h in record["history"][1:]]
+        left = np.mean(later) * (spec.steps - done) + eval_seconds if later else None
         log(
             f"step {done:>3}/{spec.steps}  objective {float(J):.5f}  {_knobs_line(knobs)}  "
-            f"{dt_step:.1f} s  ~{_duration(left)} left"
+            f"{dt_step:.1f} s  "
+            + (f"~{_duration(left)} left" if later else "(compiled the gradient; time left next)")
         )
 
     final = from_raw(raw)
@@ -592,19 +594,32 @@ def plot(record: dict, path: Path) -> None:
     ax = axes[0]
     ax.plot(steps, record["objective"], color="tab:blue", lw=1.2, label="training batch")
     held = record["held_out"]
-    for name, x, color in (
-        ("before", 0, "tab:red"),
-        ("after", S, "tab:green"),
-        ("paper", S, "0.4"),
-    ):
+    paper = held.get("paper")
+    if paper:
+        ax.axhline(
+            paper["objective"],
+            color="0.4",
+            ls="--",
+            lw=1.0,
+            label=f"held-out, paper's weights ({paper['runs']} runs)",
+        )
+        ax.axhspan(paper["objective_ci_low"], paper["objective_ci_high"], color="0.4", alpha=0.15)
+    for name, x, color in (("before", 0, "tab:red"), ("after", S, "tab:green")):
         h = held.get(name)
         if h:
             err = [
                 [h["objective"] - h["objective_ci_low"]],
                 [h["objective_ci_high"] - h["objective"]],
             ]
-            ax.errorbar([x], [h["objective"]], yerr=err, fmt="o", color=color, capsize=3,
-                        label=f"held-out {name} ({h['runs']} runs)")  # fmt: skip
+            ax.errorbar(
+                [x],
+                [h["objective"]],
+                yerr=err,
+                fmt="o",
+                color=color,
+                capsize=3,
+                label=f"held-out {name} ({h['runs']} runs, 95% CI)",
+            )
     ax.set_xlabel("step")
     ax.set_ylabel("objective J")
     ax.set_title("objective")
