@@ -14,17 +14,28 @@ Per control step k (time ``t_k = k dt``), from the true AV state and obstacle po
    estimates (GPS reading, fused mean); ``cvar`` samples I AV positions from
    ``N(gps, sigma_gps^2 I)`` and J obstacle positions from the fused Gaussian and solves the
    CVaR-CBF QP over the I*J rows (``wbjax.cvar_qp.solve``), ``tan delta`` linearised at
-   ``u_nom``'s steering, warm-started at the previous command. Until the obstacle has been seen the
+   ``u_nom``'s steering, warm-started at the previous command; ``gauss`` propagates the same two
+   Gaussians to the barrier row to first order and solves the closed-form Gaussian-CVaR
+   constraint (``wbjax.gauss_cbf``: no samples). Until the obstacle has been seen the
    filter has nothing to act on and passes ``u_nom``. An infeasible QP returns its
    least-violation action, flagged;
 6. **plant**: ``bicycle_step`` with ``u_safe``.
 
+**Dropout: fixed weights or adaptive.** An obstacle sensor in range may drop out at a step
+(``SensorSuite.dropout``). Every method but ``WB-CVaR-CBF-adaptive`` is a *fixed-weight* fuser
+(``Method.hold``): it fuses all three sensors at their fixed weights, a sensor that dropped out
+contributing its last delivered reading (zero-order hold; a sensor never yet delivered is left out
+and the weights renormalised over the others). The adaptive method renormalises the weights over
+the fresh readings of the step. The fused view (held or fresh) feeds both the filter and the
+tracker. Beyond ``detect_range`` nothing is fused (no hold). Without dropout the two coincide, bit
+for bit.
+
 Methods are data (:class:`Method`: integer codes for the fusion rule and the filter, the sensor
-weights and eps), not static arguments: every method runs through the same compiled function
-(``lax.switch`` on the codes, which stays a real branch as long as the method is the same for the
-whole batch). Common random numbers: all randomness of run r comes from its key through
-:func:`step_noise`, the same for every method, so run r of every method sees the same sensor
-draws and samples.
+weights, eps and the hold flag), not static arguments: every method runs through the same
+compiled function (``lax.switch`` on the codes, which stays a real branch as long as the method
+is the same for the whole batch). Common random numbers: all randomness of run r comes from its
+key through :func:`step_noise`, the same for every method, so run r of every method sees the same
+sensor draws and samples.
 """
 
 from __future__ import annotations
@@ -44,6 +55,8 @@ from wbjax._small import inv2, mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.gauss_cbf import barrier_moments
+from wbjax.gauss_cbf import solve as gauss_solve
 from wbjax.mpc import (
     DEFAULT_CONFIG,
     MPCConfig,
@@ -63,6 +76,7 @@ __all__ = [
     "FILTERS",
     "METHODS",
     "PAPER_METHODS",
+    "ADAPTIVE_METHODS",
     "PAPER_WEIGHTS",
     "Method",
     "method",
@@ -82,18 +96,29 @@ __all__ = [
 FUSIONS = ("wb", "mean", "product", "ci")
 """Fusion rules by code (index); names as in ``wbjax.fusion.FUSIONS``."""
 
-FILTERS = ("none", "point", "cvar")
-"""Safety filters by code: MPC only, the one-row CBF at the point estimates, the CVaR-CBF."""
+FILTERS = ("none", "point", "cvar", "gauss")
+"""Safety filters by code: MPC only, the one-row CBF at the point estimates, the sampled
+CVaR-CBF, the closed-form Gaussian-CVaR CBF (``wbjax.gauss_cbf``)."""
 
 METHODS: dict[str, tuple[str, str]] = {
     "none": ("wb", "none"),
     "CBF": ("mean", "point"),
     "WB-CBF": ("wb", "point"),
     "WB-CVaR-CBF": ("wb", "cvar"),
+    "Bayes-CVaR-CBF": ("product", "cvar"),
+    "CI-CVaR-CBF": ("ci", "cvar"),
+    "WB-Gauss-CBF": ("wb", "gauss"),
+    "WB-CVaR-CBF-adaptive": ("wb", "cvar"),
 }
-"""Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row)."""
+"""Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row); the last
+four go beyond the paper: product (Bayesian) fusion, covariance intersection, the Gaussian CVaR in
+closed form, and weights renormalised over the fresh readings under dropout
+(:data:`ADAPTIVE_METHODS`)."""
 
 PAPER_METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
+
+ADAPTIVE_METHODS = ("WB-CVaR-CBF-adaptive",)
+"""Methods that renormalise over the fresh readings under dropout; the others hold (module doc)."""
 
 PAPER_WEIGHTS = (0.4, 0.4, 0.2)
 """The paper's sensor weights (lidar, camera, v2x)."""
@@ -105,14 +130,16 @@ class Method(NamedTuple):
     Attributes:
         fusion: int32 index into :data:`FUSIONS`.
         filter: int32 index into :data:`FILTERS`.
-        weights: (3,) sensor weights (lidar, camera, v2x), renormalised over present sensors.
-        eps: CVaR risk level in (0, 1) (used by the ``cvar`` filter).
+        weights: (3,) sensor weights (lidar, camera, v2x), renormalised over the fused sensors.
+        eps: CVaR risk level in (0, 1) (used by the ``cvar`` and ``gauss`` filters).
+        hold: bool; True: fixed weights, a dropped-out sensor's last reading is held (module doc).
     """
 
     fusion: Array
     filter: Array
     weights: Array
     eps: Array
+    hold: Array
 
 
 def method(
@@ -140,6 +167,7 @@ def method(
         filter=jnp.asarray(FILTERS.index(filt), jnp.int32),
         weights=jnp.asarray(w / w.sum(), dtype),
         eps=jnp.asarray(e, dtype),
+        hold=jnp.asarray(name not in ADAPTIVE_METHODS),
     )
 
 
@@ -268,7 +296,7 @@ class Trajectory(NamedTuple):
     obstacle: Array  # (T, 2) the true obstacle position
     gps: Array  # (T, 2) the GPS reading
     readings: Array  # (T, 3, 2) the obstacle readings (lidar, camera, v2x)
-    present: Array  # (T, 3) bool: the reading was delivered (dropout, detect_range)
+    present: Array  # (T, 3) bool: the sensor was fused (delivered, or held: see Method.hold)
     fused: Array  # (T, 2) the fused obstacle mean
     velocity: Array  # (T, 2) the tracker's obstacle velocity
     u_nom: Array  # (T, 2)
@@ -347,6 +375,8 @@ class _Carry(NamedTuple):
     plan: MPCSolution  # the MPC's current plan (inputs, predicted states, feedback gains)
     u_prev: Array  # (2,) the input applied at the previous step
     tracker: _Tracker
+    held: Array  # (3, 2) each obstacle sensor's last delivered reading
+    has_reading: Array  # (3,) bool: delivered at least once
     min_distance: Array
     t_min: Array
     filter_steps: Array
@@ -412,7 +442,15 @@ def simulate(
         sol = solve(A, b, u_nom, method.eps, u_min, u_max, warm_u=u_prev, options=config.qp)
         return sol.u, sol.feasible
 
-    filters = [filt_none, filt_point, filt_cvar]
+    def filt_gauss(u_nom, gps, fused, v_o, state, u_prev, noise):
+        mean, cov = barrier_moments(
+            gps, gps_std, fused.mean, fused.cov, state.psi, state.v, v_o,
+            scenario.barrier, params.wheelbase, u_nom[1],
+        )  # fmt: skip
+        sol = gauss_solve(mean, cov, u_nom, method.eps, u_min, u_max)
+        return sol.u, sol.feasible
+
+    filters = [filt_none, filt_point, filt_cvar, filt_gauss]
 
     def step(carry: _Carry, k: Array):
         s = carry.state
@@ -422,8 +460,14 @@ def simulate(
         noise = step_noise(key, k, config.samples, dtype)
 
         readings = readings_from_noise(noise.sensors, suite, pos, obstacle)
-        present = readings.present & (distance <= scenario.detect_range)
-        args = (readings.obstacle, readings.obstacle_cov, method.weights, present)
+        in_range = distance <= scenario.detect_range
+        delivered = readings.present & in_range
+        held = jnp.where(delivered[:, None], readings.obstacle, carry.held)
+        has_reading = carry.has_reading | delivered
+        # fixed weights hold a dropped-out sensor's last reading; adaptive fuses the fresh ones
+        present = jnp.where(method.hold, in_range & has_reading, delivered)
+        observed = jnp.where(method.hold, held, readings.obstacle)
+        args = (observed, readings.obstacle_cov, method.weights, present)
         # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
         wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
         fused = _fuse(method.fusion, wb, *args)
@@ -453,6 +497,8 @@ def simulate(
             plan=plan,
             u_prev=u_safe,
             tracker=tracker,
+            held=held,
+            has_reading=has_reading,
             min_distance=jnp.where(closer, distance, carry.min_distance),
             t_min=jnp.where(closer, t, carry.t_min),
             filter_steps=carry.filter_steps + on,
@@ -496,6 +542,8 @@ def simulate(
         plan=plan0,
         u_prev=u0,
         tracker=_tracker_init(dtype),
+        held=jnp.zeros((3, 2), dtype),
+        has_reading=jnp.zeros((3,), bool),
         min_distance=jnp.asarray(jnp.inf, dtype),
         t_min=jnp.zeros((), dtype),
         filter_steps=zero_i,
