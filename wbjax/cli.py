@@ -374,7 +374,7 @@ register(
 )
 
 
-# ----------------------------------------------------------------------------- crossval, sil
+# ----------------------------------------------------------------------------- crossval, sil, sweep
 
 
 def _lazy(module: str, function: str) -> Callable:
@@ -395,7 +395,7 @@ def _texts(module: str) -> tuple[str, str]:
     return m.HELP, m.DESCRIPTION
 
 
-for _name in ("crossval", "sil"):
+for _name in ("crossval", "sil", "sweep"):
     _help, _description = _texts(_name)
     register(
         _name, _lazy(_name, "add_arguments"), _lazy(_name, "run"),
