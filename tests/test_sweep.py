@@ -1,0 +1,284 @@
+"""``wbjax sweep``: config validation, one compilation for a 12-cell grid, kill and resume, Dask.
+
+One tiny sweep (scenario 2, 2 methods x 2 eps x 3 weights = 12 cells, 8 runs of 40 steps) is run
+in this process once (module fixture) and is the reference every other path must reproduce to
+the last bit: a two-worker local Dask cluster, a subprocess SIGKILLed after 5 cells and resumed
+here, the command line. The Dask workers and the subprocess share a persistent JAX compilation
+cache in the module's temporary directory, so the subprocess loads the workers' executable
+instead of compiling again.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from wbjax import cli, metrics, rollout, scenarios, sensors, study, sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = """
+[sweep]
+scenarios = [2]
+methods = ["WB-CVaR-CBF", "WB-Gauss-CBF"]
+runs = 8
+seed = 1
+chunk_size = 8
+n_steps = 40
+
+[grid]
+eps = [0.05, 0.2]
+weights = [[0.4, 0.4, 0.2], [0.6, 0.2, 0.2], [0.2, 0.2, 0.6]]
+"""
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "tiny.toml").write_text(TINY)
+    return d
+
+
+@pytest.fixture(scope="module")
+def spec(workdir):
+    return sweep.load_config(workdir / "tiny.toml")
+
+
+@pytest.fixture(scope="module")
+def reference(spec, workdir):
+    """The uninterrupted single-process sweep: (results frame, compilations it added)."""
+    config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
+    before = rollout.n_compiled(config)
+    results = sweep.run_sweep(spec, workdir / "single", plots=False, log=lambda s: None)
+    return results, rollout.n_compiled(config) - before
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _parse(text: str):
+    import tomllib
+
+    return sweep.parse_config(tomllib.loads(text))
+
+
+BASE = '[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\nruns = 10\n'
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        ("[grid]\nepsilon = [0.1]\n", r"unknown key\(s\) \['epsilon'\]"),
+        ("[grid]\neps = [0.0]\n", r"eps: 0.0 must be > 0"),
+        ("[grid]\neps = [1.0]\n", r"eps: 1.0 must be < 1"),
+        ('[grid]\neps = ["0.1"]\n', "eps: expected a number"),
+        ("[grid]\neps = 0.1\n", "eps: expected a non-empty list"),
+        ("[grid]\neps = []\n", "eps: expected a non-empty list"),
+        ("[grid]\neps = [0.1, 0.1]\n", "eps: repeated values"),
+        ("[grid]\nweights = [[0.5, 0.5]]\n", "weights: each entry must be 3 numbers"),
+        ("[grid]\nweights = [[0.5, 0.6, -0.1]]\n", "must be 3 positive finite numbers"),
+        ("[grid]\nweights = [[0.5, 0.5, 0.5]]\n", "must sum to 1"),
+        ("[grid]\nweights = [0.4, 0.4, 0.2]\n", "weights: expected a list of lists"),
+        ("[grid]\nsamples = [[10, 0]]\n", "samples: .* must be >= 1"),
+        ("[grid]\nsamples = [[10.0, 10]]\n", "samples: each entry must be 2 integers"),
+        ("[grid]\nsigma_gps = [-0.5]\n", "sigma_gps: -0.5 must be > 0"),
+        ("[grid]\nv2x_dropout = [1.0]\n", "v2x_dropout: 1.0 must be < 1"),
+        ("[grid]\ncbf_gains = [[1.0]]\n", "cbf_gains: each entry must be 2 numbers"),
+        ("[grid]\ndetect_range = [0]\n", "detect_range: 0 must be > 0"),
+        ("[grids]\neps = [0.1]\n", r"unknown table\(s\) \['grids'\]"),
+    ],
+)
+def test_grid_validation_names_the_fault(extra, match):
+    with pytest.raises(sweep.ConfigError, match=match):
+        _parse(BASE + extra)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ('[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\n', "missing 'runs'"),
+        ('[sweep]\nscenarios = [4]\nmethods = ["CBF"]\nruns = 1\n', "scenarios: 1, 2 and/or 3"),
+        ('[sweep]\nscenarios = [2]\nmethods = ["MPC"]\nruns = 1\n', r"unknown \['MPC'\]"),
+        ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 0\n', "runs: must be >= 1"),
+        ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1.5\n', "runs: expected an integer"),
+        ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1\nseed = true\n', "seed"),
+        ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1\nworkers = 2\n', "unknown key"),
+        ("[grid]\neps = [0.1]\n", r"missing the \[sweep\] table"),
+    ],
+)
+def test_sweep_table_validation_names_the_fault(text, match):
+    with pytest.raises(sweep.ConfigError, match=match):
+        _parse(text)
+
+
+def test_load_config_reports_file_and_syntax_errors(tmp_path):
+    with pytest.raises(sweep.ConfigError, match="cannot read"):
+        sweep.load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sweep\nruns = 1\n")
+    with pytest.raises(sweep.ConfigError, match="not valid TOML"):
+        sweep.load_config(bad)
+    bad.write_text(BASE + "[grid]\neps = [2.0]\n")
+    with pytest.raises(sweep.ConfigError, match=r"bad.toml: \[grid\] eps"):
+        sweep.load_config(bad)
+
+
+def test_cli_rejects_bad_configs_and_flags(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BASE + "[grid]\nweights = [[1, 2]]\n")
+    assert cli.main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "weights: each entry must be 3 numbers" in capsys.readouterr().err
+    for argv in (["--local-cluster", "0"], ["--local-cluster", "2", "--scheduler", "tcp://x:1"]):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(["sweep", str(bad), *argv])
+        assert exc.value.code == 2
+
+
+def test_shipped_configs_parse_and_expand():
+    expect = {"paper": 12, "risk_levels": 32, "sensor_weights": 72, "noise": 60, "dropout": 24}
+    for name, n in expect.items():
+        spec = sweep.load_config(REPO / "sweeps" / f"{name}.toml")
+        assert len(sweep.cells(spec)) == n, name
+    w = sweep.load_config(REPO / "sweeps" / "sensor_weights.toml").grid[0][1]
+    assert all(min(x) >= 0.1 - 1e-12 and abs(sum(x) - 1) < 1e-9 for x in w)
+
+
+def test_default_cell_is_the_paper_scenario_bit_for_bit():
+    """A cell at the defaults builds exactly reproduce's scenario and method (so paper.toml's
+    cells are reproduce's), including the preset sensors this module mirrors."""
+    spec = _parse('[sweep]\nscenarios = [1, 2, 3]\nmethods = ["WB-CVaR-CBF"]\nruns = 1\n')
+    for cell in sweep.cells(spec):
+        scen, method, config = sweep.build_cell(cell)
+        ref = scenarios.paper_scenario(cell["scenario"])
+        assert config == rollout.DEFAULT_ROLLOUT
+        for a, b in zip(jax.tree.leaves(scen), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            assert np.asarray(a).dtype == np.asarray(b).dtype
+        for a, b in zip(method, rollout.method("WB-CVaR-CBF"), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        preset = sensors.preset(cell["scenario"])
+        assert np.float32(cell["sigma_gps"]) == preset.gps.std[0]
+        assert np.float32(cell["mu_v2x"]) == preset.obstacle.bias[2, 0]
+
+
+# ----------------------------------------------------------------------------- the sweep
+
+
+def test_sweep_compiles_once_for_all_methods_and_cells(reference, spec):
+    results, compiled = reference
+    assert len(results) == 12 and results["cell"].tolist() == list(range(12))
+    assert set(results["method"]) == {"WB-CVaR-CBF", "WB-Gauss-CBF"}
+    assert compiled == 1  # 12 cells over eps, weights and two methods: one compilation
+    names = list(results.columns)
+    assert names[: len(sweep.PARAM_COLUMNS)] == list(sweep.PARAM_COLUMNS)
+    assert set(metrics.SUMMARY_COLUMNS) <= set(names)
+
+
+def test_a_cell_row_is_the_summary_of_its_runs(reference, spec):
+    """Cell 4 (WB-CVaR-CBF, eps 0.2, weights 0.6/0.2/0.2) against study.evaluate on a scenario
+    and method built here from the public constructors."""
+    results, _ = reference
+    row = results.iloc[4]
+    assert (row["method"], row["eps"], row["w_lidar"]) == ("WB-CVaR-CBF", 0.2, 0.6)
+    timing = scenarios.Timing(n_steps=40)
+    suite = sensors.make_suite(sigma_gps=0.5, lidar=(0.0, 0.1), camera=(0.0, 0.2), v2x=(0.0, 1.0))
+    scen = scenarios.paper_scenario(2, timing=timing, suite=suite)
+    runs = study.evaluate(
+        scen, rollout.method("WB-CVaR-CBF", weights=(0.6, 0.2, 0.2), eps=0.2), n_runs=8, seed=1,
+        config=rollout.RolloutConfig(timing=timing), chunk_size=8,
+    )  # fmt: skip
+    runs.insert(0, "method", "WB-CVaR-CBF")
+    runs.insert(0, "scenario", 2)
+    ref = metrics.summarize(runs).iloc[0]
+    for col in metrics.SUMMARY_COLUMNS:
+        assert row[col] == ref[col] or (pd.isna(row[col]) and pd.isna(ref[col])), col
+
+
+def _env(workdir, **extra):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(workdir / "jax_cache"))
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    env.update(extra)
+    return env
+
+
+def test_two_worker_local_cluster_equals_one_process(reference, spec, workdir, monkeypatch):
+    from dask.distributed import Client, LocalCluster
+
+    results, _ = reference
+    for key, value in _env(workdir).items():
+        monkeypatch.setenv(key, value)  # the workers inherit it (and the compilation cache)
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0
+    ) as cluster, Client(cluster) as client:  # fmt: skip
+        out = workdir / "dask"
+        got = sweep.run_sweep(spec, out, client=client, plots=False, log=lambda s: None)
+        config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
+        per_worker = client.run(lambda: rollout.n_compiled(config))
+    pd.testing.assert_frame_equal(got, results, check_exact=True)
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "results.parquet"),
+        pd.read_parquet(workdir / "single" / "results.parquet"),
+        check_exact=True,
+    )
+    assert sorted(per_worker.values()) == [1, 1]  # both workers ran cells, one compile each
+
+
+_KILLED = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+from wbjax import sweep
+sweep.run_sweep(sweep.load_config(sys.argv[1]), sys.argv[2], plots=False)
+"""
+
+
+def test_killed_sweep_resumes_to_the_same_results(reference, spec, workdir):
+    results, _ = reference
+    out = workdir / "killed"
+    proc = subprocess.run(
+        [sys.executable, "-c", _KILLED, str(workdir / "tiny.toml"), str(out)],
+        cwd=REPO, env=_env(workdir, WBJAX_SWEEP_KILL_AFTER="5"), capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    # every finished cell is on disk, and results.parquet holds exactly those
+    assert sorted(p.name for p in (out / "cells").iterdir()) == [
+        f"cell{i:06d}.parquet" for i in range(5)
+    ]
+    partial = pd.read_parquet(out / "results.parquet")
+    pd.testing.assert_frame_equal(partial, results.iloc[:5], check_exact=True)
+    with pytest.raises(sweep.ConfigError, match="pass --resume"):
+        sweep.run_sweep(spec, out, plots=False)
+    other = sweep.SweepSpec(**{**spec.__dict__, "seed": 2})
+    with pytest.raises(sweep.ConfigError, match="different sweep"):
+        sweep.run_sweep(other, out, resume=True, plots=False)
+    assert len(sweep.pending_cells(spec, out)) == 7
+    resumed = sweep.run_sweep(spec, out, resume=True, plots=False, log=lambda s: None)
+    pd.testing.assert_frame_equal(resumed, results, check_exact=True)
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "results.parquet"),
+        pd.read_parquet(workdir / "single" / "results.parquet"),
+        check_exact=True,
+    )
+    assert json.loads((out / "timings.json").read_text())["cells_run"] == 7
+
+
+def test_cli_writes_results_and_figures(reference, workdir, capsys):
+    results, _ = reference
+    out = workdir / "cli"
+    assert cli.main(["sweep", str(workdir / "tiny.toml"), "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "12 cells" in text and "cells/min" in text
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), results)
+    for name in ("sr_mdp_vs_eps.png", "sr_simplex_scenario2.png"):
+        assert (out / name).stat().st_size > 10_000
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["config"]["grid"]["eps"] == [0.05, 0.2]
