@@ -191,6 +191,45 @@ def test_rollout_barycenter_is_exact_for_sensor_covariances():
         np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12)
 
 
+def test_dropout_fixed_weights_hold_and_adaptive_renormalises():
+    """Camera and V2X drop out (30%, 50% of the steps). WB-CVaR-CBF (fixed weights) fuses every
+    sensor delivered at least once, a dropped one at its last delivered reading; the adaptive
+    method fuses the fresh readings only, weights renormalised. Checked against numpy: the
+    delivered mask from step_noise's uniforms, the zero-order hold of the recorded fresh readings
+    and the barycenter mean ``sum_s w_s x_s / sum_s w_s`` over the fused sensors (float32: 1e-5 m).
+    """
+    drop = np.array([0.0, 0.3, 0.5])
+    suite = sensors.make_suite(sigma_gps=0.5, dropout=drop, dtype=jnp.float32)
+    scen = scenarios.paper_scenario(2, suite=suite)
+    keys = rollout.run_keys(5, N)
+    steps = jnp.arange(CFG.timing.n_steps)
+    uniforms = jax.vmap(
+        lambda key: jax.vmap(
+            lambda k: rollout.step_noise(key, k, CFG.samples, jnp.float32).sensors.dropout_u
+        )(steps)
+    )(keys)
+    delivered = np.asarray(uniforms) >= drop  # (N, T, 3)
+    w = np.asarray(rollout.PAPER_WEIGHTS)
+    fused = {}
+    for name in ("WB-CVaR-CBF", "WB-CVaR-CBF-adaptive"):
+        assert bool(rollout.method(name).hold) == (name == "WB-CVaR-CBF")
+        _, tr = _run(scen, name, keys)
+        fresh = np.asarray(tr.readings, np.float64)
+        if name == "WB-CVaR-CBF":
+            x, mask = fresh.copy(), delivered.copy()
+            for t in range(1, x.shape[1]):
+                x[:, t] = np.where(delivered[:, t, :, None], fresh[:, t], x[:, t - 1])
+                mask[:, t] |= mask[:, t - 1]
+        else:
+            x, mask = fresh, delivered
+        np.testing.assert_array_equal(tr.present, mask, err_msg=name)
+        ww = w * mask
+        ref = np.sum((ww / ww.sum(-1, keepdims=True))[..., None] * x, axis=-2)
+        np.testing.assert_allclose(tr.fused, ref, atol=1e-5, err_msg=name)
+        fused[name] = np.asarray(tr.fused)
+    assert np.max(np.abs(fused["WB-CVaR-CBF"] - fused["WB-CVaR-CBF-adaptive"])) > 0.1
+
+
 def test_method_validation():
     with pytest.raises(ValueError, match="unknown method"):
         rollout.method("MPC-CBF")
