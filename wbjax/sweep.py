@@ -515,9 +515,11 @@ def run_sweep(
     x64 = bool(jax.config.jax_enable_x64)
     t0 = time.perf_counter()
     done_now = 0
+    finish_s = []
 
     def finish(cell: dict, row: dict) -> None:
         nonlocal done_now
+        finish_s.append(time.perf_counter() - t0)
         _atomic_parquet(pd.DataFrame([row]), _cell_file(out, cell))
         rows[cell["cell"]] = row
         finished = [r for r in rows.values() if r is not None]
@@ -550,6 +552,7 @@ def run_sweep(
         "wall_s": wall,
         "cells_per_minute": 60.0 * len(pending) / wall if pending and wall > 0 else None,
         "workers": None if client is None else len(client.scheduler_info()["workers"]),
+        "cell_finish_s": finish_s,
         "jax": jax.__version__,
     }
     (out / "timings.json").write_text(json.dumps(timing, indent=2))
