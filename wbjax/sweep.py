@@ -586,8 +586,11 @@ _AXIS_LABELS = {
 
 
 def _varied(results) -> list[str]:
+    """The swept parameters: those that take several values within a scenario (the presets'
+    differences between scenarios are not axes)."""
     cols = [c for c in PARAM_COLUMNS if c not in ("cell", "scenario", "method")]
-    return [c for c in cols if results[c].nunique() > 1]
+    counts = results.groupby("scenario", sort=False)[cols].nunique().max()
+    return [c for c in cols if counts[c] > 1]
 
 
 def _mdp_band(group):
