@@ -143,6 +143,7 @@ def test_cli_rejects_bad_configs_and_flags(tmp_path, capsys):
 
 def test_shipped_configs_parse_and_expand():
     expect = {"paper": 12, "risk_levels": 32, "sensor_weights": 72, "noise": 60, "dropout": 24}
+    expect["all_methods"] = 21
     for name, n in expect.items():
         spec = sweep.load_config(REPO / "sweeps" / f"{name}.toml")
         assert len(sweep.cells(spec)) == n, name
