@@ -3,9 +3,10 @@
 One tiny sweep (scenario 2, 2 methods x 2 eps x 3 weights = 12 cells, 8 runs of 40 steps) is run
 in this process once (module fixture) and is the reference every other path must reproduce to
 the last bit: a two-worker local Dask cluster, a subprocess SIGKILLed after 5 cells and resumed
-here, the command line. The Dask workers and the subprocess share a persistent JAX compilation
-cache in the module's temporary directory, so the subprocess loads the workers' executable
-instead of compiling again.
+here, the command line. The reference's one compilation is also written to a persistent JAX
+compilation cache in the module's temporary directory, which the Dask workers and the
+subprocess read, so they load that executable instead of compiling again (a cache miss would
+only cost time).
 """
 
 import json
@@ -54,9 +55,18 @@ def spec(workdir):
 @pytest.fixture(scope="module")
 def reference(spec, workdir):
     """The uninterrupted single-process sweep: (results frame, compilations it added)."""
+    from jax.experimental.compilation_cache import compilation_cache
+
     config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
     before = rollout.n_compiled(config)
-    results = sweep.run_sweep(spec, workdir / "single", plots=False, log=lambda s: None)
+    # this one compilation also goes to the persistent cache the workers and subprocess read
+    jax.config.update("jax_compilation_cache_dir", str(workdir / "jax_cache"))
+    compilation_cache.reset_cache()
+    try:
+        results = sweep.run_sweep(spec, workdir / "single", plots=False, log=lambda s: None)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
     return results, rollout.n_compiled(config) - before
 
 
