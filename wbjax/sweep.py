@@ -612,8 +612,8 @@ def write_plots(results, out: str | Path) -> list[Path]:
     * ``sr_mdp_vs_{axis}.png`` for each swept scalar axis (eps, noise levels, V2X bias and
       dropout, speeds, ranges, gains): per scenario, SR with its 95% Wilson band and MDP with the
       95% interval of its mean, one line per method and combination of the other swept axes;
-    * ``sr_simplex_scenario{k}.png`` when the weights are swept: SR over the weight simplex, one
-      triangle per method (averaged over any other swept axes).
+    * ``sr_simplex_scenario{k}.png`` when the weights are swept: SR (top) and MDP (bottom) over
+      the weight simplex, one triangle per method (averaged over any other swept axes).
     """
     import matplotlib
 
@@ -666,26 +666,37 @@ def write_plots(results, out: str | Path) -> list[Path]:
             sub = results[results["scenario"] == k]
             methods = list(dict.fromkeys(sub["method"]))
             fig, axes = plt.subplots(
-                1, len(methods), figsize=(4.8 * len(methods), 4.4), squeeze=False
+                2, len(methods), figsize=(4.8 * len(methods), 8.4), squeeze=False
             )
-            for ax, name in zip(axes[0], methods, strict=True):
+            for j, name in enumerate(methods):
                 g = sub[sub["method"] == name].groupby(list(weight_cols), as_index=False)
-                g = g["success_rate"].mean()
+                g = g[["success_rate", "mdp_m"]].mean()
                 x = g["w_camera"] + 0.5 * g["w_v2x"]
                 y = g["w_v2x"] * math.sqrt(3) / 2
-                sc = ax.scatter(
-                    x, y, c=100 * g["success_rate"], cmap="viridis", s=140, marker="h",
-                    vmin=100 * min(sub["success_rate"]), vmax=100,
-                )  # fmt: skip
-                ax.plot([0, 1, 0.5, 0], [0, 0, math.sqrt(3) / 2, 0], color="0.4", lw=0.8)
-                ax.text(-0.04, -0.05, "LiDAR", ha="right", fontsize=8)
-                ax.text(1.04, -0.05, "camera", ha="left", fontsize=8)
-                ax.text(0.5, math.sqrt(3) / 2 + 0.03, "V2X", ha="center", fontsize=8)
-                ax.set_aspect("equal")
-                ax.set_axis_off()
-                ax.set_title(f"{name}: SR over the weight simplex", fontsize=9)
-                fig.colorbar(sc, ax=ax, shrink=0.7, label="SR (%)")
-            fig.suptitle(f"scenario {k}, {int(sub['runs'].iloc[0])} runs per point")
+                for i, (col, scale, label) in enumerate(
+                    (("success_rate", 100.0, "SR (%)"), ("mdp_m", 1.0, "MDP (m)"))
+                ):
+                    ax = axes[i, j]
+                    values = scale * g[col]
+                    # SR on one scale for all methods; MDP on each method's own range
+                    ref = sub[col] if col == "success_rate" else g[col]
+                    lo, hi = scale * np.nanmin(ref), scale * np.nanmax(ref)
+                    sc = ax.scatter(
+                        x, y, c=values, cmap="viridis", s=140, marker="h",
+                        vmin=lo if hi > lo else lo - 1, vmax=hi if hi > lo else hi + 1,
+                    )  # fmt: skip
+                    ax.plot([0, 1, 0.5, 0], [0, 0, math.sqrt(3) / 2, 0], color="0.4", lw=0.8)
+                    ax.text(0.0, -0.07, "LiDAR", ha="center", fontsize=8)
+                    ax.text(1.0, -0.07, "camera", ha="center", fontsize=8)
+                    ax.text(0.5, math.sqrt(3) / 2 + 0.03, "V2X", ha="center", fontsize=8)
+                    ax.set_aspect("equal")
+                    ax.set_axis_off()
+                    ax.set_title(f"{name}: {label} over the weight simplex", fontsize=9)
+                    fig.colorbar(sc, ax=ax, shrink=0.7, label=label)
+            fig.suptitle(
+                f"scenario {k}, {int(sub['runs'].iloc[0])} runs per point; a corner is a "
+                "sensor's weight 1"
+            )
             fig.tight_layout()
             path = out / f"sr_simplex_scenario{k}.png"
             fig.savefig(path, dpi=110)
