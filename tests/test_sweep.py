@@ -285,7 +285,8 @@ def test_killed_sweep_resumes_to_the_same_results(reference, spec, workdir):
 def test_cli_writes_results_and_figures(reference, workdir, capsys):
     results, _ = reference
     out = workdir / "cli"
-    assert cli.main(["sweep", str(workdir / "tiny.toml"), "--out", str(out), "--no-progress"]) == 0
+    argv = ["sweep", str(workdir / "tiny.toml"), "--out", str(out), "--no-progress", "--runs", "8"]
+    assert cli.main(argv) == 0
     text = capsys.readouterr().out
     assert "12 cells" in text and "cells/min" in text
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), results)

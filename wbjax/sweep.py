@@ -764,6 +764,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="start a local Dask cluster of N single-threaded worker processes and run the "
         "cells on it; default: none (this process)",
     )
+    p.add_argument(
+        "--runs",
+        type=_workers,
+        default=None,
+        metavar="N",
+        help="runs per cell, overriding the file's [sweep] runs; default: the file's",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the figures; default: off")
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
@@ -777,6 +784,8 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.runs is not None:
+        spec = dataclasses.replace(spec, runs=args.runs)
     out = args.out if args.out is not None else Path("out/sweep") / args.config.stem
     n_cells = len(cells(spec))
     samples = {v for k, vs in spec.grid if k == "samples" for v in vs} or {DEFAULTS["samples"]}
