@@ -114,6 +114,22 @@ def test_crossval_cli_writes_the_csv(tmp_path) -> None:
 def test_crossval_flags_are_checked() -> None:
     parser = argparse.ArgumentParser()
     crossval.add_arguments(parser)
-    for bad in (["--runs", "0"], ["--mpc-warm-iterations", "2,x"], ["--dtypes", "float16"]):
+    bad_flags = (
+        ["--runs", "0"],
+        ["--mpc-warm-iterations", "2,x"],
+        ["--dtypes", "float16"],
+        ["--method", "WB-Gauss-CBF"],  # no reference NLP for the Gaussian filter
+    )
+    for bad in bad_flags:
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
+
+
+def test_reference_refuses_a_filter_it_does_not_implement() -> None:
+    """The CLI's method list is the reference's, and a Gaussian-filter Method is refused."""
+    parser = argparse.ArgumentParser()
+    crossval.add_arguments(parser)
+    choices = next(a.choices for a in parser._actions if a.dest == "method")
+    assert list(choices) == list(closed_loop.REFERENCE_METHODS)
+    with pytest.raises(ValueError, match="no 'gauss' filter"):
+        closed_loop._method_parts(rollout.method("WB-Gauss-CBF"))

@@ -370,7 +370,11 @@ def _positive_float(text: str) -> float:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``wbjax crossval`` (help texts end with their defaults)."""
     from wbjax.cli import out_dir, positive_int
-    from wbjax.rollout import METHODS
+    from wbjax.rollout import METHODS as ALL_METHODS
+
+    # the reference stack's filters (``reference.closed_loop.REFERENCE_FILTERS``; not imported
+    # here, so that ``wbjax --help`` does not load CasADi)
+    METHODS = [m for m, (_, f) in ALL_METHODS.items() if f in ("none", "point", "cvar")]
 
     p.add_argument(
         "--runs",

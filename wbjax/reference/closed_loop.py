@@ -185,17 +185,34 @@ def _cross_track(state: VehicleState, reference: Reference, j: int) -> float:
     return float(-np.sin(pr) * (state.x - xr) + np.cos(pr) * (state.y - yr))
 
 
+REFERENCE_FILTERS = ("none", "point", "cvar")
+"""The filters the reference stack has NLPs for (not ``gauss``: ``wbjax.gauss_cbf`` has its own
+IPOPT check in the tests)."""
+
+REFERENCE_METHODS = tuple(m for m, (_, f) in METHODS.items() if f in REFERENCE_FILTERS)
+
+
 def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:
-    """(fusion name, filter name, weights, eps) of a ``rollout.Method`` or a method name."""
+    """(fusion name, filter name, weights, eps) of a ``rollout.Method`` or a method name.
+
+    Raises:
+        ValueError: on an unknown name or a filter the reference does not implement.
+    """
     if isinstance(method, str):
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+        if method not in REFERENCE_METHODS:
+            raise ValueError(
+                f"method {method!r} has no reference closed loop; choose one of "
+                f"{list(REFERENCE_METHODS)}"
+            )
         fusion, filt = METHODS[method]
         w = np.asarray(PAPER_WEIGHTS, float)
         return fusion, filt, w / w.sum(), 0.05
+    filt = FILTERS[int(method.filter)]
+    if filt not in REFERENCE_FILTERS:
+        raise ValueError(f"the reference closed loop has no {filt!r} filter")
     return (
         FUSIONS[int(method.fusion)],
-        FILTERS[int(method.filter)],
+        filt,
         _np(method.weights),
         float(method.eps),
     )
