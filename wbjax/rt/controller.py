@@ -24,7 +24,8 @@ are thin callers. Per step, in order:
    plan is ``mpc.dt`` old (or there is none); in between ``u_nom`` is the plan's current entry
    ``U[floor((t - t_plan) / mpc.dt)]``, so at 20 Hz with the MPC's 0.1 s grid every other step
    solves and the plan's first input is held for two steps (as the batch path). A warm replan
-   runs at most ``mpc_warm_iterations`` iterations (2, the batch path's budget); a cold one
+   runs at most ``mpc_warm_iterations`` iterations (2 of this path's projected Gauss-Newton /
+   Newton solver; the batch path's DDP runs 4, a different iteration); a cold one
    (first plan, after a stop) runs to the tolerance or ``mpc.iterations``.
    **Planning ahead** (``mpc_plan_ahead``, on by default): a warm replan is begun in the step
    before it, after that step's filter, so that its two iterations fall into two steps. With
@@ -99,8 +100,8 @@ class ControllerConfig(NamedTuple):
       accel_std, v0_std, track_timeout: tracker's white-acceleration std (m/s^2), initial speed
         std (m/s) and restart timeout (s).
       seed: seed of the sample draws.
-      mpc_warm_iterations: iteration cap of a warm MPC replan (the batch path's 2); 0: no cap
-        below ``mpc.iterations``.
+      mpc_warm_iterations: iteration cap of a warm MPC replan (2; the batch path's DDP runs 4,
+        a different iteration); 0: no cap below ``mpc.iterations``.
       mpc_plan_ahead: begin each warm replan one step early, from the predicted state (step 5
         of the module docstring), so that no single step carries the whole solve.
       barrier, vehicle, mpc, mpc_weights: ``rt.cbf.BarrierParams``, ``rt.dynamics.BicycleParams``,
