@@ -339,7 +339,7 @@ def solve_mpc(
     Measured on the replanning steps of closed-loop avoidances (float64, against the same
     solve run to convergence from the same warm start, ``test_rollout``): Gauss-Newton alone
     leaves up to ~0.09 m/s^2 in u0 after 2 iterations and ~0.05 after 3; with the second-order
-    term 2 iterations leave ~1e-2, 3 leave ~2e-3 and 4 ~1e-4. From U = 0 about 10 iterations
+    term 2 iterations leave ~1e-2, 3 leave ~2e-3 and 4 ~3e-4. From U = 0 about 10 iterations
     reach IPOPT's answer to ~1e-7 (``test_mpc``).
 
     Args:
