@@ -177,12 +177,7 @@ def test_closed_loop_mpc_accuracy(runs, scen2):
     @jax.vmap
     def replay(states, u_prev):
         """The rollout's chain of plans, and each plan run to convergence from its warm start."""
-        dtype = states.dtype
-        z = jnp.zeros((), dtype)
-        plan0 = mpc.MPCSolution(
-            u0=jnp.zeros(2, dtype), U=jnp.zeros((H, 2), dtype), cost=z, grad_norm=z,
-            X=jnp.zeros((H + 1, 4), dtype), K=jnp.zeros((H, 2, 6), dtype),
-        )  # fmt: skip
+        plan0 = mpc.zero_solution(H, states.dtype)
 
         def body(previous, xs):
             state, u_p, j = xs

@@ -61,6 +61,7 @@ __all__ = [
     "Reference",
     "MPCSolution",
     "MPCPolicy",
+    "zero_solution",
     "shift_policy",
     "cross_track_error",
     "straight_lane",
@@ -163,6 +164,15 @@ class MPCPolicy(NamedTuple):
     X: Array
     K: Array
     p0: Array
+
+
+def zero_solution(horizon: int, dtype) -> MPCSolution:
+    """An all-zero MPCSolution ("no plan yet"): its shifted policy is ``U = 0``, no feedback."""
+    z = jnp.zeros((), dtype)
+    return MPCSolution(
+        u0=jnp.zeros((2,), dtype), U=jnp.zeros((horizon, 2), dtype), cost=z, grad_norm=z,
+        X=jnp.zeros((horizon + 1, 4), dtype), K=jnp.zeros((horizon, 2, 6), dtype),
+    )  # fmt: skip
 
 
 def straight_lane(v_ref: ArrayLike, y_ref: ArrayLike, horizon: int) -> Reference:

@@ -65,6 +65,7 @@ from wbjax.mpc import (
     cross_track_error,
     shift_policy,
     solve_mpc,
+    zero_solution,
 )
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
 from wbjax.sensors import Noise, readings_from_noise
@@ -530,11 +531,7 @@ def simulate(
     u0 = jnp.zeros((2,), dtype)
     # The first plan is made at k = 0 from U = 0 with the warm budget (one MPC in the compiled
     # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
-    z = jnp.zeros((), dtype)
-    plan0 = MPCSolution(
-        u0=u0, U=jnp.zeros((H, 2), dtype), cost=z, grad_norm=z,
-        X=jnp.zeros((H + 1, 4), dtype), K=jnp.zeros((H, 2, 6), dtype),
-    )  # fmt: skip
+    plan0 = zero_solution(H, dtype)
     zero_i = jnp.zeros((), jnp.int32)
     carry0 = _Carry(
         state=start,
