@@ -13,7 +13,7 @@ References, each independent of the code under test:
   boundary has nearly the curvature of the objective's level circle at the optimum, so u moves
   by ~1e-4 along it for an objective change of 1e-8 (seen: instance with a rank-2 Sigma, as every
   propagated Sigma is: the row depends on p - o only). Infeasible: the maximal ``c`` agrees to
-  1e-6.
+  1e-6. The same feasible checks hold for the Newton polish alone (one Kelley step).
 """
 
 import casadi as ca
@@ -110,6 +110,14 @@ def test_filter_matches_ipopt(ipopt):
     E = np.array([c["eps"] for c in cases])
     solve = jax.jit(jax.vmap(gauss_cbf.solve, (0, 0, 0, 0, None, None)))
     sol = jax.device_get(solve(M, C, U, E, LO, HI))
+    # one Kelley step, so that the Newton polish finishes most feasible solves (with the
+    # default budget Kelley certifies every feasible instance here by itself)
+    short = gauss_cbf.GaussOptions(iters=1)
+    solve_short = jax.jit(
+        jax.vmap(lambda *a: gauss_cbf.solve(*a, LO, HI, options=short), (0, 0, 0, 0))
+    )
+    sol_short = jax.device_get(solve_short(M, C, U, E))
+    n_polished = 0
     kappa = np.asarray(gauss_cbf.gaussian_cvar_factor(jnp.asarray(E)))
     n_feasible = n_infeasible = 0
     for i in range(len(cases)):
@@ -126,14 +134,24 @@ def test_filter_matches_ipopt(ipopt):
             assert abs(f_ours - f_ref) <= 1e-7 * (1.0 + f_ref), i
             assert ours_c >= -1e-7, i
             np.testing.assert_allclose(sol.u[i], np.asarray(r["x"]).ravel(), atol=1e-3)
+            if sol_short.iters[i] == short.iters:  # Kelley stopped short: polished
+                n_polished += 1
+                f_short = 0.5 * np.sum((sol_short.u[i] - U[i]) ** 2)
+                assert abs(f_short - f_ref) <= 1e-7 * (1.0 + f_ref), i
+                assert float(cfun(sol_short.u[i], p)) >= -1e-7, i
         else:
             n_infeasible += 1
             r = lv(x0=x0, p=p, lbx=LO, ubx=HI)
             assert not bool(sol.feasible[i]), i
             assert abs(-float(r["f"]) - ours_c) < 1e-6, i
     assert n_feasible > 100 and n_infeasible > 10  # both regimes are exercised
+    assert n_polished > 20
     assert np.mean(sol.converged) >= 0.99
     # u_nom inside the safe set is returned unchanged
     inside = (sol.cvar > 0) & np.all((U >= LO) & (U <= HI), axis=1)
     inside &= np.all(np.abs(sol.u - U) < 1e-12, axis=1)
     assert inside.sum() > 50
+    # the early exits are exercised: a safe u_nom takes no step, a feasible problem stops at
+    # the first certified projection (the checks above hold for both)
+    assert np.sum(sol.iters == 0) > 50
+    assert np.sum(sol.feasible & (sol.iters > 0) & (sol.iters < 16)) > 20

@@ -22,11 +22,14 @@ a second-order cone constraint (convex). ``c`` is concave and positively homogen
 in ``g``, so its tangent at any ``g_k`` is ``grad c(g_k) . g`` (Euler) and, by concavity,
 ``c(g) <= grad c(g_k) . g`` for all g: the halfspace ``grad c(g_k) . g >= 0`` holds the feasible
 set and is tight at ``g_k``. The solver is therefore the same exact-in-2-D Kelley scheme as
-``wbjax.cvar_qp`` (whose projection and least-violation routines it reuses): a fixed number of
-steps, each adding the tangent cut at the current point and projecting ``u_nom`` exactly onto
-box ∩ cuts; when that set is empty the problem is infeasible and the step maximises the cut model
-over the box instead (the least-violation action, ``feasible=False``). The cut model is an outer
-approximation, so a projection satisfying ``c >= -tol`` is optimal (the certificate).
+``wbjax.cvar_qp`` (whose projection and least-violation routines it reuses): at most
+``iters`` steps, each adding the tangent cut at the current point and projecting ``u_nom``
+exactly onto box ∩ cuts; when that set is empty the problem is infeasible and the step maximises
+the cut model over the box instead (the least-violation action, ``feasible=False``). The cut
+model is an outer approximation, so a projection satisfying ``c >= -tol`` is optimal (the
+certificate) and the loop stops there; a safe ``u_nom`` costs one evaluation of ``c``. Kelley
+converges only linearly on the curved boundary, so where it stops short of the certificate a
+few Newton steps on the KKT conditions finish the solve.
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ class GaussOptions(NamedTuple):
     """Static settings of :func:`solve`.
 
     Attributes:
-        iters: cutting-plane steps (a fixed count: a vmapped batch runs evenly).
+        iters: most cutting-plane steps; the solver stops earlier at the first feasible
+            projection (then optimal), and returns ``u_nom`` clipped when that is feasible.
         cuts: size of the cut memory; once full the oldest cut is overwritten (any cut set is a
             valid outer model, so the certificate stays exact).
         rtol: relative feasibility tolerance; ``None`` picks 1e-6 for float32, 1e-9 for float64.
@@ -113,6 +117,8 @@ class _State(NamedTuple):
     used: Array  # (K,) bool
     u: Array  # (2,) current point
     empty: Array  # bool: box ∩ cuts was empty at the last step
+    done: Array  # bool: u is feasible, c(u) >= -tol (so optimal: the cuts are an outer model)
+    it: Array  # int32: steps taken
 
 
 def _constraint(u: Array, mean: Array, cov: Array, kappa: Array):
@@ -215,24 +221,43 @@ def solve(
     tol_c = rtol * (1.0 + jnp.abs(mean[2]) + (jnp.max(jnp.abs(mean[:2])) + spread) * u_scale)
     k = options.cuts
 
-    def step(i, st: _State) -> _State:
+    def step(st: _State) -> _State:
         _, gn, go = _constraint(st.u, mean, cov, kappa)
-        slot = i % k
+        slot = st.it % k
         g, h, used = st.g.at[slot].set(gn), st.h.at[slot].set(go), st.used.at[slot].set(True)
         p, found, _ = _project(u_nom, g, h, used, u_min, u_max, tol_u)
         q, _ = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
-        return _State(g, h, used, jnp.where(found, p, q), ~found)
+        u = jnp.where(found, p, q)
+        done = found & (_value(u, mean, cov, kappa) >= -tol_c)
+        return _State(g, h, used, u, ~found, done, st.it + 1)
 
+    def running(st: _State) -> Array:
+        return (st.it < options.iters) & ~st.done
+
+    # Early exit: the box projection of u_nom is the answer whenever it is safe (most control
+    # steps), and Kelley stops at the first projection that is feasible. Under vmap a while_loop
+    # runs until every member stops, so a batch far from the obstacle costs one evaluation of c.
+    u_box = jnp.clip(u_nom, u_min, u_max)
     start = _State(
         g=jnp.zeros((k, 2), dtype),
         h=jnp.zeros((k,), dtype),
         used=jnp.zeros((k,), bool),
-        u=jnp.clip(u_nom, u_min, u_max),
+        u=u_box,
         empty=jnp.asarray(False),
+        done=_value(u_box, mean, cov, kappa) >= -tol_c,
+        it=jnp.zeros((), jnp.int32),
     )
-    st = jax.lax.fori_loop(0, options.iters, step, start)
+    st = jax.lax.while_loop(running, step, start)
     kelley = jnp.clip(st.u, u_min, u_max)
-    u = _polish(kelley, u_nom, mean, cov, kappa, u_min, u_max, tol_u, tol_c, st.empty)
+
+    # The Newton polish only where Kelley stopped short of the certificate on a feasible
+    # problem (it keeps an infeasible one's point): a while_loop that runs at most once, so a
+    # batch in which every member is done skips it.
+    def polish(carry):
+        u, _ = carry
+        return _polish(u, u_nom, mean, cov, kappa, u_min, u_max, tol_u, tol_c, st.empty), True
+
+    u, _ = jax.lax.while_loop(lambda carry: ~carry[1], polish, (kelley, st.done | st.empty))
     value, _, _ = _constraint(u, mean, cov, kappa)
     g3 = jnp.concatenate([u, jnp.ones((1,), dtype)])
     sigma = jnp.sqrt(jnp.maximum(g3 @ cov @ g3, 0.0))
@@ -245,5 +270,4 @@ def solve(
     gap = jnp.maximum(model - value, 0.0)
     converged = jnp.where(st.empty, gap <= tol_c, value >= -tol_c)
     residual = jnp.where(st.empty, gap, jnp.maximum(-value, 0.0))
-    iters = jnp.asarray(options.iters, jnp.int32)
-    return QPSolution(u, gamma, value, feasible, converged, iters, residual)
+    return QPSolution(u, gamma, value, feasible, converged, st.it, residual)
