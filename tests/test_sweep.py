@@ -151,6 +151,21 @@ def test_cli_rejects_bad_configs_and_flags(tmp_path, capsys):
         assert exc.value.code == 2
 
 
+def test_cli_reports_an_unreachable_scheduler(tmp_path, capsys):
+    import dask
+    import distributed  # noqa: F401  (its config defaults must exist before config.set)
+
+    good = tmp_path / "good.toml"
+    good.write_text(BASE)
+    for address, match in [("tcp://127.0.0.1:1", "Timed out"), ("nohost", "missing port")]:
+        with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+            argv = ["sweep", str(good), "--out", str(tmp_path / "o"), "--scheduler", address]
+            assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert "cannot connect to the Dask scheduler" in err and match in err, err
+    assert not (tmp_path / "o" / "results.parquet").exists()
+
+
 def test_shipped_configs_parse_and_expand():
     expect = {"paper": 12, "risk_levels": 32, "sensor_weights": 72, "noise": 60, "dropout": 24}
     expect["all_methods"] = 21
@@ -221,19 +236,23 @@ def _env(workdir, **extra):
 
 
 def test_two_worker_local_cluster_equals_one_process(reference, spec, workdir, monkeypatch):
+    """A running two-worker cluster, reached as a user would: ``wbjax sweep --scheduler``."""
     from dask.distributed import Client, LocalCluster
 
     results, _ = reference
     for key, value in _env(workdir).items():
         monkeypatch.setenv(key, value)  # the workers inherit it (and the compilation cache)
+    out = workdir / "dask"
     with LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0
-    ) as cluster, Client(cluster) as client:  # fmt: skip
-        out = workdir / "dask"
-        got = sweep.run_sweep(spec, out, client=client, plots=False, log=lambda s: None)
+    ) as cluster:  # fmt: skip
+        argv = ["sweep", str(workdir / "tiny.toml"), "--out", str(out), "--no-progress"]
+        argv += ["--no-plots", "--scheduler", cluster.scheduler_address]
+        assert cli.main(argv) == 0
         config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
-        per_worker = client.run(lambda: rollout.n_compiled(config))
-    pd.testing.assert_frame_equal(got, results, check_exact=True)
+        with Client(cluster) as client:
+            per_worker = client.run(lambda: rollout.n_compiled(config))
+    assert json.loads((out / "timings.json").read_text())["workers"] == 2
     pd.testing.assert_frame_equal(
         pd.read_parquet(out / "results.parquet"),
         pd.read_parquet(workdir / "single" / "results.parquet"),

@@ -807,9 +807,16 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
             client = Client(cluster)
         else:
-            client = Client(args.scheduler)
+            try:
+                client = Client(args.scheduler)
+            except (OSError, ValueError, TimeoutError) as e:
+                print(f"error: cannot connect to the Dask scheduler {args.scheduler!r}: {e}",
+                      file=sys.stderr)  # fmt: skip
+                return 2
         n_workers = len(client.scheduler_info()["workers"])
         print(f"dask: {n_workers} workers at {client.scheduler.address}")
+        if n_workers == 0:
+            print("dask: the scheduler has no workers yet; the cells wait until workers join")
     from tqdm import tqdm
 
     n_done = n_cells - len(pending_cells(spec, out)) if args.resume else 0
