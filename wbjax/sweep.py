@@ -681,10 +681,11 @@ def write_plots(results, out: str | Path) -> list[Path]:
                     # SR on one scale for all methods; MDP on each method's own range
                     ref = sub[col] if col == "success_rate" else g[col]
                     lo, hi = scale * np.nanmin(ref), scale * np.nanmax(ref)
+                    if not hi > lo:  # one value everywhere: a unit range (SR capped at 100%)
+                        lo, hi = (lo - 1, hi) if col == "success_rate" else (lo - 0.5, hi + 0.5)
                     sc = ax.scatter(
-                        x, y, c=values, cmap="viridis", s=140, marker="h",
-                        vmin=lo if hi > lo else lo - 1, vmax=hi if hi > lo else hi + 1,
-                    )  # fmt: skip
+                        x, y, c=values, cmap="viridis", s=140, marker="h", vmin=lo, vmax=hi
+                    )
                     ax.plot([0, 1, 0.5, 0], [0, 0, math.sqrt(3) / 2, 0], color="0.4", lw=0.8)
                     ax.text(0.0, -0.07, "LiDAR", ha="center", fontsize=8)
                     ax.text(1.0, -0.07, "camera", ha="center", fontsize=8)
