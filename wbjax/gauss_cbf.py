@@ -116,6 +116,8 @@ class _State(NamedTuple):
     h: Array  # (K,) cut offsets
     used: Array  # (K,) bool
     u: Array  # (2,) current point
+    cut_g: Array  # (2,) normal of c's tangent cut at u (the next cut)
+    cut_h: Array  # offset of that cut
     empty: Array  # bool: box ∩ cuts was empty at the last step
     done: Array  # bool: u is feasible, c(u) >= -tol (so optimal: the cuts are an outer model)
     it: Array  # int32: steps taken
@@ -222,14 +224,14 @@ def solve(
     k = options.cuts
 
     def step(st: _State) -> _State:
-        _, gn, go = _constraint(st.u, mean, cov, kappa)
         slot = st.it % k
-        g, h, used = st.g.at[slot].set(gn), st.h.at[slot].set(go), st.used.at[slot].set(True)
+        g, h = st.g.at[slot].set(st.cut_g), st.h.at[slot].set(st.cut_h)
+        used = st.used.at[slot].set(True)
         p, found, _ = _project(u_nom, g, h, used, u_min, u_max, tol_u)
         q, _ = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
         u = jnp.where(found, p, q)
-        done = found & (_value(u, mean, cov, kappa) >= -tol_c)
-        return _State(g, h, used, u, ~found, done, st.it + 1)
+        value, cut_g, cut_h = _constraint(u, mean, cov, kappa)  # the certificate and next cut
+        return _State(g, h, used, u, cut_g, cut_h, ~found, found & (value >= -tol_c), st.it + 1)
 
     def running(st: _State) -> Array:
         return (st.it < options.iters) & ~st.done
@@ -238,13 +240,16 @@ def solve(
     # steps), and Kelley stops at the first projection that is feasible. Under vmap a while_loop
     # runs until every member stops, so a batch far from the obstacle costs one evaluation of c.
     u_box = jnp.clip(u_nom, u_min, u_max)
+    value0, cut_g0, cut_h0 = _constraint(u_box, mean, cov, kappa)
     start = _State(
         g=jnp.zeros((k, 2), dtype),
         h=jnp.zeros((k,), dtype),
         used=jnp.zeros((k,), bool),
         u=u_box,
+        cut_g=cut_g0,
+        cut_h=cut_h0,
         empty=jnp.asarray(False),
-        done=_value(u_box, mean, cov, kappa) >= -tol_c,
+        done=value0 >= -tol_c,
         it=jnp.zeros((), jnp.int32),
     )
     st = jax.lax.while_loop(running, step, start)
