@@ -724,15 +724,9 @@ DESCRIPTION = (
 )
 
 
-def _workers(text: str) -> int:
-    from wbjax.cli import positive_int
-
-    return positive_int(text)
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``wbjax sweep`` (help texts end with their defaults)."""
-    from wbjax.cli import out_dir
+    from wbjax.cli import out_dir, positive_int
 
     p.add_argument("config", type=Path, metavar="CONFIG.toml",
                    help="the sweep file (see sweeps/README.md); no default, required")  # fmt: skip
@@ -759,7 +753,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     where.add_argument(
         "--local-cluster",
-        type=_workers,
+        type=positive_int,
         default=None,
         metavar="N",
         help="start a local Dask cluster of N single-threaded worker processes and run the "
@@ -767,7 +761,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--runs",
-        type=_workers,
+        type=positive_int,
         default=None,
         metavar="N",
         help="runs per cell, overriding the file's [sweep] runs; default: the file's",
