@@ -10,6 +10,18 @@ keeps every buffer there).
 
     python bench/reproduce.py                    # both sizes -> bench/results/reproduce.json
     python bench/reproduce.py --runs 100         # one size
+
+**Side by side with another commit** (``--compare REV``): the same study on REV's code, in the
+same invocation, so that a speed claim is a ratio measured under the same load. REV is checked
+out into a temporary ``git worktree`` (removed afterwards) and imported from there
+(``PYTHONPATH``), this tree's code from this tree; the children alternate (REV, this tree's
+sensing settings, REV, ...) ``--repeats`` times and the fastest run time of each is compared
+(the run time excludes the first chunk's compilation). ``--sensing iid,realistic`` times this
+tree under each sensing preset (``wbjax.rt.sensors.SENSING_PRESETS``); REV runs its own default
+(the code of an older commit may not know the presets). Prints both and the ratios and writes
+``bench/results/reproduce_compare.json``::
+
+    python bench/reproduce.py --compare main --runs 1000 --sensing iid,realistic --repeats 2
 """
 
 from __future__ import annotations
@@ -19,17 +31,34 @@ import json
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
 
 
-def child(runs: int, chunk_size: int) -> dict:
+def _scenario(k: int, sensing: str):
+    """Paper scenario k; under a non-default preset, with its sensor processes."""
+    from wbjax import scenarios
+
+    if sensing == "iid":
+        return scenarios.paper_scenario(k)  # the API of every commit
+    from wbjax import sensors
+    from wbjax.rt.sensors import SENSING_PRESETS
+
+    suite = sensors.with_sensing(sensors.preset(k), SENSING_PRESETS[sensing])
+    return scenarios.paper_scenario(k, suite=suite)
+
+
+def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     import jax
 
+    import wbjax
     from wbjax import rollout, scenarios, study
 
     cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in rollout.PAPER_METHODS]
@@ -48,7 +77,7 @@ def child(runs: int, chunk_size: int) -> dict:
     for k, name in cells:
         tc = time.perf_counter()
         study.evaluate(
-            scenarios.paper_scenario(k), rollout.method(name), n_runs=runs, chunk_size=chunk,
+            _scenario(k, sensing), rollout.method(name), n_runs=runs, chunk_size=chunk,
             on_chunk=tick,
         )  # fmt: skip
         per_cell[f"scenario{k}/{name}"] = time.perf_counter() - tc
@@ -58,6 +87,8 @@ def child(runs: int, chunk_size: int) -> dict:
     n_steps = rollout.DEFAULT_ROLLOUT.timing.n_steps
     total_runs = runs * len(cells)
     return {
+        "sensing": sensing,
+        "wbjax_imported_from": str(Path(wbjax.__file__).resolve().parent),
         "runs_per_cell": runs,
         "cells": len(cells),
         "total_runs": total_runs,
@@ -73,6 +104,86 @@ def child(runs: int, chunk_size: int) -> dict:
     }
 
 
+def _run_child(runs: int, chunk_size: int, sensing: str, tree: Path | None) -> dict:
+    """One study in a fresh process; ``tree``: import wbjax from that checkout instead."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
+    cmd = [sys.executable, __file__, "--child", "--runs", str(runs),
+           "--chunk-size", str(chunk_size), "--sensing", sensing]  # fmt: skip
+    load0 = os.getloadavg()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env, cwd=tree)
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-3000:])
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    r["load_average_start"], r["load_average_end"] = load0, os.getloadavg()
+    return r
+
+
+def _git(*args: str) -> str:
+    done = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"git {' '.join(args)}: {done.stderr.strip()}")
+    return done.stdout.strip()
+
+
+def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: int) -> dict:
+    """REV's code against this tree's (module docstring); returns the JSON record."""
+    sha = _git("rev-parse", "--verify", f"{rev}^{{commit}}")
+    head = _git("rev-parse", "HEAD")
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    tmp = Path(tempfile.mkdtemp(prefix="wbjax-compare-"))
+    tree = tmp / "rev"
+    _git("worktree", "add", "--detach", str(tree), sha)
+    runs_by: dict[str, list[dict]] = {"rev": [], **{s: [] for s in sensings}}
+    try:
+        for i in range(repeats):
+            for label in ["rev", *sensings]:
+                r = _run_child(
+                    runs, chunk_size, "iid" if label == "rev" else label,
+                    tree if label == "rev" else None,
+                )  # fmt: skip
+                if label == "rev" and not r["wbjax_imported_from"].startswith(str(tree)):
+                    raise RuntimeError(f"REV's child imported {r['wbjax_imported_from']}")
+                runs_by[label].append(r)
+                who = f"{rev} ({sha[:10]})" if label == "rev" else f"this tree, {label}"
+                print(
+                    f"[{i + 1}/{repeats}] {who}: {r['total_runs']} runs, run "
+                    f"{r['run_s']:.2f} s + compile ~{r['compile_s_estimate']:.1f} s, "
+                    f"{r['rollout_steps_per_s']:,.0f} rollout-steps/s, load "
+                    f"{r['load_average_start'][0]:.2f}",
+                    flush=True,
+                )
+    finally:
+        _git("worktree", "remove", "--force", str(tree))
+        shutil.rmtree(tmp, ignore_errors=True)
+    best = {label: min(rs, key=lambda r: r["run_s"]) for label, rs in runs_by.items()}
+    ratios = {}
+    for s in sensings:
+        ratio = best[s]["run_s"] / best["rev"]["run_s"]
+        ratios[s] = {
+            "run_s_ratio_to_rev": ratio,
+            "cost_change_percent": 100 * (ratio - 1),
+            "wall_incl_compile_ratio_to_rev": best[s]["wall_s_including_compile"]
+            / best["rev"]["wall_s_including_compile"],
+        }
+        print(
+            f"this tree ({s}) / {rev}: run time x{ratio:.3f} ({100 * (ratio - 1):+.1f}% per run), "
+            f"fastest of {repeats}: {best[s]['run_s']:.2f} s against {best['rev']['run_s']:.2f} s"
+        )
+    return {
+        "rev": rev,
+        "rev_commit": sha,
+        "this_commit": head,
+        "this_tree_dirty": dirty,
+        "runs_per_cell": runs,
+        "repeats": repeats,
+        "best": best,
+        "ratios": ratios,
+        "all": runs_by,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -84,11 +195,55 @@ def main() -> int:
     )
     parser.add_argument("--chunk-size", type=int, default=2048, help="default: %(default)s")
     parser.add_argument("--out", type=Path, default=HERE / "results", help="output folder")
+    parser.add_argument(
+        "--compare", metavar="REV", default=None,
+        help="also run the study on commit REV's code (a temporary git worktree) and print "
+        "the ratios; one --runs size",
+    )  # fmt: skip
+    parser.add_argument(
+        "--sensing", default="iid", metavar="NAME[,NAME]",
+        help="sensing presets this tree runs under (iid, realistic); default: iid",
+    )  # fmt: skip
+    parser.add_argument(
+        "--repeats", type=int, default=1,
+        help="--compare: alternating repeats, the fastest of each kept; default: 1",
+    )  # fmt: skip
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()  # fmt: skip
     if args.child:
-        print(json.dumps(child(args.runs[0], args.chunk_size)))
+        print(json.dumps(child(args.runs[0], args.chunk_size, args.sensing)))
         return 0
+    sensings = [s.strip() for s in args.sensing.split(",") if s.strip()]
+    if args.compare is not None:
+        from wbjax.rt.sensors import SENSING_PRESETS
+
+        bad = [s for s in sensings if s not in SENSING_PRESETS]
+        if bad or not sensings or len(args.runs) != 1 or args.repeats < 1:
+            print(
+                f"--compare takes one --runs size, --repeats >= 1 and --sensing from "
+                f"{list(SENSING_PRESETS)} (got {args.runs}, {args.repeats}, {sensings})",
+                file=sys.stderr,
+            )
+            return 2
+        try:
+            record = compare(args.compare, args.runs[0], args.chunk_size, sensings, args.repeats)
+        except RuntimeError as e:
+            print(f"bench/reproduce.py: {e}", file=sys.stderr)
+            return 1
+        record["command"] = " ".join([Path(sys.executable).name, *sys.argv])
+        record["machine"] = {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "python": platform.python_version(),
+        }
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "reproduce_compare.json"
+        path.write_text(json.dumps(record, indent=2))
+        print(f"wrote {path}")
+        return 0
+    if sensings != ["iid"]:
+        print("--sensing other than iid needs --compare (reproduce.json is iid)", file=sys.stderr)
+        return 2
     results = []
     for runs in args.runs:
         load0 = os.getloadavg()

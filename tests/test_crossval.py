@@ -19,8 +19,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from wbjax import crossval, rollout
+from wbjax import crossval, rollout, sensors
 from wbjax.reference import closed_loop
+from wbjax.rt.sensors import REALISTIC
 from wbjax.scenarios import Timing, paper_scenario
 
 N_STEPS = 80
@@ -68,20 +69,28 @@ def test_reference_matches_jax_run_by_run(scenario, name: str) -> None:
         np.testing.assert_allclose(ref.trajectory.velocity, one["velocity"], atol=1e-6)
 
 
-def test_tracker_step_is_the_rollout_tracker() -> None:
-    rng = np.random.default_rng(0)
-    ctl = rollout.Controller()
-    tr_j = rollout._tracker_init(jnp.float64)
-    tr_n = closed_loop.tracker_init()
-    for k in range(30):
-        z = rng.normal(size=2) + 0.2 * k
-        R = np.diag(rng.uniform(0.01, 1.0, 2))
-        seen = bool(k % 7 != 3 and k > 1)  # unseen before the first detection and now and then
-        tr_j = rollout._tracker_step(tr_j, jnp.asarray(z), jnp.asarray(R), seen, 0.05, ctl)
-        tr_n = closed_loop.tracker_step(tr_n, z, R, seen, 0.05, 1.0, 5.0)
-        assert bool(tr_j.ready) == tr_n.ready
-        for f in ("p", "v", "Ppp", "Ppv", "Pvv"):
-            np.testing.assert_allclose(getattr(tr_n, f), np.asarray(getattr(tr_j, f)), atol=1e-12)
+def test_reference_matches_jax_under_realistic_sensing_with_compensation() -> None:
+    """The realistic sensor processes (Gauss-Markov GPS, rates, latencies, the car's frame) and
+    latency compensation, written once per path (``wbjax.sensors`` / ``wbjax.tracker`` and their
+    numpy twins): the same readings, ages, fused estimate, velocity and u_safe as the JAX path;
+    the filter starts when the first readings arrive (0.1 s)."""
+    suite = sensors.with_sensing(sensors.preset(2, jnp.float64), REALISTIC)
+    sc = paper_scenario(2, timing=CONFIG.timing, mpc_config=CONFIG.mpc, dtype=jnp.float64,
+                        suite=suite)  # fmt: skip
+    m = rollout.method("WB-CVaR-CBF-lc", dtype=jnp.float64)
+    keys = rollout.run_keys(0, 2)
+    metrics, traj = _jax(sc, m, keys)
+    ref = closed_loop.simulate_reference(sc, m, keys[1], CONFIG)
+    one = {f: getattr(traj, f)[1] for f in rollout.Trajectory._fields}
+    row = crossval.compare_run(one, {f: getattr(metrics, f)[1] for f in metrics._fields}, ref)
+    assert ref.metrics.filter_steps == N_STEPS - 2 and ref.metrics.active_steps > 10
+    assert not row["diverged"] and row["max_du_safe"] < CONTROL_TOL, row
+    for f, atol in (("readings", 1e-9), ("present", 0), ("age", 1e-12), ("gps", 1e-4)):
+        np.testing.assert_allclose(getattr(ref.trajectory, f), one[f], atol=atol, err_msg=f)
+    np.testing.assert_allclose(ref.trajectory.fused, one["fused"], atol=1e-6)
+    np.testing.assert_allclose(ref.trajectory.velocity, one["velocity"], atol=1e-6)
+    np.testing.assert_allclose(ref.trajectory.true_cbc, one["true_cbc"], atol=1e-3)
+    assert ref.metrics.true_cbc_violations == int(metrics.true_cbc_violations[1])
 
 
 def test_run_noise_is_step_noise() -> None:

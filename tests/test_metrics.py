@@ -76,3 +76,31 @@ def test_summary_errors():
 def test_paper_frame_puts_the_paper_beside_ours():
     t = metrics.paper_frame(metrics.summarize(_runs()))
     assert t["paper_sr"].iloc[0] == 1.0 and t["paper_mdp_m"].iloc[0] == 6.15
+
+
+def test_margin_figures_by_hand():
+    """margin_violation_rate with its Wilson interval, the 1% / 5% quantiles of the minimum
+    distances (numpy's linear interpolation, written out), the pooled true-CBC rate."""
+    runs = _runs().assign(
+        margin_violation=[False, False, True, False, True],
+        active_steps=[4, 0, 6, 10, 0],
+        true_cbc_violations=[1, 0, 3, 0, 0],
+    )
+    s = metrics.summarize(runs).iloc[0]
+    assert s["margin_violation_rate"] == pytest.approx(0.4)
+    lo, hi = metrics.wilson_interval(2, 5)
+    assert (s["mv_ci_low"], s["mv_ci_high"]) == (pytest.approx(lo), pytest.approx(hi))
+    d = np.sort([6.0, 7.0, 2.0, 8.0, 1.0])  # quantile q at position q (n - 1) = 4q
+    assert s["min_distance_p01_m"] == pytest.approx(d[0] + 0.04 * (d[1] - d[0]))
+    assert s["min_distance_p05_m"] == pytest.approx(d[0] + 0.2 * (d[1] - d[0]))
+    assert s["true_cbc_violation_rate"] == pytest.approx(4 / 20)
+    assert list(metrics.SUMMARY_COLUMNS[-6:]) == list(metrics.MARGIN_COLUMNS)
+
+
+def test_margin_figures_of_files_without_the_columns_are_nan():
+    s = metrics.summarize(_runs()).iloc[0]
+    for c in ("margin_violation_rate", "mv_ci_low", "mv_ci_high", "true_cbc_violation_rate"):
+        assert math.isnan(s[c])
+    assert s["min_distance_p05_m"] == pytest.approx(1.0 + 0.2 * 1.0)
+    no_active = _runs().assign(margin_violation=False, active_steps=0, true_cbc_violations=0)
+    assert math.isnan(metrics.summarize(no_active).iloc[0]["true_cbc_violation_rate"])

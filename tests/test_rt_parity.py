@@ -14,6 +14,12 @@ rows and the filter is the same, and at every step of every run:
 * fused mean (the W2 barycenter; ``CBF``: the plain mean): ``|rt - jax| <= 1e-9``;
 * tracker velocity: ``<= 1e-9``;
 * ``u_safe``: ``<= 1e-4`` (both solve the CVaR-CBF QP to its tolerance), feasibility equal.
+
+Under the realistic sensor processes (``wbjax.rt.sensors.REALISTIC``: Gauss-Markov GPS, rates,
+latencies, the car's frame) the simulator's numpy twin makes the same readings, sent as
+detections stamped with their generation time when they arrive, and the same holds for
+``WB-CVaR-CBF`` (which fuses each reading as if current) and ``WB-CVaR-CBF-lc`` (which moves each
+to now by its age): the vehicle path's latency compensation equals the batch path's.
 """
 
 from __future__ import annotations
@@ -26,14 +32,15 @@ import pytest
 pytest.importorskip("jax")
 
 from wbjax.rt.controller import Controller  # noqa: E402
+from wbjax.rt.sensors import REALISTIC  # noqa: E402
 from wbjax.sil import World, controller_config, jax_reference  # noqa: E402
 
 RUNS = 3
 
 
 @functools.cache
-def _ref(method: str):
-    return jax_reference(2, RUNS, seed=0, method=method)
+def _ref(method: str, sensing=None):
+    return jax_reference(2, RUNS, seed=0, method=method, sensing=sensing)
 
 
 class _FedNominal(Controller):
@@ -51,16 +58,16 @@ class _FedNominal(Controller):
 def _replay(ref, r: int):
     world = World(ref, r)
     traj = ref.traj
-    ctl = _FedNominal(controller_config(ref), traj["u_nom"][r], normals=world.normals)
+    config = controller_config(ref, receipt_stamps=False)  # the detections carry their stamps
+    ctl = _FedNominal(config, traj["u_nom"][r], normals=world.normals)
     out = {"fused": [], "velocity": [], "u_safe": [], "feasible": []}
     steer = 0.0
     for k in range(ref.scenario.n_steps):
         inputs = world.inputs(k, traj["state"][r, k], steer)
         if "readings" in traj:  # the rollout records its readings: ours are the same numbers
             np.testing.assert_allclose(inputs.gnss.position, traj["gps"][r, k], atol=1e-12)
-            got = np.array([d.position for d in inputs.detections])
-            want = traj["readings"][r, k][traj["present"][r, k]]
-            np.testing.assert_allclose(got, want, atol=1e-12)
+            np.testing.assert_allclose(world.last.obstacle, traj["readings"][r, k], atol=1e-12)
+            np.testing.assert_array_equal(world.last.delivered, traj["present"][r, k])
         ctl.step(inputs)
         rec = ctl.last
         assert rec.status in ("ok", "infeasible"), rec.status
@@ -88,6 +95,46 @@ def test_fused_estimate_and_u_safe_match_the_jax_path(method):
         np.testing.assert_array_equal(got["feasible"], traj["feasible"][r])
         # the filter did something in these runs (the comparison is not of u_nom with itself)
         assert np.abs(traj["u_safe"][r] - traj["u_nom"][r]).max() > 0.1
+
+
+@pytest.mark.parametrize("method", ["WB-CVaR-CBF", "WB-CVaR-CBF-lc"])
+def test_realistic_sensing_and_latency_compensation_match_the_jax_path(method):
+    """From the first step the batch path filters (before the first reading arrives the vehicle
+    path makes a cautious stop, the batch path passes u_nom): fused mean, velocity and u_safe as
+    in the default case, with the readings' ages from their stamps."""
+    ref = _ref(method, REALISTIC)
+    traj = ref.traj
+    for r in range(RUNS):
+        got = _replay(ref, r)
+        k0 = int(np.argmax(traj["filtered"][r]))
+        assert 1 <= k0 <= 3 and traj["filtered"][r, k0:].all()
+        fused = np.array(got["fused"][k0:], float)
+        err_fused = np.abs(fused - traj["fused"][r, k0:]).max()
+        err_vel = np.abs(np.array(got["velocity"][k0:], float) - traj["velocity"][r, k0:]).max()
+        err_u = np.abs(got["u_safe"][k0:] - traj["u_safe"][r, k0:]).max()
+        assert err_fused <= 1e-9, (method, r, err_fused)
+        assert err_vel <= 1e-9, (method, r, err_vel)
+        assert err_u <= 1e-4, (method, r, err_u)
+        np.testing.assert_array_equal(got["feasible"][k0:], traj["feasible"][r, k0:])
+        assert np.abs(traj["u_safe"][r] - traj["u_nom"][r]).max() > 0.1
+        # the readings were old: the compensation had something to do
+        assert traj["age"][r, k0:].max() >= 0.3
+
+
+def test_latency_compensation_moves_each_reading_by_its_age():
+    """The two methods see the same readings (the same draws; the absolute readings do not
+    depend on the AV's path) and fuse them with the same barycenter weights, so their fused
+    means differ by exactly ``sum_s w_s age_s v``, v the compensating run's tracked velocity of
+    the step before (its prior): 0.5-1 m here, the VRU's 4.5 m/s times the readings' ages."""
+    a, b = _ref("WB-CVaR-CBF", REALISTIC).traj, _ref("WB-CVaR-CBF-lc", REALISTIC).traj
+    np.testing.assert_array_equal(a["readings"], b["readings"])
+    np.testing.assert_array_equal(a["age"], b["age"])
+    w = np.array([0.4, 0.4, 0.2])
+    for r in range(RUNS):
+        ks = np.flatnonzero(b["present"][r].all(axis=1))[1:]  # every sensor in, a prior
+        shift = (w * b["age"][r, ks]).sum(axis=1)[:, None] * b["velocity"][r, ks - 1]
+        np.testing.assert_allclose(b["fused"][r, ks] - a["fused"][r, ks], shift, atol=1e-9)
+        assert np.median(np.linalg.norm(shift, axis=1)) > 0.5
 
 
 def test_own_samples_and_mpc_differ_but_stay_close():

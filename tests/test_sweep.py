@@ -103,6 +103,14 @@ BASE = '[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\nruns = 10\n'
         ("[grid]\ncbf_gains = [[1.0]]\n", "cbf_gains: each entry must be 2 numbers"),
         ("[grid]\ndetect_range = [0]\n", "detect_range: 0 must be > 0"),
         ("[grids]\neps = [0.1]\n", r"unknown table\(s\) \['grids'\]"),
+        ("[grid]\ngps_tau = [-1.0]\n", "gps_tau: -1.0 must be >= 0"),
+        ("[grid]\ngps_tau = [nan]\n", "gps_tau: expected a finite number"),
+        ("[grid]\nrate_v2x = [0.0]\n", "rate_v2x: 0.0 must be > 0"),
+        ("[grid]\nrate_lidar = [-10]\n", "rate_lidar: -10 must be > 0"),
+        ("[grid]\nlatency_camera = [-0.1]\n", "latency_camera: -0.1 must be >= 0"),
+        ("[grid]\nlatency_v2x = [inf]\n", "latency_v2x: expected a finite number"),
+        ("[grid]\nlatency_v2x = [6.0]\n", r"latency_v2x: 6.0 s must be shorter than the run"),
+        ("[grid]\nrelative_frame = [1]\n", "relative_frame: expected true or false"),
     ],
 )
 def test_grid_validation_names_the_fault(extra, match):
@@ -192,6 +200,28 @@ def test_default_cell_is_the_paper_scenario_bit_for_bit():
         preset = sensors.preset(cell["scenario"])
         assert np.float32(cell["sigma_gps"]) == preset.gps.std[0]
         assert np.float32(cell["mu_v2x"]) == preset.obstacle.bias[2, 0]
+
+
+def test_sensing_axes_build_the_suite():
+    """The sensor-process axes reach the scenario's suite (wbjax.sensors.with_sensing's)."""
+    from wbjax.rt.sensors import SensingSpec
+
+    text = BASE + (
+        "[grid]\ngps_tau = [0.0, 30.0]\nrate_v2x = [inf, 2.0]\nlatency_v2x = [0.5]\n"
+        "relative_frame = [true]\n"
+    )
+    spec = _parse(text)
+    cells = sweep.cells(spec)
+    assert len(cells) == 4 and {c["rate_v2x"] for c in cells} == {float("inf"), 2.0}
+    scen = sweep.build_cell(cells[3])[0]
+    want = sensors.with_sensing(
+        sensors.preset(2),
+        SensingSpec(gps_tau=30.0, rates=(float("inf"), float("inf"), 2.0),
+                    latencies=(0.0, 0.0, 0.5), relative_frame=True),
+    )  # fmt: skip
+    for a, b in zip(jax.tree.leaves(scen.suite), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert json.loads(json.dumps(spec.to_json()))["grid"]["rate_v2x"] == ["inf", 2.0]
 
 
 # ----------------------------------------------------------------------------- the sweep

@@ -75,17 +75,22 @@ _CSV_NAME = "crossval.csv"
 # ----------------------------------------------------------------------------- the two paths
 
 
-def _setup(scenario: int, method: str, dtype: str, n_steps: int):
-    """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``."""
+def _setup(scenario: int, method: str, dtype: str, n_steps: int, sensing=None):
+    """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``; ``sensing`` a
+    ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model)."""
     import jax.numpy as jnp
 
-    from wbjax import rollout
+    from wbjax import rollout, sensors
     from wbjax.scenarios import Timing, paper_scenario
 
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     timing = Timing(n_steps=n_steps)
     config = rollout.RolloutConfig(timing=timing)
-    sc = paper_scenario(scenario, timing=timing, mpc_config=config.mpc, dtype=dt)
+    suite = None
+    if sensing is not None and not sensing.is_default:
+        sensing.check_run(timing.n_steps, timing.dt)
+        suite = sensors.with_sensing(sensors.preset(scenario, dt), sensing)
+    sc = paper_scenario(scenario, timing=timing, mpc_config=config.mpc, dtype=dt, suite=suite)
     return sc, rollout.method(method, dtype=dt), config
 
 
@@ -96,6 +101,7 @@ def jax_runs(
     runs: int,
     mpc_warm_iterations: int = 4,
     n_steps: int = 120,
+    sensing=None,
 ) -> tuple[dict, dict]:
     """The batch path's runs ``0 .. runs - 1`` of ``run_keys(seed)``, in this process's dtype.
 
@@ -110,7 +116,7 @@ def jax_runs(
     from wbjax import rollout
 
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
-    sc, m, config = _setup(scenario, method, dtype, n_steps)
+    sc, m, config = _setup(scenario, method, dtype, n_steps, sensing)
     config = config._replace(record=True, mpc_warm_iterations=mpc_warm_iterations)
     keys = rollout.run_keys(seed, runs)
     metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER)
@@ -120,22 +126,33 @@ def jax_runs(
 
 
 def _float32_worker(argv: list[str]) -> None:
-    """Subprocess entry: ``scenario method seed runs warm n_steps out.npz``, x64 off (float32)."""
-    scenario, method, seed, runs, warm, n_steps, out = argv
-    metrics, traj = jax_runs(int(scenario), method, int(seed), int(runs), int(warm), int(n_steps))
+    """Subprocess entry: ``scenario method seed runs warm n_steps sensing.json out.npz``, x64 off
+    (float32)."""
+    from wbjax.rt.sensors import SensingSpec
+
+    scenario, method, seed, runs, warm, n_steps, sensing, out = argv
+    spec = SensingSpec.from_json(json.loads(sensing))
+    metrics, traj = jax_runs(
+        int(scenario), method, int(seed), int(runs), int(warm), int(n_steps), spec
+    )
     np.savez(
         out, **{f"m_{k}": v for k, v in metrics.items()}, **{f"t_{k}": v for k, v in traj.items()}
     )
 
 
-def _jax_runs_float32(scenario, method, seed, runs, warm, n_steps) -> tuple[dict, dict]:
+def _jax_runs_float32(
+    scenario, method, seed, runs, warm, n_steps, sensing=None
+) -> tuple[dict, dict]:
     """:func:`jax_runs` in float32: in a subprocess with ``JAX_ENABLE_X64=0``."""
+    from wbjax.rt.sensors import DEFAULT_SENSING
+
+    sensing = json.dumps((sensing or DEFAULT_SENSING).to_json())
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "f32.npz"
         code = (
             "import sys; from wbjax.crossval import _float32_worker; _float32_worker(sys.argv[1:])"
         )
-        args = [str(x) for x in (scenario, method, seed, runs, warm, n_steps, out)]
+        args = [str(x) for x in (scenario, method, seed, runs, warm, n_steps, sensing, out)]
         env = {**os.environ, "JAX_ENABLE_X64": "0"}
         done = subprocess.run(
             [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True
@@ -221,6 +238,7 @@ def crossval(
     diverge_m: float = DIVERGE_M,
     n_steps: int = 120,
     progress: bool = True,
+    sensing=None,
 ):
     """Cross-validate ``runs`` runs (see the module docstring); needs JAX's x64 mode on.
 
@@ -236,6 +254,8 @@ def crossval(
         diverge_m: the divergence threshold, m.
         n_steps: control steps per run (120: the paper scenario's 6 s).
         progress: show a tqdm bar over the reference runs.
+        sensing: the sensor processes, a ``wbjax.rt.sensors.SensingSpec`` (default: i.i.d.);
+            both paths see the same processes on the same draws.
 
     Returns:
         A pandas DataFrame, one row per (run, dtype, warm iteration count).
@@ -245,7 +265,8 @@ def crossval(
     from tqdm import tqdm
 
     from wbjax import rollout
-    from wbjax.reference.closed_loop import run_noise, simulate_reference
+    from wbjax.reference.closed_loop import run_noise, sensor_draws, simulate_reference
+    from wbjax.rt.sensors import max_index
 
     if not jax.config.jax_enable_x64:
         raise RuntimeError(
@@ -254,16 +275,18 @@ def crossval(
     bad = sorted(set(dtypes) - {"float64", "float32"})
     if bad:
         raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
-    sc, m, config = _setup(scenario, method, "float64", n_steps)
+    sc, m, config = _setup(scenario, method, "float64", n_steps, sensing)
     keys = rollout.run_keys(seed, runs)
     batches = {}
     for dtype in dtypes:
         for warm in warm_iterations:
             t0 = time.perf_counter()
             if dtype == "float64":
-                batches[dtype, warm] = jax_runs(scenario, method, seed, runs, warm, n_steps)
+                batches[dtype, warm] = jax_runs(
+                    scenario, method, seed, runs, warm, n_steps, sensing
+                )
             else:
-                batch = _jax_runs_float32(scenario, method, seed, runs, warm, n_steps)
+                batch = _jax_runs_float32(scenario, method, seed, runs, warm, n_steps, sensing)
                 batches[dtype, warm] = batch
             batches[dtype, warm] += (time.perf_counter() - t0,)
     rows = []
@@ -272,7 +295,11 @@ def crossval(
     for dtype in dtypes:
         for r in range(runs):
             noise = run_noise(keys[r], config.timing.n_steps, config.samples, dtype=dtype)
-            ref = simulate_reference(sc, m, keys[r], config, noise=noise)
+            n_draws = 1 + max_index(
+                np.asarray(sc.suite.rate), np.asarray(sc.suite.latency), n_steps, config.timing.dt
+            )
+            draws = sensor_draws(keys[r], n_draws, dtype) if n_draws > n_steps else None
+            ref = simulate_reference(sc, m, keys[r], config, noise=noise, draws=draws)
             bar.update()
             for warm in warm_iterations:
                 metrics, traj, seconds = batches[dtype, warm]

@@ -7,6 +7,20 @@ the normal approximation, stays inside [0, 1] and is not degenerate at SR = 0 or
 
     centre = (p + z^2 / 2n) / (1 + z^2 / n),
     half   = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n),      z = 1.959964.
+
+Figures that discriminate between filters when every run succeeds (issue 14):
+
+* ``margin_violation_rate``: the share of runs whose minimum true centre distance falls below
+  the barrier margin ``D`` (5.8 m; ``RunMetrics.margin_violation``), with its 95% Wilson
+  interval ``mv_ci_low``, ``mv_ci_high``;
+* ``min_distance_p01_m``, ``min_distance_p05_m``: the 1% and 5% quantiles of the runs' minimum
+  distances (``numpy.quantile``, linear interpolation), the tail a CVaR filter protects;
+* ``true_cbc_violation_rate``: over the steps at which the filter was active (changed ``u_nom``,
+  ``RunMetrics.active_steps``), pooled over the cell's runs, the share at which the filter's
+  barrier condition evaluated at the *true* positions and obstacle velocity is negative
+  (``RunMetrics.true_cbc_violations``; the row is the filter's own, ``tan delta`` linearised at
+  the nominal steering, so that the figure measures the position and velocity uncertainty the
+  risk level speaks of): the empirical counterpart of the risk level eps.
 """
 
 from __future__ import annotations
@@ -17,7 +31,15 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-__all__ = ["Z95", "wilson_interval", "summarize", "SUMMARY_COLUMNS", "PAPER_TABLE", "paper_frame"]
+__all__ = [
+    "Z95",
+    "wilson_interval",
+    "summarize",
+    "SUMMARY_COLUMNS",
+    "MARGIN_COLUMNS",
+    "PAPER_TABLE",
+    "paper_frame",
+]
 
 Z95 = 1.959963984540054
 """The two-sided 95% standard-normal quantile."""
@@ -38,8 +60,24 @@ SUMMARY_COLUMNS = (
     "max_decel_mps2",
     "max_lateral_m",
     "progress_m",
+    "margin_violation_rate",
+    "mv_ci_low",
+    "mv_ci_high",
+    "min_distance_p01_m",
+    "min_distance_p05_m",
+    "true_cbc_violation_rate",
 )
 """Columns of :func:`summarize`; the first nine are the contract of ``wbjax reproduce``."""
+
+MARGIN_COLUMNS = (
+    "margin_violation_rate",
+    "mv_ci_low",
+    "mv_ci_high",
+    "min_distance_p01_m",
+    "min_distance_p05_m",
+    "true_cbc_violation_rate",
+)
+"""The discriminating figures (module docstring); NaN for per-run files written before them."""
 
 PAPER_TABLE: dict[tuple[int, str], tuple[float, float]] = {
     (1, "CBF"): (1.00, 6.15),
@@ -78,7 +116,8 @@ def _cell(runs: pd.DataFrame) -> dict[str, float]:
     ok = runs["success"].to_numpy(bool)
     s = int(ok.sum())
     lo, hi = wilson_interval(s, n)
-    d_ok = runs["min_distance"].to_numpy(float)[ok]
+    d_all = runs["min_distance"].to_numpy(float)
+    d_ok = d_all[ok]
     return {
         "runs": n,
         "success_rate": s / n,
@@ -93,7 +132,25 @@ def _cell(runs: pd.DataFrame) -> dict[str, float]:
         "max_decel_mps2": float(runs["max_decel"].mean()),
         "max_lateral_m": float(runs["max_lateral"].mean()),
         "progress_m": float(runs["progress"].mean()),
+        **_margin_figures(runs, d_all),
     }
+
+
+def _margin_figures(runs: pd.DataFrame, d_all: np.ndarray) -> dict[str, float]:
+    """The discriminating figures of a cell (module docstring)."""
+    out = dict.fromkeys(MARGIN_COLUMNS, math.nan)
+    n = len(runs)
+    out["min_distance_p01_m"] = float(np.quantile(d_all, 0.01))
+    out["min_distance_p05_m"] = float(np.quantile(d_all, 0.05))
+    if "margin_violation" in runs:
+        v = int(runs["margin_violation"].to_numpy(bool).sum())
+        lo, hi = wilson_interval(v, n)
+        out.update(margin_violation_rate=v / n, mv_ci_low=lo, mv_ci_high=hi)
+    if "true_cbc_violations" in runs:
+        active = int(runs["active_steps"].sum())
+        bad = int(runs["true_cbc_violations"].sum())
+        out["true_cbc_violation_rate"] = bad / active if active else math.nan
+    return out
 
 
 def summarize(runs: pd.DataFrame, by: Sequence[str] = ("scenario", "method")) -> pd.DataFrame:
@@ -101,7 +158,9 @@ def summarize(runs: pd.DataFrame, by: Sequence[str] = ("scenario", "method")) ->
 
     ``infeasible_steps`` is the mean number of infeasible filter steps per run and
     ``infeasible_runs`` the fraction of runs with at least one; the ``*_m``/``*_mps2`` figures
-    other than MDP are means over all runs. Groups keep their first-appearance order.
+    other than MDP and the quantiles are means over all runs; the margin figures are in the
+    module docstring (NaN where ``runs`` lacks ``margin_violation`` or ``true_cbc_violations``,
+    files written before them). Groups keep their first-appearance order.
 
     Raises:
         ValueError: if a needed column is missing or ``runs`` is empty.

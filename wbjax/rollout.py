@@ -2,11 +2,19 @@
 
 Per control step k (time ``t_k = k dt``), from the true AV state and obstacle position:
 
-1. **sensors**: GPS and the three obstacle readings from the run's noise for step k; an obstacle
-   sensor is present unless it dropped out or the obstacle is beyond ``detect_range``;
-2. **fusion** of the present readings (the method's rule: W2 barycenter, plain mean, ...);
-3. **tracker**: a constant-velocity Kalman filter on the fused position gives the obstacle
-   velocity for ``Lf h`` (the same filter, with the same settings, for every method);
+1. **sensors** (``wbjax.sensors.sense``, state in the carry): the GPS reading (its error a
+   Gauss-Markov process, i.i.d. with ``gps_tau = 0``) and each obstacle sensor's newest arrived
+   reading with its generation stamp (rates and latencies; LiDAR and camera optionally in the
+   car's frame), from the run's noise; a reading is delivered unless it was lost (dropout) or
+   the obstacle was beyond ``detect_range`` when it was made;
+2. **fusion** of the present readings (the method's rule: W2 barycenter, plain mean, ...); with
+   latency compensation (``Method.compensate``, ``WB-CVaR-CBF-lc``) each reading is first moved
+   to now by its age with the tracked velocity and its covariance inflated
+   (``wbjax.tracker.compensate``); without it (the paper's methods) a reading is fused as if
+   made now, whatever its age;
+3. **tracker** (``wbjax.tracker``): a constant-velocity Kalman filter on the fused barycenter
+   gives the obstacle velocity for ``Lf h`` (the same filter, with the same settings, for every
+   method);
 4. **MPC**: every ``replan_every`` steps (10 Hz), ``solve_mpc`` from the true state (heading and
    speed are odometry; the MPC does not see the obstacle) warm-started from its shifted plan
    with feedback (``mpc.shift_policy``); ``u_nom`` is the plan's current input;
@@ -19,7 +27,9 @@ Per control step k (time ``t_k = k dt``), from the true AV state and obstacle po
    constraint (``wbjax.gauss_cbf``: no samples). Until the obstacle has been seen the
    filter has nothing to act on and passes ``u_nom``. An infeasible QP returns its
    least-violation action, flagged;
-6. **plant**: ``bicycle_step`` with ``u_safe``.
+6. **plant**: ``bicycle_step`` with ``u_safe``;
+7. **metrics**: the true distance, and at active steps the barrier condition at the true
+   positions and obstacle velocity (``RunMetrics.true_cbc_violations``).
 
 **Dropout: fixed weights or adaptive.** An obstacle sensor in range may drop out at a step
 (``SensorSuite.dropout``). Every method but ``WB-CVaR-CBF-adaptive`` is a *fixed-weight* fuser
@@ -51,7 +61,7 @@ from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
 from wbjax import fusion as fusion_lib
-from wbjax._small import inv2, mm, mv
+from wbjax import tracker as tracker_lib
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
@@ -68,7 +78,7 @@ from wbjax.mpc import (
     zero_solution,
 )
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
-from wbjax.sensors import Noise, readings_from_noise
+from wbjax.sensors import Noise, SensorState, noise_from_normals, sense, sensing_init
 
 Array = jax.Array
 
@@ -78,6 +88,7 @@ __all__ = [
     "METHODS",
     "PAPER_METHODS",
     "ADAPTIVE_METHODS",
+    "COMPENSATED_METHODS",
     "PAPER_WEIGHTS",
     "Method",
     "method",
@@ -110,16 +121,21 @@ METHODS: dict[str, tuple[str, str]] = {
     "CI-CVaR-CBF": ("ci", "cvar"),
     "WB-Gauss-CBF": ("wb", "gauss"),
     "WB-CVaR-CBF-adaptive": ("wb", "cvar"),
+    "WB-CVaR-CBF-lc": ("wb", "cvar"),
 }
 """Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row); the last
-four go beyond the paper: product (Bayesian) fusion, covariance intersection, the Gaussian CVaR in
-closed form, and weights renormalised over the fresh readings under dropout
-(:data:`ADAPTIVE_METHODS`)."""
+five go beyond the paper: product (Bayesian) fusion, covariance intersection, the Gaussian CVaR in
+closed form, weights renormalised over the fresh readings under dropout
+(:data:`ADAPTIVE_METHODS`), and the proposed method with latency compensation
+(:data:`COMPENSATED_METHODS`)."""
 
 PAPER_METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
 
 ADAPTIVE_METHODS = ("WB-CVaR-CBF-adaptive",)
 """Methods that renormalise over the fresh readings under dropout; the others hold (module doc)."""
+
+COMPENSATED_METHODS = ("WB-CVaR-CBF-lc",)
+"""Methods with latency compensation on by default (``Method.compensate``, module doc)."""
 
 PAPER_WEIGHTS = (0.4, 0.4, 0.2)
 """The paper's sensor weights (lidar, camera, v2x)."""
@@ -134,6 +150,8 @@ class Method(NamedTuple):
         weights: (3,) sensor weights (lidar, camera, v2x), renormalised over the fused sensors.
         eps: CVaR risk level in (0, 1) (used by the ``cvar`` and ``gauss`` filters).
         hold: bool; True: fixed weights, a dropped-out sensor's last reading is held (module doc).
+        compensate: bool; True: each reading is predicted to now by its age with the tracked
+            velocity, its covariance inflated, before fusion (latency compensation, module doc).
     """
 
     fusion: Array
@@ -141,6 +159,7 @@ class Method(NamedTuple):
     weights: Array
     eps: Array
     hold: Array
+    compensate: Array
 
 
 def method(
@@ -148,8 +167,17 @@ def method(
     weights: ArrayLike = PAPER_WEIGHTS,
     eps: ArrayLike = 0.05,
     dtype: DTypeLike = jnp.float32,
+    latency_compensation: bool | None = None,
 ) -> Method:
     """The :class:`Method` of a :data:`METHODS` name.
+
+    Args:
+        name: a :data:`METHODS` name.
+        weights: sensor weights (lidar, camera, v2x), positive (renormalised).
+        eps: CVaR risk level in (0, 1).
+        dtype: float dtype of the weights and eps.
+        latency_compensation: predict readings to now before fusion; default: on for
+            :data:`COMPENSATED_METHODS`, off for the others (the paper's methods).
 
     Raises:
         ValueError: on an unknown name, bad weights or eps outside (0, 1).
@@ -169,6 +197,10 @@ def method(
         weights=jnp.asarray(w / w.sum(), dtype),
         eps=jnp.asarray(e, dtype),
         hold=jnp.asarray(name not in ADAPTIVE_METHODS),
+        compensate=jnp.asarray(
+            name in COMPENSATED_METHODS if latency_compensation is None else latency_compensation,
+            bool,
+        ),
     )
 
 
@@ -246,11 +278,7 @@ def step_noise(
     n_av, n_obs = samples
     z = jax.random.normal(jax.random.fold_in(key, step), (11 + 2 * (n_av + n_obs),), dtype)
     return StepNoise(
-        sensors=Noise(
-            gps=z[0:2],
-            obstacle=z[2:8].reshape(3, 2),
-            dropout_u=jax.scipy.special.ndtr(z[8:11]),
-        ),
+        sensors=noise_from_normals(z[0:11]),
         av=z[11 : 11 + 2 * n_av].reshape(n_av, 2),
         obstacle=z[11 + 2 * n_av :].reshape(n_obs, 2),
     )
@@ -276,6 +304,10 @@ class RunMetrics(NamedTuple):
         max_lateral: the largest |cross-track error| from the lane, m.
         progress: distance made good along the lane by the end of the run, m.
         final_speed: speed at the end of the run, m/s.
+        margin_violation: ``min_distance < D``, the barrier margin (5.8 m).
+        true_cbc_violations: active steps at which the filter's barrier condition (its row,
+            ``tan delta`` linearised at ``u_nom``'s steering) evaluated at the true AV and
+            obstacle positions and the true obstacle velocity, ``CBC(u_safe)``, is negative.
     """
 
     min_distance: Array
@@ -288,6 +320,8 @@ class RunMetrics(NamedTuple):
     max_lateral: Array
     progress: Array
     final_speed: Array
+    margin_violation: Array
+    true_cbc_violations: Array
 
 
 class Trajectory(NamedTuple):
@@ -305,55 +339,8 @@ class Trajectory(NamedTuple):
     filtered: Array  # (T,) bool: the filter ran
     feasible: Array  # (T,) bool
     distance: Array  # (T,) true centre distance
-
-
-class _Tracker(NamedTuple):
-    """Constant-velocity Kalman filter on the fused position: state (p, v), covariance blocks."""
-
-    p: Array  # (2,)
-    v: Array  # (2,)
-    Ppp: Array  # (2, 2)
-    Ppv: Array  # (2, 2)
-    Pvv: Array  # (2, 2)
-    ready: Array  # bool: initialised at a first detection
-
-
-def _tracker_init(dtype) -> _Tracker:
-    z, Z = jnp.zeros((2,), dtype), jnp.zeros((2, 2), dtype)
-    return _Tracker(z, z, Z, Z, Z, jnp.asarray(False))
-
-
-def _tracker_step(
-    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: Controller
-) -> _Tracker:
-    """Predict over dt (white-noise acceleration), then update with ``z ~ N(p, R)`` if seen.
-
-    ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) I``; the first detection initialises
-    ``p = z, v = 0, P = diag(R, init_speed_std^2 I)``.
-    """
-    dtype = z.dtype
-    eye = jnp.eye(2, dtype=dtype)
-    q = jnp.asarray(controller.accel_std, dtype) ** 2
-    Ppp = tr.Ppp + dt * (tr.Ppv + tr.Ppv.T) + dt**2 * tr.Pvv + q * dt**3 / 3 * eye
-    Ppv = tr.Ppv + dt * tr.Pvv + q * dt**2 / 2 * eye
-    Pvv = tr.Pvv + q * dt * eye
-    p = tr.p + dt * tr.v
-    S_inv = inv2(Ppp + R)
-    Kp, Kv = mm(Ppp, S_inv), mm(Ppv.T, S_inv)
-    nu = z - p
-    upd = _Tracker(
-        p=p + mv(Kp, nu),
-        v=tr.v + mv(Kv, nu),
-        Ppp=Ppp - mm(Kp, Ppp),
-        Ppv=Ppv - mm(Kp, Ppv),
-        Pvv=Pvv - mm(Kv, Ppv),
-        ready=jnp.asarray(True),
-    )
-    pred = _Tracker(p, tr.v, Ppp, Ppv, Pvv, tr.ready)
-    v0 = jnp.asarray(controller.init_speed_std, dtype) ** 2 * eye
-    first = _Tracker(z, jnp.zeros_like(z), R, jnp.zeros_like(R), v0, jnp.asarray(True))
-    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(a, x, y), *b)  # noqa: E731
-    return pick(seen & tr.ready, (upd, pick(seen, (first, pred))))
+    age: Array  # (T, 3) age of each sensor's reading fused at the step (t_k - its stamp), s
+    true_cbc: Array  # (T,) the barrier condition at the true positions, CBC(u_safe) (RunMetrics)
 
 
 def _fusion_rule(name: str, iters: int) -> Callable:
@@ -375,8 +362,10 @@ class _Carry(NamedTuple):
     state: VehicleState
     plan: MPCSolution  # the MPC's current plan (inputs, predicted states, feedback gains)
     u_prev: Array  # (2,) the input applied at the previous step
-    tracker: _Tracker
+    tracker: tracker_lib.Tracker
+    sensing: SensorState  # the sensor processes' state (GPS error, history)
     held: Array  # (3, 2) each obstacle sensor's last delivered reading
+    held_time: Array  # (3,) its generation time, s
     has_reading: Array  # (3,) bool: delivered at least once
     min_distance: Array
     t_min: Array
@@ -385,6 +374,7 @@ class _Carry(NamedTuple):
     infeasible_steps: Array
     max_decel: Array
     max_lateral: Array
+    true_cbc_violations: Array
 
 
 def _cross_track(state: VehicleState, reference, plan_index: Array) -> Array:
@@ -458,20 +448,34 @@ def simulate(
         obstacle = scenario.obstacle[k]
         distance = jnp.linalg.norm(pos - obstacle)
         noise = step_noise(key, k, config.samples, dtype)
+        t = k.astype(dtype) * timing.dt
 
-        readings = readings_from_noise(noise.sensors, suite, pos, obstacle)
+        readings, sensing = sense(
+            carry.sensing, suite, key, k, noise.sensors, pos, distance, scenario.obstacle,
+            scenario.detect_range, timing.dt,
+        )  # fmt: skip
         in_range = distance <= scenario.detect_range
-        delivered = readings.present & in_range
+        delivered = readings.delivered
         held = jnp.where(delivered[:, None], readings.obstacle, carry.held)
+        held_time = jnp.where(delivered, readings.stamp, carry.held_time)
         has_reading = carry.has_reading | delivered
         # fixed weights hold a dropped-out sensor's last reading; adaptive fuses the fresh ones
         present = jnp.where(method.hold, in_range & has_reading, delivered)
         observed = jnp.where(method.hold, held, readings.obstacle)
-        args = (observed, readings.obstacle_cov, method.weights, present)
+        age = t - jnp.where(method.hold, held_time, readings.stamp)
+        pred = tracker_lib.predict(carry.tracker, timing.dt, controller.accel_std)
+        # latency compensation: each reading moved to now by its age with the tracked velocity
+        v_prior, Pvv_prior = tracker_lib.prior(pred, controller.init_speed_std)
+        moved, inflated = tracker_lib.compensate(
+            observed, readings.cov, age, v_prior, Pvv_prior, controller.accel_std
+        )
+        observed = jnp.where(method.compensate, moved, observed)
+        covs = jnp.where(method.compensate, inflated, readings.cov)
+        args = (observed, covs, method.weights, present)
         # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
         wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
         fused = _fuse(method.fusion, wb, *args)
-        tracker = _tracker_step(carry.tracker, wb.mean, wb.cov, wb.valid, timing.dt, controller)
+        tracker = tracker_lib.update(pred, wb.mean, wb.cov, wb.valid, controller.init_speed_std)
 
         plan_index = k // timing.replan_every
         replan = k % timing.replan_every == 0
@@ -488,6 +492,13 @@ def simulate(
         naive = ~feasible & jnp.asarray(controller.nominal_fallback, bool)
         u_safe = jnp.where(on & ~naive, u_filt, u_nom)
         active = on & (jnp.max(jnp.abs(u_safe - u_nom)) > 1e-3)
+        # the filter's barrier condition (tan delta linearised at u_nom's steering, as the filter
+        # has it) at the true positions and obstacle velocity, at u_safe
+        a_true, b_true = barrier_row(
+            pos, s.psi, s.v, obstacle, scenario.obstacle_velocity[k], scenario.barrier,
+            params.wheelbase, u_nom[1],
+        )  # fmt: skip
+        true_cbc = a_true @ u_safe + b_true
 
         s_next = bicycle_step(s, u_safe, timing.dt, params, cfg_mpc.substeps)
         t = k.astype(dtype) * timing.dt
@@ -497,7 +508,9 @@ def simulate(
             plan=plan,
             u_prev=u_safe,
             tracker=tracker,
+            sensing=sensing,
             held=held,
+            held_time=held_time,
             has_reading=has_reading,
             min_distance=jnp.where(closer, distance, carry.min_distance),
             t_min=jnp.where(closer, t, carry.t_min),
@@ -508,6 +521,7 @@ def simulate(
             max_lateral=jnp.maximum(
                 carry.max_lateral, jnp.abs(_cross_track(s, scenario.reference, plan_index))
             ),
+            true_cbc_violations=carry.true_cbc_violations + (active & (true_cbc < 0)),
         )
         record = None
         if config.record:
@@ -524,6 +538,8 @@ def simulate(
                 filtered=on,
                 feasible=feasible,
                 distance=distance,
+                age=jnp.where(present, age, 0.0),
+                true_cbc=true_cbc,
             )
         return new, record
 
@@ -537,8 +553,10 @@ def simulate(
         state=start,
         plan=plan0,
         u_prev=u0,
-        tracker=_tracker_init(dtype),
+        tracker=tracker_lib.init(dtype),
+        sensing=sensing_init(timing.n_steps, dtype),
         held=jnp.zeros((3, 2), dtype),
+        held_time=jnp.zeros((3,), dtype),
         has_reading=jnp.zeros((3,), bool),
         min_distance=jnp.asarray(jnp.inf, dtype),
         t_min=jnp.zeros((), dtype),
@@ -547,6 +565,7 @@ def simulate(
         infeasible_steps=zero_i,
         max_decel=jnp.zeros((), dtype),
         max_lateral=jnp.zeros((), dtype),
+        true_cbc_violations=zero_i,
     )
     steps = jnp.arange(timing.n_steps)
     last, records = lax.scan(step, carry0, steps)
@@ -570,6 +589,8 @@ def simulate(
         max_lateral=last.max_lateral,
         progress=progress,
         final_speed=end.v,
+        margin_violation=min_distance < scenario.barrier.clearance,
+        true_cbc_violations=last.true_cbc_violations,
     )
     return (metrics, records) if config.record else metrics
 

@@ -20,13 +20,29 @@ n_steps)[t]``, so that::
 
 The same key gives the same draws on every path (one step or a whole run, jit or not, vmapped or
 not); runs that share a key share their noise (common random numbers across methods).
+
+**Sensor processes** (the closed loop's world, :func:`sense`): the GPS error as a stationary
+first-order Gauss-Markov process (std ``sigma_gps``, correlation time ``gps_tau``), each obstacle
+sensor with an update rate and a latency (a reading made every period from the obstacle's true
+position then, available ``latency`` later and stamped with its generation time), and LiDAR and
+camera optionally in the car's frame (their absolute reading carries the GPS error). The
+equations, and the numpy twin that the SIL world and the IPOPT reference use, are in
+:mod:`wbjax.rt.sensors` (tested equal on the same draws). ``gps_tau = 0``, ``rate = inf`` (one
+reading per control step), ``latency = 0`` and the absolute frame are the paper's model, and
+:func:`sense` then gives the readings of ``readings_from_noise`` bit for bit. The state the
+processes need (:class:`SensorState`) lives in the rollout's carry; every setting is a traced leaf
+of :class:`SensorSuite`.
 """
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jax.typing import ArrayLike, DTypeLike
+
+from wbjax.rt.sensors import TIME_TOL, SensingSpec
 
 Array = jax.Array
 
@@ -54,12 +70,21 @@ class SensorSuite(NamedTuple):
     Attributes:
         gps: SensorModel with bias (2,), std (2,).
         obstacle: SensorModel with bias (3, 2), std (3, 2), rows in ``OBSTACLE_SENSORS`` order.
-        dropout: (3,) probability that each obstacle sensor is missing at a step.
+        dropout: (3,) probability that each obstacle sensor's reading is lost.
+        gps_tau: () correlation time of the GPS error, s (0: i.i.d. per step).
+        rate: (3,) obstacle sensors' update rates, Hz (inf: one reading per control step).
+        latency: (3,) their latencies, s.
+        relative: (3,) bool: the sensor measures in the car's frame (its absolute reading
+            carries the GPS error); LiDAR and camera with ``relative_frame``, never V2X.
     """
 
     gps: SensorModel
     obstacle: SensorModel
     dropout: Array
+    gps_tau: Array
+    rate: Array
+    latency: Array
+    relative: Array
 
 
 class Readings(NamedTuple):
@@ -118,6 +143,11 @@ def make_suite(
     v2x: tuple[ArrayLike, ArrayLike] = (0.0, 1.0),
     dropout: ArrayLike = 0.0,
     dtype: DTypeLike | None = None,
+    *,
+    gps_tau: ArrayLike = 0.0,
+    rate: ArrayLike = math.inf,
+    latency: ArrayLike = 0.0,
+    relative_frame: ArrayLike = False,
 ) -> SensorSuite:
     """Builds a suite from scalars (or (2,) per-axis values); traceable, so sweeps can vmap it.
 
@@ -127,11 +157,15 @@ def make_suite(
         lidar: (mu, sigma) of the lidar, each scalar or (2,).
         camera: (mu, sigma) of the camera.
         v2x: (mu, sigma) of the V2X link.
-        dropout: probability each obstacle sensor is missing, scalar or (3,).
+        dropout: probability each obstacle sensor's reading is lost, scalar or (3,).
         dtype: float dtype; default float32 unless an input is a float64 array.
+        gps_tau: GPS error correlation time, s (0: i.i.d., the paper's model).
+        rate: obstacle sensors' rates, Hz, scalar or (3,) (inf: one reading per control step).
+        latency: their latencies, s, scalar or (3,).
+        relative_frame: LiDAR and camera measure in the car's frame.
 
     Returns:
-        The SensorSuite (defaults: the paper's scenario 1).
+        The SensorSuite (defaults: the paper's scenario 1, synchronous i.i.d. readings).
     """
     if dtype is None:
         dtype = _infer_dtype(sigma_gps, mu_gps, lidar, camera, v2x, dropout)
@@ -142,7 +176,29 @@ def make_suite(
         std=jnp.stack([_axes2(sigma, dtype) for _, sigma in sensors]),
     )
     drop = jnp.broadcast_to(jnp.asarray(dropout, dtype=dtype), (N_OBSTACLE_SENSORS,))
-    return SensorSuite(gps=gps, obstacle=obstacle, dropout=drop)
+    rel = jnp.asarray(relative_frame, bool)
+    return SensorSuite(
+        gps=gps,
+        obstacle=obstacle,
+        dropout=drop,
+        gps_tau=jnp.asarray(gps_tau, dtype),
+        rate=jnp.broadcast_to(jnp.asarray(rate, dtype), (N_OBSTACLE_SENSORS,)),
+        latency=jnp.broadcast_to(jnp.asarray(latency, dtype), (N_OBSTACLE_SENSORS,)),
+        relative=jnp.stack([rel, rel, jnp.asarray(False)]),
+    )
+
+
+def with_sensing(suite: SensorSuite, spec: SensingSpec) -> SensorSuite:
+    """``suite`` with the processes of ``spec`` (``wbjax.rt.sensors.SensingSpec``): GPS
+    correlation time, rates, latencies and frame; the noise levels are kept."""
+    dtype = suite.obstacle.std.dtype
+    rel = spec.relative()
+    return suite._replace(
+        gps_tau=jnp.asarray(spec.gps_tau, dtype),
+        rate=jnp.asarray(spec.rates, dtype),
+        latency=jnp.asarray(spec.latencies, dtype),
+        relative=jnp.asarray(rel, bool),
+    )
 
 
 PRESETS: dict[int, str] = {
@@ -247,3 +303,153 @@ def sample_readings(
     """
     noise = draw_noise(key, dtype=jnp.asarray(suite.obstacle.std).dtype)
     return readings_from_noise(noise, suite, av_position, obstacle_position)
+
+
+# ----------------------------------------------------------------------------- processes
+
+N_SENSOR_NORMALS = 11
+"""Standard normals of one step's (or one reading index's) sensor draws: GPS (2), obstacle
+sensors (3 x 2), dropout (3, as ``Phi(z)``); the first 11 of ``rollout.step_noise``'s."""
+
+
+def noise_from_normals(z: Array) -> Noise:
+    """The :class:`Noise` of 11 standard normals: ``gps = z[0:2]``, ``obstacle = z[2:8]``
+    as (3, 2), ``dropout_u = Phi(z[8:11])``."""
+    return Noise(
+        gps=z[0:2],
+        obstacle=z[2:8].reshape(N_OBSTACLE_SENSORS, 2),
+        dropout_u=jax.scipy.special.ndtr(z[8:11]),
+    )
+
+
+def reading_noise(key: Array, n: ArrayLike, dtype: DTypeLike) -> Noise:
+    """The sensor draws of index ``n`` of the run with key ``key``: ``noise_from_normals`` of
+    ``normal(fold_in(key, n), (11,))``, the same numbers as ``rollout.step_noise(key, n)``'s
+    sensor part (JAX's partitionable threefry gives a draw's prefix the same bits; tested)."""
+    z = jax.random.normal(jax.random.fold_in(key, n), (N_SENSOR_NORMALS,), dtype)
+    return noise_from_normals(z)
+
+
+class SensorState(NamedTuple):
+    """What the sensor processes carry from step to step.
+
+    Attributes:
+        gps_error: (2,) the GPS error ``e_{k-1}`` of the previous step.
+        history: (T, 3) per control step j: the GPS error ``e_j`` (2) and the true AV-obstacle
+            distance (the frame and the detection range of a reading made at ``t_j``).
+    """
+
+    gps_error: Array
+    history: Array
+
+
+class Sensed(NamedTuple):
+    """The readings of one control step.
+
+    Attributes:
+        gps: (2,) the GPS reading.
+        obstacle: (3, 2) each obstacle sensor's newest arrived reading (finite where not
+            delivered).
+        stamp: (3,) its generation time, s.
+        delivered: (3,) bool: it has arrived, was not lost, and was made within range.
+        cov: (3, 2, 2) the nominal covariances ``diag(std^2)`` the sensors report.
+    """
+
+    gps: Array
+    obstacle: Array
+    stamp: Array
+    delivered: Array
+    cov: Array
+
+
+def sensing_init(n_steps: int, dtype: DTypeLike) -> SensorState:
+    """The state before step 0 (``n_steps``: the run's length, static)."""
+    return SensorState(jnp.zeros((2,), dtype), jnp.zeros((n_steps, 3), dtype))
+
+
+def _periods(rate: Array, dt: float) -> Array:
+    inf = jnp.isinf(rate)
+    return jnp.where(inf, jnp.asarray(dt, rate.dtype), 1.0 / jnp.where(inf, 1.0, rate))
+
+
+def _grid(t: Array, dt: float) -> tuple[Array, Array]:
+    """``(i, frac)`` with ``t = (i + frac) dt``; within ``TIME_TOL`` of the grid: ``frac = 0``."""
+    x = t / dt
+    r = jnp.round(x)
+    on = jnp.abs(x - r) < TIME_TOL
+    i = jnp.where(on, r, jnp.floor(x))
+    return i.astype(jnp.int32), jnp.where(on, 0.0, x - i)
+
+
+def sense(
+    state: SensorState,
+    suite: SensorSuite,
+    key: Array,
+    k: Array,
+    step: Noise,
+    av_position: Array,
+    distance: Array,
+    track: Array,
+    detect_range: Array,
+    dt: float,
+) -> tuple[Sensed, SensorState]:
+    """One control step of the sensor processes (``wbjax.rt.sensors`` has the equations).
+
+    Args:
+        state: the processes' state after step k - 1 (:func:`sensing_init` before step 0).
+        suite: the sensors and their processes.
+        key: the run's key (readings of another index than k draw :func:`reading_noise`).
+        k: the step (traced int), time ``t_k = k dt``.
+        step: step k's sensor draws (``rollout.step_noise(key, k).sensors``).
+        av_position: (2,) the true AV position at ``t_k``.
+        distance: the true AV-obstacle distance at ``t_k``.
+        track: (T + 1, 2) the obstacle's true position at the control steps.
+        detect_range: readings are made only within this distance, m.
+        dt: the control period, s (static).
+
+    Returns:
+        (:class:`Sensed`, the new state).
+    """
+    dtype = track.dtype
+    t = k.astype(dtype) * dt
+    # GPS: e_k = phi e_{k-1} + sigma sqrt(1 - phi^2) z_k (e_0 = sigma z_0, stationary); the sum
+    # keeps the order of truth + bias + sigma z so that tau = 0 (phi = 0, exact zeros) gives
+    # today's readings bit for bit
+    tau = suite.gps_tau
+    phi = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0).astype(dtype)
+    phi = jnp.where(k == 0, jnp.zeros((), dtype), phi)
+    c = suite.gps.std * jnp.sqrt(1.0 - phi * phi)
+    carried = phi * state.gps_error
+    e = carried + c * step.gps
+    gps = av_position + suite.gps.bias + carried + c * step.gps
+    history = lax.dynamic_update_index_in_dim(
+        state.history, jnp.concatenate([e, distance[None]]).astype(dtype), k, 0
+    )
+
+    # the newest arrived reading per obstacle sensor: n = floor((t - latency) / P)
+    P = _periods(suite.rate, dt)
+    n = jnp.floor((t - suite.latency) / P + TIME_TOL).astype(jnp.int32)
+    stamp = n.astype(dtype) * P
+    arrived = n >= 0
+
+    def own_draws(_):
+        noise = jax.vmap(lambda m: reading_noise(key, m, dtype))(jnp.maximum(n, 0))
+        s = jnp.arange(N_OBSTACLE_SENSORS)
+        return noise.obstacle[s, s], noise.dropout_u[s, s]
+
+    # n does not depend on the run (k and the suite are unbatched): a real branch under vmap
+    z_obs, u = lax.cond(jnp.all(n == k), lambda _: (step.obstacle, step.dropout_u), own_draws, None)
+
+    i, frac = _grid(jnp.maximum(stamp, 0.0), dt)
+    i = jnp.clip(i, 0, track.shape[0] - 2)
+    truth = track[i] + frac[:, None] * (track[i + 1] - track[i])
+    j = jnp.clip(_grid(jnp.maximum(stamp, 0.0), dt)[0], 0, k)
+    at_gen = history[j]  # (3, 3): the GPS error and the distance when each reading was made
+    frame = jnp.where(suite.relative[:, None], at_gen[:, :2], 0.0)
+    obstacle = truth + suite.obstacle.bias + frame + suite.obstacle.std * z_obs
+    delivered = arrived & (u >= suite.dropout) & (at_gen[:, 2] <= detect_range)
+    sensed = Sensed(
+        gps=gps, obstacle=obstacle, stamp=stamp, delivered=delivered,
+        cov=nominal_cov(suite.obstacle),
+    )  # fmt: skip
+    return sensed, SensorState(e, history)

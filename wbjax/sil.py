@@ -8,8 +8,13 @@ For each run r of scenario K (keys ``rollout.run_keys(seed, runs)``):
 2. **The simulator** (:class:`World`, numpy) plays the world and the vehicle: the true motion
    (``rt.dynamics.bicycle_step``, the plant of the JAX loop), the obstacle's track of the
    scenario, and at each control step k the sensor readings built from **the same draws** as the
-   JAX run (``truth + bias + std z``; a sensor is present when its dropout uniform allows and the
-   obstacle is within ``detect_range``), GNSS fixes and odometry (speed, heading, steering).
+   JAX run by the sensor processes' numpy twin (``wbjax.rt.sensors.SensorWorld``: the
+   Gauss-Markov GPS error, rates, latencies, frame; with the default sensing ``truth + bias +
+   std z`` at every step), GNSS fixes and odometry (speed, heading, steering). A detection is
+   sent at the step its reading arrives (each step with the default sensing), stamped with its
+   generation time; over CAN the loop stamps on receipt, so the vehicle is told each sensor's
+   latency (``ControllerConfig.sensor_latency``) and keeps a reading fresh for a period plus its
+   latency (``max_age``).
 3. **The vehicle loop** (``rt.loop.VehicleLoop`` with its ``rt.controller.Controller``, built
    from a ``vehicle.toml`` written to ``DIR/sil_vehicle.toml``) gets those as CAN frames of the
    shipped ``wbjax`` DBC (positions at 1 cm resolution, speed at 1 cm/s, heading at 1e-4 rad), and
@@ -91,6 +96,7 @@ class ScenarioArrays(NamedTuple):
     """A scenario as numpy (float64): what the simulator needs."""
 
     k: int
+    sensing: object  # wbjax.rt.sensors.SensingSpec
     start: np.ndarray  # (4,)
     obstacle: np.ndarray  # (T + 1, 2)
     gps_bias: np.ndarray  # (2,)
@@ -110,7 +116,9 @@ class JaxReference(NamedTuple):
     """The JAX rollout of ``runs`` runs, as numpy: metrics, trajectories and the noise.
 
     ``noise_gps`` (R, T, 2), ``noise_obstacle`` (R, T, 3, 2), ``noise_dropout_u`` (R, T, 3),
-    ``noise_av`` (R, T, I, 2), ``noise_obs`` (R, T, J, 2): ``step_noise(key_r, k)``.
+    ``noise_av`` (R, T, I, 2), ``noise_obs`` (R, T, J, 2): ``step_noise(key_r, k)``;
+    ``draws``: per run the sensor draws by index (``rt.sensors.SensorDraws``, indices beyond
+    the last step where a rate exceeds the control rate).
     ``traj``: ``rollout.Trajectory`` fields stacked over runs (R, T, ...).
     """
 
@@ -128,22 +136,37 @@ class JaxReference(NamedTuple):
     noise_dropout_u: np.ndarray
     noise_av: np.ndarray
     noise_obs: np.ndarray
+    draws: tuple
 
 
 def jax_reference(
-    scenario: int, runs: int, seed: int = 0, method: str = "WB-CVaR-CBF", eps: float = 0.05
+    scenario: int,
+    runs: int,
+    seed: int = 0,
+    method: str = "WB-CVaR-CBF",
+    eps: float = 0.05,
+    sensing=None,
 ) -> JaxReference:
-    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise."""
+    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise.
+
+    ``sensing``: a ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model).
+    """
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     from wbjax import rollout as R
+    from wbjax import sensors
+    from wbjax.reference.closed_loop import sensor_draws
+    from wbjax.rt.sensors import DEFAULT_SENSING, max_index
     from wbjax.scenarios import paper_scenario
 
+    sensing = DEFAULT_SENSING if sensing is None else sensing
     cfg = R.RolloutConfig(record=True)
-    sc = paper_scenario(scenario, dtype=jnp.float64)
+    sensing.check_run(cfg.timing.n_steps, cfg.timing.dt)
+    suite = sensors.with_sensing(sensors.preset(scenario, jnp.float64), sensing)
+    sc = paper_scenario(scenario, dtype=jnp.float64, suite=suite)
     m = R.method(method, eps=eps, dtype=jnp.float64)
     keys = R.run_keys(seed, runs)
     metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER)
@@ -152,8 +175,11 @@ def jax_reference(
         lambda key: jax.vmap(lambda k: R.step_noise(key, k, cfg.samples, jnp.float64))(steps)
     )(keys)
     f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    n_draws = max_index(sensing.rates, sensing.latencies, cfg.timing.n_steps, cfg.timing.dt) + 1
+    draws = tuple(sensor_draws(key, n_draws) for key in keys)
     arrays = ScenarioArrays(
         k=scenario,
+        sensing=sensing,
         start=f(jnp.stack(sc.start)),
         obstacle=f(sc.obstacle),
         gps_bias=f(sc.suite.gps.bias),
@@ -183,6 +209,7 @@ def jax_reference(
         noise_dropout_u=f(noise.sensors.dropout_u),
         noise_av=f(noise.av),
         noise_obs=f(noise.obstacle),
+        draws=draws,
     )
 
 
@@ -190,36 +217,55 @@ def jax_reference(
 
 
 class World:
-    """Run ``r`` of a :class:`JaxReference`'s scenario: readings from that run's draws."""
+    """Run ``r`` of a :class:`JaxReference`'s scenario: readings from that run's draws.
+
+    :meth:`inputs` must be called for the steps in order (the sensor processes carry state).
+    """
 
     def __init__(self, ref: JaxReference, r: int) -> None:
+        from wbjax.rt.sensors import SensorWorld
+
         self.ref, self.r = ref, r
-        self.sc = ref.scenario
+        self.sc = sc = ref.scenario
+        self.sensors = SensorWorld(
+            gps_tau=sc.sensing.gps_tau,
+            rates=sc.sensing.rates,
+            latencies=sc.sensing.latencies,
+            relative=sc.sensing.relative(),
+            gps_bias=sc.gps_bias,
+            gps_std=sc.gps_std,
+            obs_bias=sc.obs_bias,
+            obs_std=sc.obs_std,
+            dropout=sc.dropout,
+            detect_range=sc.detect_range,
+            track=sc.obstacle,
+            dt=sc.dt,
+            draws=ref.draws[r],
+        )
+        self.last = None  # the latest rt.sensors.WorldReadings
 
     def inputs(self, k: int, state, steering: float):
-        """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``."""
+        """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``: the GNSS fix,
+        odometry and a detection of each reading that arrived (stamped with its generation
+        time)."""
         from wbjax.rt.controller import StepInputs
         from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
 
-        sc, ref, r = self.sc, self.ref, self.r
+        sc = self.sc
         t = k * sc.dt
         pos = np.array([state[0], state[1]])
-        o = sc.obstacle[k]
-        gps = pos + sc.gps_bias + sc.gps_std * ref.noise_gps[r, k]
-        obs = o[None, :] + sc.obs_bias + sc.obs_std * ref.noise_obstacle[r, k]
-        seen = np.hypot(*(pos - o)) <= sc.detect_range
-        present = (ref.noise_dropout_u[r, k] >= sc.dropout) & seen
+        w = self.last = self.sensors.step(k, pos)
         dets = tuple(
             Detection(
                 name,
-                t,
-                tuple(obs[i]),
+                float(w.stamp[i]),
+                tuple(w.obstacle[i]),
                 ((sc.obs_std[i, 0] ** 2, 0.0), (0.0, sc.obs_std[i, 1] ** 2)),
             )
             for i, name in enumerate(SENSORS)
-            if present[i]
+            if w.new[i]
         )
-        fix = GnssFix(t, tuple(gps), float(sc.gps_std[0]))
+        fix = GnssFix(t, tuple(w.gps), float(sc.gps_std[0]))
         fb = VehicleFeedback(t, float(state[3]), float(steering), float(state[2]))
         return StepInputs(t, dets, fix, fb)
 
@@ -228,12 +274,27 @@ class World:
         return self.ref.noise_av[self.r, k], self.ref.noise_obs[self.r, k]
 
 
-def controller_config(ref: JaxReference, seed: int = 0):
-    """The vehicle controller's settings for the reference's scenario and method."""
+def controller_config(ref: JaxReference, seed: int = 0, *, receipt_stamps: bool = True):
+    """The vehicle controller's settings for the reference's scenario and method.
+
+    With sensor processes beyond the default, a reading stays fresh (``max_age``) for its
+    sensor's latency plus a period plus a step, and with ``receipt_stamps`` (the CAN transports
+    stamp a frame when it arrives) the controller subtracts each sensor's latency from the stamp
+    (``sensor_latency``); ``receipt_stamps=False`` for messages that carry their generation time
+    (:meth:`World.inputs` fed to a ``Controller`` directly).
+    """
     from wbjax.rt.cbf import BarrierParams
     from wbjax.rt.controller import ControllerConfig
+    from wbjax.rt.sensors import periods
 
     sc = ref.scenario
+    extra = {}
+    if not sc.sensing.is_default:
+        lat = sc.sensing.latencies
+        fresh = float(np.max(np.asarray(lat) + periods(sc.sensing.rates, sc.dt))) + sc.dt
+        extra["max_age"] = max(ControllerConfig().max_age, fresh)
+        if receipt_stamps:
+            extra["sensor_latency"] = tuple(float(x) for x in lat)
     return ControllerConfig(
         method=ref.method,
         eps=ref.eps,
@@ -242,6 +303,7 @@ def controller_config(ref: JaxReference, seed: int = 0):
         y_ref=0.0,
         barrier=BarrierParams(*sc.barrier),
         seed=seed,
+        **extra,
     )
 
 

@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from wbjax import metrics, rollout, scenarios
+from wbjax import metrics, rollout, scenarios, sensors
+from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
 
 __all__ = [
     "evaluate",
@@ -35,6 +36,7 @@ __all__ = [
     "StudySpec",
     "reproduce",
     "REPRODUCE_METHODS",
+    "study_scenario",
 ]
 
 REPRODUCE_METHODS = ("none", *rollout.PAPER_METHODS)
@@ -132,6 +134,8 @@ class StudySpec:
         nominal_fallback: keep u_nom when the filter is infeasible (instead of least violation).
         chunk_size: runs per compiled call.
         trajectories: runs recorded per scenario for the trajectory figure.
+        sensing: the sensor processes (``wbjax.rt.sensors.SensingSpec``; default the paper's
+            i.i.d. model, ``SENSING_PRESETS["realistic"]`` for ``--sensing realistic``).
     """
 
     runs: int = 1000
@@ -142,6 +146,7 @@ class StudySpec:
     nominal_fallback: bool = False
     chunk_size: int = 2048
     trajectories: int = 8
+    sensing: SensingSpec = DEFAULT_SENSING
 
     def __post_init__(self):
         if self.runs < 1:
@@ -156,6 +161,18 @@ class StudySpec:
             raise ValueError(f"detect_range must be > 0 m, got {self.detect_range}")
         if self.chunk_size < 1 or self.trajectories < 0:
             raise ValueError("chunk_size must be >= 1 and trajectories >= 0")
+        if not isinstance(self.sensing, SensingSpec):
+            raise ValueError(f"sensing must be a SensingSpec, got {self.sensing!r}")
+        timing = rollout.DEFAULT_ROLLOUT.timing
+        self.sensing.check_run(timing.n_steps, timing.dt)
+
+
+def study_scenario(k: int, spec: StudySpec) -> scenarios.Scenario:
+    """Paper scenario ``k`` with the study's detection range and sensor processes."""
+    if spec.sensing.is_default:  # the paper's suite, built as before
+        return scenarios.paper_scenario(k, detect_range=spec.detect_range)
+    suite = sensors.with_sensing(sensors.preset(k), spec.sensing)
+    return scenarios.paper_scenario(k, detect_range=spec.detect_range, suite=suite)
 
 
 def _cell_path(out: Path, k: int, name: str) -> Path:
@@ -180,7 +197,7 @@ def reproduce(
     controller = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=spec.nominal_fallback)
     frames, timings = [], {}
     for k in spec.scenarios:
-        scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
+        scen = study_scenario(k, spec)
         for name in spec.methods:
             t0 = time.perf_counter()
             runs = evaluate(
@@ -209,12 +226,16 @@ def reproduce(
         from wbjax import plots  # matplotlib only when figures are asked for
 
         for k in spec.scenarios:
-            scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
+            scen = study_scenario(k, spec)
             path = out / f"trajectories_scenario{k}.png"
             plots.trajectories(scen, k, spec, controller, path)
             figures.append(path.name)
     meta = {
-        "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},
+        "spec": {
+            **dataclasses.asdict(spec),
+            "detect_range": str(spec.detect_range),
+            "sensing": spec.sensing.to_json(),
+        },
         "seconds_per_cell": timings,
         "figures": figures,
         "jax": jax.__version__,

@@ -82,8 +82,19 @@ GRID_KEYS = (
     "detect_range",
     "cbf_gains",
     "v2x_dropout",
+    "gps_tau",
+    "rate_lidar",
+    "rate_camera",
+    "rate_v2x",
+    "latency_lidar",
+    "latency_camera",
+    "latency_v2x",
+    "relative_frame",
 )
-"""The ``[grid]`` keys, in the order the cells nest."""
+"""The ``[grid]`` keys, in the order the cells nest. The sensor-process axes (issue 14,
+``wbjax.rt.sensors``): ``gps_tau`` (s, >= 0; TOML's ``inf`` for a constant error),
+``rate_*`` (Hz, > 0; ``inf``, one reading per control step, is the default),
+``latency_*`` (s, >= 0, shorter than the run), ``relative_frame`` (true/false)."""
 
 DEFAULTS: dict[str, Any] = {
     "eps": 0.05,
@@ -93,6 +104,14 @@ DEFAULTS: dict[str, Any] = {
     "detect_range": math.inf,
     "cbf_gains": (1.0, 1.0),
     "v2x_dropout": 0.0,
+    "gps_tau": 0.0,
+    "rate_lidar": math.inf,
+    "rate_camera": math.inf,
+    "rate_v2x": math.inf,
+    "latency_lidar": 0.0,
+    "latency_camera": 0.0,
+    "latency_v2x": 0.0,
+    "relative_frame": False,
 }
 """Values of the axes a grid leaves out; the sensor axes default to the scenario's preset."""
 
@@ -118,8 +137,18 @@ PARAM_COLUMNS = (
     "alpha1",
     "alpha2",
     "v2x_dropout",
+    "gps_tau",
+    "rate_lidar",
+    "rate_camera",
+    "rate_v2x",
+    "latency_lidar",
+    "latency_camera",
+    "latency_v2x",
+    "relative_frame",
 )
 """The parameter columns of ``results.parquet`` (every cell's full parameter set)."""
+
+_SENSING_COLUMNS = PARAM_COLUMNS[-8:]
 
 # the presets' sensor values (mirrors wbjax.sensors' presets; checked against them in the tests)
 _PRESET_SENSORS = {
@@ -165,6 +194,16 @@ def _value(key: str, x):
         return _number(key, x, lo=0.0, finite=False)
     if key == "v2x_dropout":
         return _number(key, x, lo=0.0, hi=1.0, lo_open=False)
+    if key == "gps_tau":
+        return _number(key, x, lo=0.0, lo_open=False, finite=False)
+    if key.startswith("rate_"):
+        return _number(key, x, lo=0.0, finite=False)
+    if key.startswith("latency_"):
+        return _number(key, x, lo=0.0, lo_open=False)
+    if key == "relative_frame":
+        if not isinstance(x, bool):
+            raise ConfigError(f"[grid] relative_frame: expected true or false, got {x!r}")
+        return x
     if key == "weights":
         if not isinstance(x, list) or len(x) != 3 or not all(_is_number(w) for w in x):
             raise ConfigError(
@@ -290,6 +329,13 @@ def parse_config(data: dict) -> SweepSpec:
         if len(set(parsed)) < len(parsed):
             raise ConfigError(f"[grid] {key}: repeated values in {values}")
         grid.append((key, parsed))
+    n_steps = _int("sweep", "n_steps", sw.get("n_steps", 120), 2)
+    length = n_steps * _control_dt()
+    for key, values in grid:
+        if key.startswith("latency_") and max(values) >= length:
+            raise ConfigError(
+                f"[grid] {key}: {max(values)!r} s must be shorter than the run ({length:g} s)"
+            )
     return SweepSpec(
         scenarios=tuple(scen),
         methods=tuple(meth),
@@ -297,8 +343,15 @@ def parse_config(data: dict) -> SweepSpec:
         seed=seed,
         grid=tuple(grid),
         chunk_size=_int("sweep", "chunk_size", sw.get("chunk_size", 2048), 1),
-        n_steps=_int("sweep", "n_steps", sw.get("n_steps", 120), 2),
+        n_steps=n_steps,
     )
+
+
+def _control_dt() -> float:
+    """The control period of the sweep's runs (``scenarios.Timing().dt``), s."""
+    from wbjax.scenarios import Timing
+
+    return Timing().dt
 
 
 def load_config(path: str | Path) -> SweepSpec:
@@ -355,6 +408,7 @@ def cells(spec: SweepSpec) -> list[dict]:
                     "alpha1": a1,
                     "alpha2": a2,
                     "v2x_dropout": p["v2x_dropout"],
+                    **{c: p[c] for c in _SENSING_COLUMNS},
                 }
             )
     return out
@@ -388,6 +442,10 @@ def build_cell(cell: dict, n_steps: int = 120):
         v2x=(cell["mu_v2x"], cell["sigma_v2x"]),
         dropout=jnp.asarray([0.0, 0.0, cell["v2x_dropout"]]),
         dtype=jnp.float32,
+        gps_tau=cell.get("gps_tau", 0.0),
+        rate=jnp.asarray([cell.get(f"rate_{s}", math.inf) for s in sensors.OBSTACLE_SENSORS]),
+        latency=jnp.asarray([cell.get(f"latency_{s}", 0.0) for s in sensors.OBSTACLE_SENSORS]),
+        relative_frame=bool(cell.get("relative_frame", False)),
     )
     scen = scenarios.paper_scenario(
         k,
@@ -455,6 +513,10 @@ def _column_order(frame):
     from wbjax import metrics
 
     summary = [c for c in metrics.SUMMARY_COLUMNS if c not in PARAM_COLUMNS]
+    frame = frame.copy()
+    for c in summary:  # cells written before a summary column existed
+        if c not in frame:
+            frame[c] = math.nan
     return frame[list(PARAM_COLUMNS) + summary]
 
 
@@ -504,8 +566,8 @@ def run_sweep(
     rows = {c["cell"]: None for c in todo}
     for c in todo:
         path = _cell_file(out, c)
-        if path.exists():
-            rows[c["cell"]] = pd.read_parquet(path).iloc[0].to_dict()
+        if path.exists():  # (a cell written before a parameter column existed: its defaults)
+            rows[c["cell"]] = {**c, **pd.read_parquet(path).iloc[0].to_dict()}
     pending = [c for c in todo if rows[c["cell"]] is None]
     if resume and len(pending) < len(todo):
         log(f"resume: {len(todo) - len(pending)} of {len(todo)} cells already written")
@@ -582,6 +644,14 @@ _AXIS_LABELS = {
     "alpha2": "CBF gain alpha2 (1/s)",
     "samples_i": "AV samples I",
     "samples_j": "obstacle samples J",
+    "gps_tau": "GPS error correlation time (s)",
+    "rate_lidar": "LiDAR rate (Hz)",
+    "rate_camera": "camera rate (Hz)",
+    "rate_v2x": "V2X rate (Hz)",
+    "latency_lidar": "LiDAR latency (s)",
+    "latency_camera": "camera latency (s)",
+    "latency_v2x": "V2X latency (s)",
+    "relative_frame": "LiDAR and camera in the car's frame",
 }
 
 
@@ -610,8 +680,9 @@ def write_plots(results, out: str | Path) -> list[Path]:
     """The sweep's figures in ``out`` (PNG); returns their paths.
 
     * ``sr_mdp_vs_{axis}.png`` for each swept scalar axis (eps, noise levels, V2X bias and
-      dropout, speeds, ranges, gains): per scenario, SR with its 95% Wilson band and MDP with the
-      95% interval of its mean, one line per method and combination of the other swept axes;
+      dropout, speeds, ranges, gains, sensor processes): per scenario, SR with its 95% Wilson
+      band, MDP with the 95% interval of its mean and the margin violation rate with its Wilson
+      band, one line per method and combination of the other swept axes;
     * ``sr_simplex_scenario{k}.png`` when the weights are swept: SR (top) and MDP (bottom) over
       the weight simplex, one triangle per method (averaged over any other swept axes).
     """
@@ -630,7 +701,7 @@ def write_plots(results, out: str | Path) -> list[Path]:
     for axis in scalar_axes:
         others = [c for c in varied if c != axis]
         fig, axes = plt.subplots(
-            2, len(scen), figsize=(5.5 * len(scen), 7.5), squeeze=False, sharex=True
+            3, len(scen), figsize=(5.5 * len(scen), 10.5), squeeze=False, sharex=True
         )
         for j, k in enumerate(scen):
             sub = results[results["scenario"] == k]
@@ -647,14 +718,21 @@ def write_plots(results, out: str | Path) -> list[Path]:
                 lo, hi = _mdp_band(g)
                 axes[1, j].plot(x, g["mdp_m"], marker="o", ms=3, color=line.get_color())
                 axes[1, j].fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+                mv = 100 * g["margin_violation_rate"]
+                axes[2, j].plot(x, mv, marker="o", ms=3, color=line.get_color())
+                axes[2, j].fill_between(
+                    x, 100 * g["mv_ci_low"], 100 * g["mv_ci_high"], color=line.get_color(),
+                    alpha=0.2, lw=0,
+                )  # fmt: skip
             axes[0, j].set_title(f"scenario {k}, {int(sub['runs'].iloc[0])} runs per point")
             axes[0, j].set_ylabel("success rate (%), 95% Wilson band")
             axes[1, j].set_ylabel("MDP (m), 95% interval of the mean")
-            axes[1, j].set_xlabel(_AXIS_LABELS.get(axis, axis))
+            axes[2, j].set_ylabel("runs inside the margin D (%), 95% Wilson band")
+            axes[2, j].set_xlabel(_AXIS_LABELS.get(axis, axis))
             if axis in ("eps", "detect_range") and np.all(sub[axis] > 0):
-                axes[1, j].set_xscale("log")
-            axes[0, j].grid(alpha=0.3)
-            axes[1, j].grid(alpha=0.3)
+                axes[2, j].set_xscale("log")
+            for i in range(3):
+                axes[i, j].grid(alpha=0.3)
         axes[0, 0].legend(fontsize=7, loc="lower left")
         fig.tight_layout()
         path = out / f"sr_mdp_vs_{axis}.png"
@@ -713,7 +791,9 @@ HELP = "sweep eps, sensor weights, noise, ... over a grid of cells (one process 
 DESCRIPTION = (
     "Run a sweep described by a TOML file (sweeps/README.md): scenarios x methods x the "
     "Cartesian product of the [grid] axes (eps, weights, sigma_gps, sigma_lidar, sigma_camera, "
-    "sigma_v2x, mu_v2x, samples, vru_speed, detect_range, cbf_gains, v2x_dropout), RUNS runs per "
+    "sigma_v2x, mu_v2x, samples, vru_speed, detect_range, cbf_gains, v2x_dropout, gps_tau, "
+    "rate_lidar, rate_camera, rate_v2x, latency_lidar, latency_camera, latency_v2x, "
+    "relative_frame), RUNS runs per "
     "cell, every cell on the same noise draws (common random numbers). Writes DIR/results.parquet "
     "(one row per cell: the cell's parameters and wbjax reproduce's summary columns, rewritten as "
     "each cell finishes), DIR/cells/ (one file per finished cell), DIR/sweep.json, "

@@ -47,6 +47,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
+
 __all__ = [
     "EPS_RANGE",
     "TRAIN_OFFSET",
@@ -257,6 +259,9 @@ def objective_and_grad(config) -> Callable:
 OPTIMIZERS = ("adam", "sgd")
 """The optax optimisers ``--optimizer`` offers."""
 
+TUNE_METHODS = ("WB-CVaR-CBF", "WB-CBF", "WB-CVaR-CBF-lc")
+"""The methods ``wbjax tune`` tunes."""
+
 
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
@@ -264,7 +269,8 @@ class TuneSpec:
 
     Attributes:
         scenario: the paper's scenario 1, 2 or 3.
-        method: ``WB-CVaR-CBF`` (weights, eps and gains act) or ``WB-CBF`` (eps does not).
+        method: ``WB-CVaR-CBF`` (weights, eps and gains act), ``WB-CVaR-CBF-lc`` (the same with
+            latency compensation) or ``WB-CBF`` (eps does not act).
         init: starting sensor weights (lidar, camera, v2x), positive; normalised to sum 1.
         eps: starting risk level, inside ``EPS_RANGE``.
         gains: starting class-K gains (alpha1, alpha2), positive, 1/s.
@@ -279,6 +285,7 @@ class TuneSpec:
         detect_range: late detection: the sensors see the obstacle only within this range, m.
         dtype: ``float32`` or ``float64``.
         chunk_size: held-out runs per compiled call.
+        sensing: the sensor processes (``wbjax.rt.sensors.SensingSpec``; default: i.i.d.).
     """
 
     scenario: int = 3
@@ -297,6 +304,7 @@ class TuneSpec:
     detect_range: float = math.inf
     dtype: str = "float32"
     chunk_size: int = 500
+    sensing: SensingSpec = DEFAULT_SENSING
 
     def __post_init__(self):
         w = np.asarray(self.init, float)
@@ -316,8 +324,8 @@ class TuneSpec:
             raise ValueError(f"tune must name some of {list(GROUPS)} once each, got {self.tune}")
         if self.scenario not in (1, 2, 3):
             raise ValueError(f"scenario must be 1, 2 or 3, got {self.scenario}")
-        if self.method not in ("WB-CBF", "WB-CVaR-CBF"):
-            raise ValueError(f"method must be WB-CBF or WB-CVaR-CBF, got {self.method!r}")
+        if self.method not in TUNE_METHODS:
+            raise ValueError(f"method must be one of {list(TUNE_METHODS)}, got {self.method!r}")
         for name in ("steps", "runs_per_step", "held_out", "n_steps", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -331,6 +339,9 @@ class TuneSpec:
             raise ValueError(f"detect_range must be > 0 m, got {self.detect_range}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+        if not isinstance(self.sensing, SensingSpec):
+            raise ValueError(f"sensing must be a SensingSpec, got {self.sensing!r}")
+        self.sensing.check_run(self.n_steps, 0.05)
 
     @property
     def initial(self) -> Knobs:
@@ -351,13 +362,17 @@ def setup(spec: TuneSpec):
     """``(scenario, method, config)`` of the spec, in its dtype."""
     import jax.numpy as jnp
 
-    from wbjax import rollout, scenarios
+    from wbjax import rollout, scenarios, sensors
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
+    suite = None
+    if not spec.sensing.is_default:
+        suite = sensors.with_sensing(sensors.preset(spec.scenario, dtype), spec.sensing)
     scenario = scenarios.paper_scenario(
-        spec.scenario, timing=config.timing, detect_range=spec.detect_range, dtype=dtype
-    )
+        spec.scenario, timing=config.timing, detect_range=spec.detect_range, dtype=dtype,
+        suite=suite,
+    )  # fmt: skip
     return scenario, rollout.method(spec.method, dtype=dtype), config
 
 
@@ -491,7 +506,11 @@ def tune(
     t_start = time.perf_counter()
     record = {
         "command": list(argv) if argv is not None else None,
-        "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},
+        "spec": {
+            **dataclasses.asdict(spec),
+            "detect_range": str(spec.detect_range),
+            "sensing": spec.sensing.to_json(),
+        },
         "loss_weights": loss._asdict(),
         "initial": knobs_record(from_raw(raw)),
         "final": None,
@@ -742,7 +761,7 @@ def add_arguments(p) -> None:
     )
     p.add_argument(
         "--method",
-        choices=("WB-CBF", "WB-CVaR-CBF"),
+        choices=TUNE_METHODS,
         default=d.method,
         help="the filter whose knobs are tuned; default: %(default)s",
     )

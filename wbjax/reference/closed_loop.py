@@ -7,13 +7,17 @@ k (``t_k = k dt``), from the true AV state ``s_k`` and obstacle position ``o_k``
 1. **noise**: the run's draws for step k are the JAX path's own, ``rollout.step_noise(key, k)``
    (drawn with JAX once per run and handed over as numpy): the same GPS, sensor and sample
    normals as the batch path;
-2. **readings**: ``gps = p_k + mu_gps + sigma_gps z``, ``zo_s = o_k + mu_s + sigma_s z_s`` with the
-   nominal covariances ``diag(sigma_s^2)``; a sensor is present when ``u_s >= dropout_s`` and
-   ``||p_k - o_k|| <= detect_range``;
+2. **readings** by the sensor processes' numpy twin (``wbjax.rt.sensors.SensorWorld``, the
+   equations of ``wbjax.sensors.sense``): the Gauss-Markov GPS error, each obstacle sensor's
+   newest arrived reading (rate, latency, frame) with its stamp and the nominal covariances
+   ``diag(sigma_s^2)``; a sensor is present when its newest reading was delivered (arrived, not
+   lost, made within ``detect_range``); with the default sensing, ``gps = p_k + mu_gps +
+   sigma_gps z`` and ``zo_s = o_k + mu_s + sigma_s z_s`` as in the paper;
 3. **fusion** by ``wbjax.rt.fusion`` (numpy): the method's rule for the filter, and the W2
-   barycenter (run to its rounding floor) for the tracker, for every method;
-4. **tracker**: the constant-velocity Kalman filter of ``rollout._tracker_step`` (its equations,
-   in numpy: :func:`tracker_step`);
+   barycenter (run to its rounding floor) for the tracker, for every method; with latency
+   compensation each reading is first moved to now (``wbjax.rt.tracker.compensate``);
+4. **tracker**: the constant-velocity Kalman filter's numpy twin, ``wbjax.rt.tracker`` (the
+   vehicle controller's), updated at each step with a measurement;
 5. **MPC** every ``replan_every`` steps (10 Hz): ``solve_mpc_ipopt`` from the true state on the
    reference window ``reference[j .. j + H - 1]``, ``j = k // replan_every``, ``u_prev`` the
    previous ``u_safe``, started from the shifted previous plan (zeros at k = 0) and solved to
@@ -47,6 +51,7 @@ from wbjax.mpc import MPCWeights, Reference
 from wbjax.reference.cvar_qp import solve_ipopt
 from wbjax.reference.mpc import solve_mpc_ipopt
 from wbjax.rollout import (
+    COMPENSATED_METHODS,
     DEFAULT_CONTROLLER,
     DEFAULT_ROLLOUT,
     FILTERS,
@@ -64,28 +69,19 @@ from wbjax.rollout import (
 from wbjax.rt import fusion as rt_fusion
 from wbjax.rt.cbf import BarrierParams, barrier_row, barrier_rows
 from wbjax.rt.dynamics import BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.rt.sensors import SensorDraws, SensorWorld, max_index
+from wbjax.rt.tracker import compensate, track_prior, track_update
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario
+from wbjax.sensors import reading_noise
 
 __all__ = [
     "ReferenceRun",
-    "Tracker",
     "run_noise",
+    "sensor_draws",
     "scenario_numpy",
     "simulate_reference",
-    "tracker_init",
-    "tracker_step",
+    "world_of",
 ]
-
-
-class Tracker(NamedTuple):
-    """Constant-velocity Kalman filter state, as ``rollout._Tracker`` (numpy, float64)."""
-
-    p: np.ndarray  # (2,)
-    v: np.ndarray  # (2,)
-    Ppp: np.ndarray  # (2, 2)
-    Ppv: np.ndarray  # (2, 2)
-    Pvv: np.ndarray  # (2, 2)
-    ready: bool
 
 
 class ReferenceRun(NamedTuple):
@@ -106,40 +102,6 @@ class ReferenceRun(NamedTuple):
     mpc_status: tuple[str, ...]
     filter_status: tuple[str, ...]
     seconds: float
-
-
-def tracker_init() -> Tracker:
-    z, Z = np.zeros(2), np.zeros((2, 2))
-    return Tracker(z, z, Z, Z, Z, False)
-
-
-def tracker_step(
-    tr: Tracker, z, R, seen: bool, dt: float, accel_std: float, init_speed_std: float
-) -> Tracker:
-    """Predict over dt (white-noise acceleration), then update with ``z ~ N(p, R)`` if seen.
-
-    ``x = (p, v)``, ``F = [[I, dt I], [0, I]]``, ``Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) I``
-    with ``q = accel_std^2``; gains ``K_p = P_pp S^-1``, ``K_v = P_pv^T S^-1``, ``S = P_pp + R``.
-    The first detection initialises ``p = z, v = 0, P = diag(R, init_speed_std^2 I)``; unseen
-    steps only predict. The block equations of ``rollout._tracker_step``.
-    """
-    z, R = np.asarray(z, float), np.asarray(R, float)
-    eye = np.eye(2)
-    if seen and not tr.ready:
-        return Tracker(z, np.zeros(2), R, np.zeros((2, 2)), init_speed_std**2 * eye, True)
-    q = accel_std**2
-    Ppp = tr.Ppp + dt * (tr.Ppv + tr.Ppv.T) + dt**2 * tr.Pvv + q * dt**3 / 3 * eye
-    Ppv = tr.Ppv + dt * tr.Pvv + q * dt**2 / 2 * eye
-    Pvv = tr.Pvv + q * dt * eye
-    p = tr.p + dt * tr.v
-    if not seen:
-        return Tracker(p, tr.v, Ppp, Ppv, Pvv, tr.ready)
-    S_inv = np.linalg.inv(Ppp + R)
-    Kp, Kv = Ppp @ S_inv, Ppv.T @ S_inv
-    nu = z - p
-    return Tracker(
-        p + Kp @ nu, tr.v + Kv @ nu, Ppp - Kp @ Ppp, Ppv - Kp @ Ppv, Pvv - Kv @ Ppv, True
-    )
 
 
 def _np(x) -> np.ndarray:
@@ -173,6 +135,45 @@ def run_noise(
     return jax.tree.map(lambda x: np.asarray(x, np.float64), draws)
 
 
+def sensor_draws(key: jax.Array, n: int, dtype: str = "float64") -> SensorDraws:
+    """The sensor draws of indices ``0 .. n - 1`` (``wbjax.sensors.reading_noise``: step n's
+    sensor part of ``rollout.step_noise``) as float64 numpy, for readings beyond the last step.
+
+    ``dtype`` as for :func:`run_noise`.
+    """
+    if dtype not in ("float64", "float32"):
+        raise ValueError(f"dtype must be 'float64' or 'float32', got {dtype!r}")
+    draws = _draws_fn(dtype)(key, jnp.arange(n))
+    f = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    return SensorDraws(f(draws.gps), f(draws.obstacle), f(draws.dropout_u))
+
+
+@functools.cache
+def _draws_fn(dtype: str):
+    dt = jnp.dtype(dtype)
+    return jax.jit(jax.vmap(lambda key, n: reading_noise(key, n, dt), (None, 0)))
+
+
+def world_of(sc: Scenario, n_steps: int, dt: float, draws: SensorDraws) -> SensorWorld:
+    """The numpy sensor processes of a (numpy) scenario's suite, on a run's ``draws``."""
+    suite = sc.suite
+    return SensorWorld(
+        gps_tau=float(suite.gps_tau),
+        rates=np.asarray(suite.rate, float),
+        latencies=np.asarray(suite.latency, float),
+        relative=np.asarray(suite.relative, bool),
+        gps_bias=suite.gps.bias,
+        gps_std=suite.gps.std,
+        obs_bias=suite.obstacle.bias,
+        obs_std=suite.obstacle.std,
+        dropout=suite.dropout,
+        detect_range=float(sc.detect_range),
+        track=sc.obstacle,
+        dt=dt,
+        draws=draws,
+    )
+
+
 @functools.cache
 def _noise_fn(samples: tuple[int, int], dtype: str):
     """jit(vmap over steps) of ``step_noise``, compiled once per sample shape and dtype."""
@@ -192,8 +193,8 @@ IPOPT check in the tests)."""
 REFERENCE_METHODS = tuple(m for m, (_, f) in METHODS.items() if f in REFERENCE_FILTERS)
 
 
-def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:
-    """(fusion name, filter name, weights, eps) of a ``rollout.Method`` or a method name.
+def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float, bool]:
+    """(fusion, filter, weights, eps, compensate) of a ``rollout.Method`` or a method name.
 
     Raises:
         ValueError: on an unknown name or a filter the reference does not implement.
@@ -206,7 +207,7 @@ def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:
             )
         fusion, filt = METHODS[method]
         w = np.asarray(PAPER_WEIGHTS, float)
-        return fusion, filt, w / w.sum(), 0.05
+        return fusion, filt, w / w.sum(), 0.05, method in COMPENSATED_METHODS
     filt = FILTERS[int(method.filter)]
     if filt not in REFERENCE_FILTERS:
         raise ValueError(f"the reference closed loop has no {filt!r} filter")
@@ -215,6 +216,7 @@ def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:
         filt,
         _np(method.weights),
         float(method.eps),
+        bool(method.compensate),
     )
 
 
@@ -226,6 +228,7 @@ def simulate_reference(
     controller: Controller = DEFAULT_CONTROLLER,
     *,
     noise: StepNoise | None = None,
+    draws: SensorDraws | None = None,
     mpc_tol: float = 1e-12,
     qp_tol: float = 1e-12,
 ) -> ReferenceRun:
@@ -240,6 +243,9 @@ def simulate_reference(
             here (the reference solves to convergence).
         controller: ``rollout.Controller`` (MPC weights, tracker settings).
         noise: the run's stacked ``StepNoise`` (numpy); default :func:`run_noise` of ``key``.
+        draws: the sensor draws by index when readings use indices beyond the last step (rates
+            above the control rate); default: ``noise``'s, else :func:`sensor_draws` of ``key``
+            in float64.
         mpc_tol, qp_tol: IPOPT tolerances of the MPC and the filter NLPs.
 
     Returns:
@@ -249,7 +255,7 @@ def simulate_reference(
     timing, cfg_mpc = config.timing, config.mpc
     params = BicycleParams(*(float(x) for x in config.params))
     u_min, u_max = input_box(params)
-    fusion_name, filt, weights, eps = _method_parts(method)
+    fusion_name, filt, weights, eps, compensating = _method_parts(method)
     sc = scenario_numpy(scenario)
     barrier = BarrierParams(*(float(x) for x in sc.barrier))
     mpc_weights = MPCWeights(*(float(x) for x in controller.mpc_weights))
@@ -262,33 +268,45 @@ def simulate_reference(
         )
     if noise is None:
         noise = run_noise(key, T, config.samples)
+    n_draws = max_index(np.asarray(sc.suite.rate), np.asarray(sc.suite.latency), T, timing.dt) + 1
+    if draws is None:
+        draws = (
+            SensorDraws(*(np.asarray(x) for x in noise.sensors))
+            if n_draws <= T
+            else sensor_draws(key, n_draws)
+        )
+    world = world_of(sc, T, timing.dt, draws)
     suite = sc.suite
     gps_std = suite.gps.std
-    obs_cov = suite.obstacle.std[:, :, None] ** 2 * np.eye(2)
 
     state = VehicleState(*(float(x) for x in sc.start))
     start = state
     plan = np.zeros((H, 2))
     u_prev = np.zeros(2)
-    tracker = tracker_init()
+    track = None
     rec = {f: [] for f in Trajectory._fields}
     mpc_status, filter_status = [], []
-    n_filter = n_active = n_infeasible = 0
+    n_filter = n_active = n_infeasible = n_true_cbc = 0
     max_decel, max_lateral = 0.0, 0.0
     for k in range(T):
         pos = np.array([state.x, state.y])
         obstacle = sc.obstacle[k]
         distance = float(np.linalg.norm(pos - obstacle))
         nz = _step(noise, k)
+        t = k * timing.dt
 
-        gps = pos + suite.gps.bias + gps_std * nz.sensors.gps
-        readings = (
-            obstacle[None, :] + suite.obstacle.bias + suite.obstacle.std * nz.sensors.obstacle
-        )
-        present = (nz.sensors.dropout_u >= suite.dropout) & (distance <= float(sc.detect_range))
-        fused = rt_fusion.fuse(fusion_name, readings, obs_cov, weights, present)
-        wb = rt_fusion.fuse("wb", readings, obs_cov, weights, present)
-        tracker = tracker_step(tracker, wb.mean, wb.cov, wb.valid, timing.dt, accel_std, v0_std)
+        sensed = world.step(k, pos)
+        gps, readings, present = sensed.gps, sensed.obstacle, sensed.delivered
+        age = np.where(present, t - sensed.stamp, 0.0)
+        covs = sensed.cov
+        if compensating:
+            v_prior, Pvv_prior = track_prior(track, t, accel_std, v0_std)
+            readings, covs = compensate(readings, covs, age, v_prior, Pvv_prior, accel_std)
+        fused = rt_fusion.fuse(fusion_name, readings, covs, weights, present)
+        wb = rt_fusion.fuse("wb", readings, covs, weights, present)
+        if wb.valid:
+            track = track_update(track, wb.mean, wb.cov, t, accel_std, v0_std)
+        velocity = np.zeros(2) if track is None else track.x[2:].copy()
 
         j = k // every
         if k % every == 0:
@@ -300,19 +318,19 @@ def simulate_reference(
             mpc_status.append(status)
         u_nom = plan[0].copy()
 
-        on = filt != "none" and fused.valid and tracker.ready
+        on = filt != "none" and fused.valid and track is not None
         u_safe, feasible, status = u_nom, True, ""
         if on:
             if filt == "cvar":
                 av = gps[None, :] + gps_std[None, :] * nz.av
                 obs = fused.mean[None, :] + nz.obstacle @ np.linalg.cholesky(fused.cov).T
                 A, b = barrier_rows(
-                    av, obs, state.psi, state.v, tracker.v, barrier, params.wheelbase, u_nom[1]
+                    av, obs, state.psi, state.v, velocity, barrier, params.wheelbase, u_nom[1]
                 )
                 sol = solve_ipopt(A, b, u_nom, eps, u_min, u_max, tol=qp_tol)
             else:  # point: the one-row CBF-QP (CVaR of one sample = the sample, any eps)
                 a, b = barrier_row(
-                    gps, state.psi, state.v, fused.mean, tracker.v, barrier, params.wheelbase,
+                    gps, state.psi, state.v, fused.mean, velocity, barrier, params.wheelbase,
                     u_nom[1],
                 )  # fmt: skip
                 sol = solve_ipopt(a[None, :], np.array([b]), u_nom, 0.5, u_min, u_max, tol=qp_tol)
@@ -320,8 +338,15 @@ def simulate_reference(
             if not feasible and bool(getattr(controller, "nominal_fallback", False)):
                 u_safe = u_nom  # the naive fallback: u_nom when the QP is infeasible
         filter_status.append(status)
+        active = on and float(np.max(np.abs(u_safe - u_nom))) > 1e-3
+        a_true, b_true = barrier_row(
+            pos, state.psi, state.v, obstacle, sc.obstacle_velocity[k], barrier,
+            params.wheelbase, float(u_nom[1]),
+        )  # fmt: skip
+        true_cbc = float(a_true @ np.asarray(u_safe, float) + b_true)
         n_filter += on
-        n_active += on and float(np.max(np.abs(u_safe - u_nom))) > 1e-3
+        n_active += active
+        n_true_cbc += active and true_cbc < 0
         n_infeasible += not feasible
         max_decel = max(max_decel, -float(u_safe[0]))
         max_lateral = max(max_lateral, abs(_cross_track(state, sc.reference, j)))
@@ -332,12 +357,14 @@ def simulate_reference(
             ("readings", readings),
             ("present", present),
             ("fused", fused.mean),
-            ("velocity", tracker.v),
+            ("velocity", velocity),
             ("u_nom", u_nom),
             ("u_safe", np.asarray(u_safe, float)),
             ("filtered", on),
             ("feasible", feasible),
             ("distance", distance),
+            ("age", age),
+            ("true_cbc", true_cbc),
         ):
             if name in rec:
                 rec[name].append(value)
@@ -364,6 +391,8 @@ def simulate_reference(
         max_lateral=max_lateral,
         progress=float(np.cos(psi0) * (state.x - start.x) + np.sin(psi0) * (state.y - start.y)),
         final_speed=state.v,
+        margin_violation=bool(all_d[i_min] < barrier.clearance),
+        true_cbc_violations=int(n_true_cbc),
     )
     return ReferenceRun(
         metrics, traj, tuple(mpc_status), tuple(filter_status), time.perf_counter() - t_start

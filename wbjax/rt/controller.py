@@ -13,7 +13,13 @@ are thin callers. Per step, in order:
    fix, feedback or heading, or no obstacle sensor at all: a **cautious stop**
    (``a = -stop_decel``, steering held, ``brake=True``, status ``"stop:<why>"``).
 3. **Fusion.** ``WB-CVaR-CBF`` and ``WB-CBF``: the W2 barycenter ``N(m, S)``; ``CBF``: the plain
-   mean of the present readings (the paper's baseline).
+   mean of the present readings (the paper's baseline). ``WB-CVaR-CBF-lc`` (latency
+   compensation) first moves each detection of age ``a = t - stamp`` to now with the track's
+   velocity, ``z + a v``, and inflates its covariance by ``a^2 P_vv + q a^3/3 I``, the track's
+   prior at ``t`` (no track: ``v = 0``, ``P_vv = v0_std^2 I``; ``wbjax.rt.tracker.compensate``,
+   the batch path's ``wbjax.tracker.compensate``). Transports that stamp on receipt (the CAN
+   loop) learn a detection's generation time from ``sensor_latency``, the known latency of each
+   sensor's pipeline, subtracted from the stamp.
 4. **Track.** Constant-velocity Kalman filter on the barycenter (all methods, so they share the
    obstacle velocity): state ``(p, v)``, ``F = [[I, dt I], [0, I]]``,
    ``Q = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]`` with ``q = accel_std^2``, measurement
@@ -64,6 +70,7 @@ from wbjax.rt.cvar_qp import CvarCuts, QPSolution, solve
 from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams, input_box
 from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
 from wbjax.rt.mpc import MPC, MPCConfig, MPCProgress, MPCWeights, predict, straight_lane
+from wbjax.rt.tracker import Track, compensate, track_prior, track_update
 
 __all__ = [
     "DEFAULT_CONFIG",
@@ -79,7 +86,9 @@ __all__ = [
     "track_update",
 ]
 
-METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
+METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF", "WB-CVaR-CBF-lc")
+_CVAR_METHODS = ("WB-CVaR-CBF", "WB-CVaR-CBF-lc")
+_COMPENSATED = ("WB-CVaR-CBF-lc",)
 _EYE2 = ((1.0, 0.0), (0.0, 1.0))  # the covariance slot of an absent sensor (masked out)
 
 
@@ -92,6 +101,9 @@ class ControllerConfig(NamedTuple):
       n_av, n_obs: I and J samples (N = I J rows).
       weights: fusion weights of (lidar, camera, v2x), positive.
       max_age: a detection older than this (s) is stale.
+      sensor_latency: (lidar, camera, v2x) known latency of each sensor's pipeline, s,
+        subtracted from its detections' stamps (for transports that stamp on receipt; 0: the
+        stamp is the measurement time).
       gnss_max_age, feedback_max_age: the same for the fix and the odometry, s.
       future_tolerance: stamps up to this far ahead of the step's time are accepted, s.
       sigma_gps: per-axis GNSS std (m) when a fix does not carry one.
@@ -114,6 +126,7 @@ class ControllerConfig(NamedTuple):
     n_obs: int = 10
     weights: tuple[float, float, float] = (0.4, 0.4, 0.2)
     max_age: float = 0.25
+    sensor_latency: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gnss_max_age: float = 0.5
     feedback_max_age: float = 0.25
     future_tolerance: float = 0.05
@@ -204,6 +217,11 @@ def config_from_dict(table: dict[str, Any], where: str = "controller") -> Contro
         ("n_av", c.n_av >= 1, ">= 1"),
         ("n_obs", c.n_obs >= 1, ">= 1"),
         ("weights", all(w > 0 for w in c.weights), "positive"),
+        (
+            "sensor_latency",
+            all(0 <= x < float("inf") for x in c.sensor_latency),
+            "finite and >= 0",
+        ),
         ("stop_decel", 0.0 < c.stop_decel <= -c.vehicle.a_min, "in (0, -vehicle.a_min]"),
         ("sigma_gps", c.sigma_gps > 0, "> 0"),
     ]
@@ -248,64 +266,6 @@ class StepInputs(NamedTuple):
             gnss=None if d["gnss"] is None else msgs.message_from_dict(d["gnss"]),
             feedback=None if d["feedback"] is None else msgs.message_from_dict(d["feedback"]),
         )
-
-
-class Track(NamedTuple):
-    """Constant-velocity track: ``x = (px, py, vx, vy)``, covariance ``P`` (4, 4), time ``t``."""
-
-    x: np.ndarray
-    P: np.ndarray
-    t: float
-
-
-def track_update(track: Track | None, z, R, t: float, accel_std: float, v0_std: float) -> Track:
-    """Predict ``track`` to ``t`` and update with the position ``z`` (2,), noise ``R`` (2, 2).
-
-    See step 4 of the module docstring; ``track=None`` starts a new one.
-    """
-    z, R = np.asarray(z, float), np.asarray(R, float)
-    if track is None:
-        P = np.zeros((4, 4))
-        P[:2, :2] = R
-        P[2:, 2:] = v0_std**2 * np.eye(2)
-        return Track(np.concatenate([z, [0.0, 0.0]]), P, float(t))
-    dt = max(float(t) - track.t, 0.0)
-    q = accel_std**2
-    P = _predict_cov(track.P.tolist(), dt, q)
-    x = track.x.tolist()
-    x = [x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]]
-    # update with H = [I 0]: K = P H^T S^-1, S = P_pp + R (2 x 2, closed-form inverse);
-    # x += K (z - x_p), P -= K P_p. (Python floats: numpy's per-call cost dominates at 4 x 4.)
-    (r00, r01), (r10, r11) = R.tolist()
-    s00, s01, s10, s11 = P[0][0] + r00, P[0][1] + r01, P[1][0] + r10, P[1][1] + r11
-    det = s00 * s11 - s01 * s10
-    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-    K = [(p[0] * i00 + p[1] * i10, p[0] * i01 + p[1] * i11) for p in P]
-    e0, e1 = float(z[0]) - x[0], float(z[1]) - x[1]
-    x = [xi + k0 * e0 + k1 * e1 for xi, (k0, k1) in zip(x, K, strict=True)]
-    P = [[P[i][j] - K[i][0] * P[0][j] - K[i][1] * P[1][j] for j in range(4)] for i in range(4)]
-    P = np.array(P)
-    return Track(np.array(x), 0.5 * (P + P.T), float(t))
-
-
-def _predict_cov(P0: list, dt: float, q: float) -> list:
-    """``F P F^T + Q`` (4 x 4 lists) for ``F = [[I, dt I], [0, I]]`` and the white-acceleration
-    ``Q`` of step 4, block by block: ``P_pp + dt (P_pv + P_vp) + dt^2 P_vv``, ``P_pv + dt P_vv``,
-    ``P_vv``, plus ``q (dt^3/3, dt^2/2, dt)`` on the blocks' diagonals."""
-    out = [[0.0] * 4 for _ in range(4)]
-    for i in range(2):
-        for j in range(2):
-            pv, vp, vv = P0[i][j + 2], P0[i + 2][j], P0[i + 2][j + 2]
-            out[i][j] = P0[i][j] + dt * (pv + P0[j][i + 2]) + dt * dt * vv
-            out[i][j + 2] = pv + dt * vv
-            out[i + 2][j] = vp + dt * vv
-            out[i + 2][j + 2] = vv
-    for i in range(2):
-        out[i][i] += q * dt**3 / 3
-        out[i][i + 2] += q * dt**2 / 2
-        out[i + 2][i] += q * dt**2 / 2
-        out[i + 2][i + 2] += q * dt
-    return out
 
 
 class PlanAhead(NamedTuple):
@@ -429,8 +389,13 @@ class Controller:
                 rejected[key] = rejected.get(key, 0) + 1
             return reason is None
 
+        lag = dict(zip(msgs.SENSORS, self.config.sensor_latency, strict=True))
         for d in inputs.detections:
-            if ok(d) and (d.sensor not in dets or d.stamp >= dets[d.sensor].stamp):
+            if not ok(d):
+                continue
+            if lag.get(d.sensor, 0.0) != 0.0:  # stamped on receipt: back to the measurement time
+                d = Detection(d.sensor, d.stamp - lag[d.sensor], d.position, d.covariance)
+            if d.sensor not in dets or d.stamp >= dets[d.sensor].stamp:
                 dets[d.sensor] = d
         if inputs.gnss is not None and ok(inputs.gnss):
             if gnss is None or inputs.gnss.stamp >= gnss.stamp:
@@ -447,14 +412,21 @@ class Controller:
             for name in msgs.SENSORS
         )
 
-    def _fuse(self, s: ControllerState, present) -> tuple[fusion.Gaussian, fusion.Gaussian]:
+    def _fuse(
+        self, s: ControllerState, present, t: float, track: Track | None
+    ) -> tuple[fusion.Gaussian, fusion.Gaussian]:
         """Step 3: (barycenter, the method's obstacle Gaussian)."""
+        c = self.config
         dets = [
             s.detections[n] if on else None for n, on in zip(msgs.SENSORS, present, strict=True)
         ]
         means = np.array([(0.0, 0.0) if d is None else d.position for d in dets])
         covs = np.array([_EYE2 if d is None else d.covariance for d in dets])
         mask = np.asarray(present)
+        if c.method in _COMPENSATED:
+            age = np.array([0.0 if d is None else t - d.stamp for d in dets])
+            v, Pvv = track_prior(track, t, c.accel_std, c.v0_std)
+            means, covs = compensate(means, covs, age, v, Pvv, c.accel_std)
         wb = fusion.barycenter(means, covs, self.weights, mask)
         if self.config.method == "CBF":
             return wb, fusion.mean_fusion(means, covs, self.weights, mask)
@@ -597,7 +569,7 @@ class Controller:
             plan, plan_time = None, -np.inf
         else:
             t1 = time.perf_counter()
-            wb, obstacle = self._fuse(s, present)
+            wb, obstacle = self._fuse(s, present, t, track)
             track = track_update(track, wb.mean, wb.cov, t, c.accel_std, c.v0_std)
             v_o = track.x[2:].copy()
             timings["fusion_ms"] = 1e3 * (time.perf_counter() - t1)
@@ -610,7 +582,7 @@ class Controller:
 
             t1 = time.perf_counter()
             sigma = c.sigma_gps if s.gnss.std is None else s.gnss.std
-            if c.method == "WB-CVaR-CBF":
+            if c.method in _CVAR_METHODS:
                 av, ob = self._samples(k, gps, sigma, obstacle)
             else:
                 av, ob = gps[None], obstacle.mean[None]
@@ -624,7 +596,7 @@ class Controller:
                 c.vehicle.wheelbase,
                 delta_lin=float(u_nom[1]),
             )
-            if c.method == "WB-CVaR-CBF":
+            if c.method in _CVAR_METHODS:
                 qp = self.filter.solve(A, b, u_nom, c.eps)
                 if not qp.converged:  # the cut cap: the validated entry point falls back to OSQP
                     qp = solve(A, b, u_nom, c.eps, self.u_min, self.u_max)
@@ -638,8 +610,8 @@ class Controller:
                 fused_mean=obstacle.mean,
                 fused_cov=obstacle.cov,
                 obstacle_velocity=v_o,
-                av_samples=av if c.method == "WB-CVaR-CBF" else None,
-                obstacle_samples=ob if c.method == "WB-CVaR-CBF" else None,
+                av_samples=av if c.method in _CVAR_METHODS else None,
+                obstacle_samples=ob if c.method in _CVAR_METHODS else None,
                 u_nom=u_nom,
                 qp=qp,
                 mpc_iters=mpc_iters,
