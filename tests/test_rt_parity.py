@@ -70,9 +70,12 @@ def _replay(ref, r: int):
             np.testing.assert_array_equal(world.last.delivered, traj["present"][r, k])
         ctl.step(inputs)
         rec = ctl.last
-        assert rec.status in ("ok", "infeasible"), rec.status
-        out["fused"].append(rec.fused_mean)
-        out["velocity"].append(rec.obstacle_velocity)
+        # before the first reading arrives (latency) the vehicle stops, the batch path waits
+        waiting = rec.status == "stop:no_obstacle_sensor" and not traj["filtered"][r, k]
+        assert rec.status in ("ok", "infeasible") or waiting, rec.status
+        nan = np.full(2, np.nan)  # a stop step (nothing fused yet)
+        out["fused"].append(nan if rec.fused_mean is None else rec.fused_mean)
+        out["velocity"].append(nan if rec.obstacle_velocity is None else rec.obstacle_velocity)
         out["u_safe"].append(rec.u_safe)
         out["feasible"].append(rec.feasible)
         steer = float(traj["u_safe"][r, k, 1])
@@ -108,9 +111,8 @@ def test_realistic_sensing_and_latency_compensation_match_the_jax_path(method):
         got = _replay(ref, r)
         k0 = int(np.argmax(traj["filtered"][r]))
         assert 1 <= k0 <= 3 and traj["filtered"][r, k0:].all()
-        fused = np.array(got["fused"][k0:], float)
-        err_fused = np.abs(fused - traj["fused"][r, k0:]).max()
-        err_vel = np.abs(np.array(got["velocity"][k0:], float) - traj["velocity"][r, k0:]).max()
+        err_fused = np.abs(got["fused"][k0:] - traj["fused"][r, k0:]).max()
+        err_vel = np.abs(got["velocity"][k0:] - traj["velocity"][r, k0:]).max()
         err_u = np.abs(got["u_safe"][k0:] - traj["u_safe"][r, k0:]).max()
         assert err_fused <= 1e-9, (method, r, err_fused)
         assert err_vel <= 1e-9, (method, r, err_vel)

@@ -25,7 +25,11 @@ def _many_readings(key, suite, av, obs, n=N_DRAWS):
 def test_presets_have_paper_values(k, sigma_gps, v2x_bias):
     suite = sensors.preset(k)
     assert k in sensors.PRESETS
-    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(suite))
+    # every number float32; the frame flags (issue 14) bool
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(suite._replace(relative=())))
+    assert suite.relative.dtype == jnp.bool_ and not suite.relative.any()
+    # the paper's model: i.i.d. GPS, a synchronous reading per step, no latency
+    assert float(suite.gps_tau) == 0.0 and np.isinf(suite.rate).all() and not suite.latency.any()
     np.testing.assert_array_equal(suite.gps.bias, [0.0, 0.0])
     np.testing.assert_allclose(suite.gps.std, [sigma_gps, sigma_gps])
     np.testing.assert_allclose(suite.obstacle.std, [[0.1, 0.1], [0.2, 0.2], [1.0, 1.0]])

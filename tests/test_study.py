@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -100,6 +101,62 @@ def test_reproduce_rejects_bad_flags(flags, capsys):
         cli.main(["reproduce", *flags])
     assert exc.value.code == 2
     assert "error" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--gps-tau", "-1"], "--gps-tau"),
+        (["--gps-tau", "nan"], "--gps-tau"),
+        (["--rates", "camera=0"], "--rates"),
+        (["--rates", "v2x=-5"], "--rates"),
+        (["--rates", "radar=10"], "--rates"),
+        (["--rates", "lidar=nan"], "--rates"),
+        (["--latencies", "v2x=-0.1"], "--latencies"),
+        (["--latencies", "v2x=inf"], "--latencies"),
+        (["--latencies", "lidar=0.1,lidar=0.2"], "--latencies"),
+        (["--sensing", "perfect"], "--sensing"),
+    ],
+)
+def test_bad_sensing_flags_are_refused(flags, match, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["reproduce", *flags])
+    assert exc.value.code == 2
+    assert match in capsys.readouterr().err
+
+
+def test_latency_longer_than_the_run_is_refused(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert cli.main(["reproduce", "--latencies", "v2x=6", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--latencies" in err and "shorter than the run" in err
+    assert not out.exists()
+
+
+def test_reproduce_cli_under_realistic_sensing(tmp_path):
+    """--sensing realistic with one value overridden: the study runs the processes (the same
+    runs as the library's), study.json records them, summary.csv has the margin columns."""
+    from wbjax.rt.sensors import REALISTIC
+
+    out = tmp_path / "real"
+    argv = ["reproduce", "--runs", "4", "--scenarios", "2", "--methods", "WB-CVaR-CBF-lc"]
+    argv += ["--sensing", "realistic", "--latencies", "v2x=0.5", "--trajectories", "0"]
+    assert cli.main([*argv, "--no-progress", "--out", str(out)]) == 0
+    spec = REALISTIC.replace(latencies=(0.1, 0.1, 0.5))
+    meta = json.loads((out / "study.json").read_text())
+    assert meta["spec"]["sensing"] == spec.to_json()
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary.columns[-6:]) == list(metrics.MARGIN_COLUMNS)
+    runs = pd.read_parquet(out / "runs.parquet")
+    s = study.StudySpec(runs=4, scenarios=(2,), methods=("WB-CVaR-CBF-lc",), sensing=spec)
+    again = study.evaluate(
+        study.study_scenario(2, s), rollout.method("WB-CVaR-CBF-lc"), n_runs=4, seed=0
+    )
+    pd.testing.assert_frame_equal(
+        runs.drop(columns=["scenario", "method"]), again, check_dtype=False
+    )
+    iid = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF-lc"), n_runs=4, seed=0)
+    assert not np.array_equal(iid["min_distance"], again["min_distance"])
 
 
 def test_study_spec_validation():

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -96,6 +97,129 @@ def out_dir(text: str) -> Path:
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} exists and is not a directory")
     return path
+
+
+# ----------------------------------------------------------------------------- sensing
+
+_SENSING_HELP = (
+    "the sensor processes (README, 'Realistic sensing'): iid (the paper's model: i.i.d. GPS, a "
+    "reading per sensor at every control step, no latency) or realistic (Gauss-Markov GPS, "
+    "LiDAR/camera/V2X rates and latencies from published figures, LiDAR and camera in the car's "
+    "frame); --gps-tau, --rates, --latencies and --relative-frame override its values; "
+    "default: iid"
+)
+
+
+def gps_tau_value(text: str) -> float:
+    """A correlation time in seconds, >= 0 (0: i.i.d.; ``inf``: a constant error)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of seconds >= 0, got {text!r}"
+        ) from None
+    if math.isnan(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 s (inf allowed), got {text!r}")
+    return value
+
+
+def _per_sensor(what: str, unit: str, ok, rule: str):
+    def convert(text: str) -> dict[str, float]:
+        from wbjax.rt.sensors import SensingError, parse_sensor_values
+
+        try:
+            values = parse_sensor_values(text, what, unit)
+        except SensingError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        bad = {k: v for k, v in values.items() if not ok(v)}
+        if bad:
+            k, v = next(iter(bad.items()))
+            raise argparse.ArgumentTypeError(f"{k}={v:g}: must be {rule}")
+        return values
+
+    convert.__name__ = what.strip("-").replace("-", "_")
+    return convert
+
+
+sensor_rates = _per_sensor("--rates", "Hz", lambda v: v > 0, "> 0 Hz (inf: every control step)")
+"""``lidar=HZ,camera=HZ,v2x=HZ`` (any subset), each > 0 (``inf`` allowed)."""
+
+sensor_latencies = _per_sensor("--latencies", "s", lambda v: 0 <= v < math.inf, "finite and >= 0 s")
+"""``lidar=S,camera=S,v2x=S`` (any subset), each finite and >= 0."""
+
+
+def add_sensing_arguments(p: argparse.ArgumentParser) -> None:
+    """``--sensing``, ``--gps-tau``, ``--rates``, ``--latencies``, ``--relative-frame``."""
+    from wbjax.rt.sensors import SENSING_PRESETS
+
+    p.add_argument("--sensing", choices=list(SENSING_PRESETS), default="iid", help=_SENSING_HELP)
+    p.add_argument(
+        "--gps-tau",
+        type=gps_tau_value,
+        default=None,
+        metavar="S",
+        help="GPS error correlation time in seconds (first-order Gauss-Markov, stationary, std "
+        "sigma_gps); 0: i.i.d. per step; default: the --sensing preset's (iid: 0)",
+    )
+    p.add_argument(
+        "--rates",
+        type=sensor_rates,
+        default=None,
+        metavar="lidar=HZ,camera=HZ,v2x=HZ",
+        help="obstacle sensors' update rates, any subset (inf: a reading every control step); "
+        "default: the --sensing preset's (iid: inf)",
+    )
+    p.add_argument(
+        "--latencies",
+        type=sensor_latencies,
+        default=None,
+        metavar="lidar=S,camera=S,v2x=S",
+        help="obstacle sensors' latencies in seconds, any subset, shorter than the run; "
+        "default: the --sensing preset's (iid: 0)",
+    )
+    p.add_argument(
+        "--relative-frame",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="LiDAR and camera measure the obstacle relative to the car, so their absolute "
+        "reading carries the GPS error; default: the --sensing preset's (iid: off)",
+    )
+
+
+def sensing_spec(args: argparse.Namespace, n_steps: int = 120, dt: float = 0.05):
+    """The ``wbjax.rt.sensors.SensingSpec`` of the sensing flags (the preset, then the values
+    given), checked against a run of ``n_steps`` steps of ``dt``.
+
+    Raises:
+        wbjax.rt.sensors.SensingError: a latency at or beyond the run's length.
+    """
+    from wbjax.rt.sensors import OBSTACLE_SENSORS, SENSING_PRESETS
+
+    spec = SENSING_PRESETS[args.sensing]
+    changes = {}
+    if args.gps_tau is not None:
+        changes["gps_tau"] = args.gps_tau
+    for flag, field in (("rates", "rates"), ("latencies", "latencies")):
+        given = getattr(args, flag)
+        if given:
+            old = dict(zip(OBSTACLE_SENSORS, getattr(spec, field), strict=True))
+            changes[field] = tuple({**old, **given}[s] for s in OBSTACLE_SENSORS)
+    if args.relative_frame is not None:
+        changes["relative_frame"] = bool(args.relative_frame)
+    spec = spec.replace(**changes) if changes else spec
+    spec.check_run(n_steps, dt)
+    return spec
+
+
+def sensing_line(spec) -> str:
+    """One line describing the sensor processes, for the commands' headers."""
+    if spec.is_default:
+        return "sensing iid (the paper's model)"
+    j = spec.to_json()
+    rates = ",".join(f"{k}={v}" for k, v in j["rates"].items())
+    lats = ",".join(f"{k}={v:g}" for k, v in j["latencies"].items())
+    frame = "relative" if spec.relative_frame else "absolute"
+    return f"sensing: gps_tau {j['gps_tau']} s, rates {rates} Hz, latencies {lats} s, {frame} frame"
 
 
 # ----------------------------------------------------------------------------- demo
@@ -309,6 +433,7 @@ def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="output directory, created if missing; default: %(default)s",
     )
+    add_sensing_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
     # fmt: skip
 
@@ -319,9 +444,15 @@ def _run_reproduce(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from wbjax import metrics, study
+    from wbjax.rt.sensors import SensingError
 
     if args.trajectories < 0:
         print("error: --trajectories must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        sensing = sensing_spec(args)
+    except SensingError as e:
+        print(f"wbjax reproduce: error: --latencies: {e}", file=sys.stderr)
         return 2
     spec = study.StudySpec(
         runs=args.runs,
@@ -332,12 +463,14 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         nominal_fallback=args.nominal_fallback,
         chunk_size=args.chunk_size,
         trajectories=args.trajectories,
+        sensing=sensing,
     )
     total = len(spec.scenarios) * len(spec.methods) * spec.runs
     print(
         f"reproduce: scenarios {list(spec.scenarios)} x methods {list(spec.methods)}, "
         f"{spec.runs} runs per cell, seed {spec.seed}, detect_range {spec.detect_range} m; "
-        "the first batch includes compiling the closed loop once (~20 s)",
+        f"{sensing_line(sensing)}; the first batch includes compiling the closed loop once "
+        "(~20 s)",
         flush=True,
     )
     t0 = time.perf_counter()
@@ -365,9 +498,13 @@ register(
     description=(
         "Run the paper's closed-loop Monte Carlo study with N runs per cell: MPC nominal "
         "control, the three safety filters and the MPC alone, on the three sensing scenarios, "
-        "all methods on the same noise draws. Writes DIR/summary.csv (one row per cell: "
+        "all methods on the same noise draws; --sensing realistic (or --gps-tau, --rates, "
+        "--latencies, --relative-frame) replaces the i.i.d. readings by sensor processes. "
+        "Writes DIR/summary.csv (one row per cell: "
         "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95% Wilson), mdp_m, "
-        "mdp_std_m, infeasible_steps, ...), DIR/runs.parquet (per-run figures), DIR/cells/ "
+        "mdp_std_m, infeasible_steps, ..., margin_violation_rate, mv_ci_low, mv_ci_high, "
+        "min_distance_p01_m, min_distance_p05_m, true_cbc_violation_rate), DIR/runs.parquet "
+        "(per-run figures), DIR/cells/ "
         "(each cell as it finishes), DIR/study.json and DIR/trajectories_scenario{K}.png, and "
         "prints our table beside the paper's."
     ),

@@ -465,6 +465,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="position difference (m) that counts as diverged; default: %(default)s",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    from wbjax.cli import add_sensing_arguments
+
+    add_sensing_arguments(p)
     p.add_argument(
         "--out",
         type=out_dir,
@@ -492,6 +495,15 @@ def run(args: argparse.Namespace) -> int:
     """``wbjax crossval``: enables x64, runs :func:`crossval`, writes the CSV and JSON."""
     import jax
 
+    from wbjax.cli import sensing_line, sensing_spec
+    from wbjax.rt.sensors import SensingError
+
+    try:
+        sensing = sensing_spec(args, n_steps=args.steps)
+    except SensingError as e:
+        print(f"wbjax crossval: error: --latencies: {e}", file=sys.stderr)
+        return 2
+    print(f"crossval: {sensing_line(sensing)}", flush=True)
     jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
     df = crossval(
@@ -504,6 +516,7 @@ def run(args: argparse.Namespace) -> int:
         diverge_m=args.diverge_m,
         n_steps=args.steps,
         progress=not args.no_progress,
+        sensing=sensing,
     )
     summary = summarize(df)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -513,6 +526,7 @@ def run(args: argparse.Namespace) -> int:
         "argv": sys.argv,
         "diverge_m": args.diverge_m,
         "control_tol": CONTROL_TOL,
+        "sensing": sensing.to_json(),
         "seconds": time.perf_counter() - t0,
         "summary": summary.to_dict("records"),
     }

@@ -681,6 +681,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "inprocess); default: off",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    from wbjax.cli import add_sensing_arguments
+
+    add_sensing_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -694,9 +697,20 @@ def run(args: argparse.Namespace) -> int:
     if args.jax_samples and args.transport != "inprocess":
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
         return 2
+    from wbjax.cli import sensing_line, sensing_spec
+    from wbjax.rt.sensors import SensingError
+
+    try:
+        sensing = sensing_spec(args)
+    except SensingError as e:
+        print(f"wbjax sil: error: --latencies: {e}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
-    print(f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method} ...")
-    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps)
+    print(
+        f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method}, "
+        f"{sensing_line(sensing)} ..."
+    )
+    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps, sensing)
     t_jax = time.perf_counter() - t0
     try:
         rows = run_sil(
@@ -721,6 +735,7 @@ def run(args: argparse.Namespace) -> int:
         transport=args.transport,
         interface="virtual" if args.transport == "inprocess" else args.interface or "udp_multicast",
         jax_samples=bool(args.jax_samples),
+        sensing=sensing.to_json(),
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )

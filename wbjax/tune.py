@@ -864,12 +864,23 @@ def add_arguments(p) -> None:
     )
     p.add_argument("--out", type=out_dir, default=Path("out/tune"), metavar="DIR",
                    help="output directory, created if missing; default: %(default)s")  # fmt: skip
+    from wbjax.cli import add_sensing_arguments
+
+    add_sensing_arguments(p)
 
 
 def run(args) -> int:
     """``wbjax tune``: builds the :class:`TuneSpec`, runs :func:`tune`, prints where it wrote."""
     import jax
 
+    from wbjax.cli import sensing_line, sensing_spec
+    from wbjax.rt.sensors import SensingError
+
+    try:
+        sensing = sensing_spec(args, n_steps=args.horizon)
+    except SensingError as e:
+        print(f"wbjax tune: error: --latencies: {e}", file=sys.stderr)
+        return 2
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     spec = TuneSpec(
@@ -889,7 +900,9 @@ def run(args) -> int:
         detect_range=args.detect_range,
         dtype=args.dtype,
         chunk_size=args.chunk_size,
+        sensing=sensing,
     )
+    print(f"tune: {sensing_line(sensing)}")
     print(
         f"tune: scenario {spec.scenario}, {spec.method}, tuning {','.join(spec.tune)}; "
         f"{spec.steps} steps x {spec.runs_per_step} runs, {spec.held_out} held-out runs, "

@@ -298,12 +298,12 @@ def simulate_reference(
         sensed = world.step(k, pos)
         gps, readings, present = sensed.gps, sensed.obstacle, sensed.delivered
         age = np.where(present, t - sensed.stamp, 0.0)
-        covs = sensed.cov
+        observed, covs = readings, sensed.cov
         if compensating:
             v_prior, Pvv_prior = track_prior(track, t, accel_std, v0_std)
-            readings, covs = compensate(readings, covs, age, v_prior, Pvv_prior, accel_std)
-        fused = rt_fusion.fuse(fusion_name, readings, covs, weights, present)
-        wb = rt_fusion.fuse("wb", readings, covs, weights, present)
+            observed, covs = compensate(readings, covs, age, v_prior, Pvv_prior, accel_std)
+        fused = rt_fusion.fuse(fusion_name, observed, covs, weights, present)
+        wb = rt_fusion.fuse("wb", observed, covs, weights, present)
         if wb.valid:
             track = track_update(track, wb.mean, wb.cov, t, accel_std, v0_std)
         velocity = np.zeros(2) if track is None else track.x[2:].copy()
