@@ -136,7 +136,8 @@ class JaxReference(NamedTuple):
     noise_dropout_u: np.ndarray
     noise_av: np.ndarray
     noise_obs: np.ndarray
-    draws: tuple
+    draws: tuple = ()
+    steer_rate: float | None = None
 
 
 def jax_reference(
@@ -145,12 +146,13 @@ def jax_reference(
     seed: int = 0,
     method: str = "WB-CVaR-CBF",
     eps: float = 0.05,
+    steer_rate: float | None = None,
     sensing=None,
 ) -> JaxReference:
-    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise.
-
-    ``sensing``: a ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model).
-    """
+    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise;
+    ``steer_rate`` (rad/s at the road wheels): the steering actuator's rate limit in both loops
+    (``RolloutConfig.steer_rate``, ``ControllerConfig.steer_rate`` and the simulator's plant);
+    ``sensing``: a ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -163,7 +165,7 @@ def jax_reference(
     from wbjax.scenarios import paper_scenario
 
     sensing = DEFAULT_SENSING if sensing is None else sensing
-    cfg = R.RolloutConfig(record=True)
+    cfg = R.RolloutConfig(record=True, steer_rate=steer_rate)
     sensing.check_run(cfg.timing.n_steps, cfg.timing.dt)
     suite = sensors.with_sensing(sensors.preset(scenario, jnp.float64), sensing)
     sc = paper_scenario(scenario, dtype=jnp.float64, suite=suite)
@@ -210,6 +212,7 @@ def jax_reference(
         noise_av=f(noise.av),
         noise_obs=f(noise.obstacle),
         draws=draws,
+        steer_rate=steer_rate,
     )
 
 
@@ -303,6 +306,8 @@ def controller_config(ref: JaxReference, seed: int = 0, *, receipt_stamps: bool 
         y_ref=0.0,
         barrier=BarrierParams(*sc.barrier),
         seed=seed,
+        steer_rate=ref.steer_rate,
+        control_period=sc.dt,
         **extra,
     )
 
@@ -330,7 +335,7 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
         lines.append(f"[{name}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
         lines.append("")
-    ctl = config_to_dict(controller)
+    ctl = {k: v for k, v in config_to_dict(controller).items() if v is not None}  # (None: unset)
     nested = {k: v for k, v in ctl.items() if isinstance(v, dict)}
     lines.append("[controller]")
     lines += [f"{k} = {_toml_value(v)}" for k, v in ctl.items() if k not in nested]
@@ -490,6 +495,9 @@ def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow
         infeasible += int(fields.get("feasible", 1.0) < 0.5)
         stops += int(fields.get("brake", 0.0) > 0.5)
         du = max(du, float(np.max(np.abs(np.array([accel, steer]) - ref.traj["u_safe"][r, k]))))
+        if ref.steer_rate is not None:  # the steering actuator reaches +- rate dt per step
+            reach = ref.steer_rate * sc.dt
+            steer = min(max(steer, steer_fb - reach), steer_fb + reach)
         state = bicycle_step(state, (accel, steer), sc.dt, DEFAULT_PARAMS, sc.substeps)
         steer_fb = min(max(steer, DEFAULT_PARAMS.delta_min), DEFAULT_PARAMS.delta_max)
     T = sc.n_steps
@@ -680,6 +688,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
         "inprocess); default: off",
     )
+    parser.add_argument(
+        "--steer-rate",
+        type=float,
+        default=None,
+        metavar="R",
+        help="the steering actuator's rate limit at the road wheels, rad/s, in both loops "
+        "(the JAX rollout, the vehicle controller and the simulated plant); default: none",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
     from wbjax.cli import add_sensing_arguments
 
@@ -693,6 +709,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not 0.0 < args.eps < 1.0:
         print("wbjax sil: --eps must lie in (0, 1)", file=sys.stderr)
+        return 2
+    steer_rate = getattr(args, "steer_rate", None)
+    if steer_rate is not None and not (math.isfinite(steer_rate) and steer_rate > 0):
+        print("wbjax sil: --steer-rate must be finite and > 0", file=sys.stderr)
         return 2
     if args.jax_samples and args.transport != "inprocess":
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
@@ -710,7 +730,10 @@ def run(args: argparse.Namespace) -> int:
         f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method}, "
         f"{sensing_line(sensing)} ..."
     )
-    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps, sensing)
+    ref = jax_reference(
+        args.scenario, args.runs, args.seed, args.method, args.eps, steer_rate=steer_rate,
+        sensing=sensing,
+    )  # fmt: skip
     t_jax = time.perf_counter() - t0
     try:
         rows = run_sil(
@@ -735,6 +758,7 @@ def run(args: argparse.Namespace) -> int:
         transport=args.transport,
         interface="virtual" if args.transport == "inprocess" else args.interface or "udp_multicast",
         jax_samples=bool(args.jax_samples),
+        steer_rate=steer_rate,
         sensing=sensing.to_json(),
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
