@@ -434,6 +434,12 @@ def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
         help="output directory, created if missing; default: %(default)s",
     )
     add_sensing_arguments(p)
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="read the cells already in DIR/cells/ instead of running them (refused when "
+        "DIR/cells/spec.json names another runs/seed/sensing); default: off",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
     # fmt: skip
 
@@ -475,7 +481,13 @@ def _run_reproduce(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     with tqdm(total=total, unit="run", disable=args.no_progress, smoothing=0.1) as bar:
-        summary = study.reproduce(spec, args.out, progress=bar.update)
+        try:
+            summary = study.reproduce(
+                spec, args.out, progress=bar.update, log=bar.write, resume=args.resume
+            )
+        except study.ResumeError as e:
+            print(f"wbjax reproduce: error: --resume: {e}", file=sys.stderr)
+            return 2
     wall = time.perf_counter() - t0
     table = metrics.paper_frame(summary)
     print(

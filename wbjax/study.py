@@ -36,6 +36,7 @@ __all__ = [
     "StudySpec",
     "reproduce",
     "REPRODUCE_METHODS",
+    "ResumeError",
     "study_scenario",
 ]
 
@@ -179,26 +180,87 @@ def _cell_path(out: Path, k: int, name: str) -> Path:
     return out / "cells" / f"scenario{k}_{name}.parquet"
 
 
+class ResumeError(ValueError):
+    """``reproduce(resume=True)`` found cells of another study in the output directory."""
+
+
+def _spec_json(spec: StudySpec) -> dict:
+    """The parts of the spec that decide a cell's numbers (not chunk size or figures)."""
+    return {
+        "runs": spec.runs,
+        "seed": spec.seed,
+        "detect_range": str(spec.detect_range),
+        "nominal_fallback": spec.nominal_fallback,
+        "sensing": spec.sensing.to_json(),
+    }
+
+
+def _check_or_write_spec(out: Path, spec: StudySpec, resume: bool) -> None:
+    path = out / "cells" / "spec.json"
+    want = _spec_json(spec)
+    if resume and path.is_file():
+        have = json.loads(path.read_text())
+        if have != want:
+            raise ResumeError(
+                f"{path} was written by another study ({have}); this one is {want}: "
+                "use another --out or drop --resume"
+            )
+        return
+    path.write_text(json.dumps(want, indent=2))
+
+
+def _read_cell(path: Path, spec: StudySpec, k: int, name: str) -> pd.DataFrame:
+    runs = pd.read_parquet(path)
+    ok = (
+        len(runs) == spec.runs
+        and {"scenario", "method", "success"} <= set(runs.columns)
+        and (runs["scenario"] == k).all()
+        and (runs["method"] == name).all()
+    )
+    if not ok:
+        raise ResumeError(
+            f"{path} is not scenario {k} / {name} with {spec.runs} runs: delete it or use "
+            "another --out"
+        )
+    return runs
+
+
 def reproduce(
     spec: StudySpec,
     out: Path,
     *,
     progress: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
+    resume: bool = False,
 ) -> pd.DataFrame:
     """Runs the study, writing ``out/cells/*.parquet`` as cells finish, then ``runs.parquet``,
     ``summary.csv``, ``study.json`` (spec, timings, versions) and the trajectory figures.
+
+    With ``resume`` the cells already in ``out/cells/`` are read instead of run (a cell is a pure
+    function of the spec: run r's key is ``fold_in(PRNGKey(seed), r)`` whatever else runs, so a
+    resumed study equals an uninterrupted one bit for bit). ``out/cells/spec.json``, written before
+    the first cell, must then equal the spec's (:class:`ResumeError` otherwise); a cell of another
+    run count or without the per-run columns is refused too.
 
     Returns:
         The summary DataFrame (one row per cell, :data:`metrics.SUMMARY_COLUMNS`).
     """
     out = Path(out)
     (out / "cells").mkdir(parents=True, exist_ok=True)
+    _check_or_write_spec(out, spec, resume)
     controller = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=spec.nominal_fallback)
     frames, timings = [], {}
     for k in spec.scenarios:
         scen = study_scenario(k, spec)
         for name in spec.methods:
+            path = _cell_path(out, k, name)
+            if resume and path.is_file():
+                runs = _read_cell(path, spec, k, name)
+                log(f"resume: read {path} ({len(runs)} runs)")
+                if progress is not None:
+                    progress(spec.runs)
+                frames.append(runs)
+                continue
             t0 = time.perf_counter()
             runs = evaluate(
                 scen,
@@ -212,7 +274,9 @@ def reproduce(
             timings[f"scenario{k}/{name}"] = time.perf_counter() - t0
             runs.insert(0, "method", name)
             runs.insert(0, "scenario", k)
-            runs.to_parquet(_cell_path(out, k, name), index=False)
+            tmp = path.with_suffix(".parquet.tmp")
+            runs.to_parquet(tmp, index=False)
+            tmp.replace(path)  # a killed study leaves no half-written cell
             frames.append(runs)
             metrics.summarize(pd.concat(frames, ignore_index=True)).to_csv(
                 out / "summary.csv", index=False
