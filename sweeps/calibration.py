@@ -1,14 +1,14 @@
 """Risk calibration: the true barrier-condition violation rate against eps, two sweeps side by side.
 
 Reads the ``results.parquet`` of a sweep over eps under the paper's i.i.d. sensing
-(``risk_levels.toml``) and of its realistic twin (``risk_levels_realistic.toml``) and plots, per
+(``calibration_iid.toml``) and of its realistic twin (``calibration_realistic.toml``) and plots, per
 scenario, ``true_cbc_violation_rate`` (the share of the filter's active steps at which the barrier
 condition at the true positions and obstacle velocity is negative, ``wbjax.metrics``) against eps
 for each method, i.i.d. solid and realistic dashed, with the line ``rate = eps``. Also writes the
 plotted numbers as CSV beside the figure::
 
-    .venv/bin/python sweeps/calibration.py out/sweep/risk_levels out/sweep/risk_levels_realistic \\
-        --out docs/figures/risk_calibration.png
+    .venv/bin/python sweeps/calibration.py out/sweep/calibration_iid \\
+        out/sweep/calibration_realistic --out docs/figures/risk_calibration.png
 """
 
 from __future__ import annotations

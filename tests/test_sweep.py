@@ -177,7 +177,7 @@ def test_cli_reports_an_unreachable_scheduler(tmp_path, capsys):
 def test_shipped_configs_parse_and_expand():
     expect = {"paper": 12, "risk_levels": 32, "sensor_weights": 72, "noise": 60, "dropout": 24}
     expect["all_methods"] = 21
-    expect |= {"risk_levels_realistic": 48, "latency_tau": 80}
+    expect |= {"calibration_iid": 20, "calibration_realistic": 30, "latency_tau": 36}
     for name, n in expect.items():
         spec = sweep.load_config(REPO / "sweeps" / f"{name}.toml")
         assert len(sweep.cells(spec)) == n, name
