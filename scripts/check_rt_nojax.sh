@@ -20,7 +20,7 @@ import importlib.util, json, subprocess, sys, threading, time
 
 assert importlib.util.find_spec("jax") is None, "jax is installed in the no-JAX venv"
 import can
-import wbjax.rt, wbjax.rt.loop, wbjax.rt.sil_bus, wbjax.vehicle_cli  # noqa: F401
+import wbjax.rt, wbjax.rt.loop, wbjax.rt.sil_bus, wbjax.cli  # noqa: F401
 from wbjax.rt.can import load_mapping
 from wbjax.rt.loop import DEFAULT_VEHICLE_TOML
 assert "jax" not in sys.modules
@@ -52,7 +52,7 @@ def feeder():  # the crossing VRU and the car, as frames on the bus
 th = threading.Thread(target=feeder)
 th.start()
 try:
-    rc = wbjax.vehicle_cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "2",
+    rc = wbjax.cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "2",
                                  "--log", "vehicle.jsonl"])
 finally:
     stop.set()
@@ -61,7 +61,7 @@ assert rc == 0, f"wbjax vehicle exited {rc}"
 cycles = [json.loads(l) for l in open("vehicle.jsonl") if '"type": "cycle"' in l]
 computed = [c for c in cycles if c["record"] and not c["record"]["status"].startswith("stop")]
 assert len(cycles) >= 20 and len(computed) >= 10, (len(cycles), len(computed))
-rc = wbjax.vehicle_cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
+rc = wbjax.cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
 assert rc == 0, "replay did not reproduce the commands"
 assert "jax" not in sys.modules
 print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact")

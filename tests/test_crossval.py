@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 
 from wbjax import crossval, rollout
+from wbjax.cli import crossval as crossval_cli
 from wbjax.reference import closed_loop
 from wbjax.scenarios import Timing, paper_scenario
 
@@ -96,12 +97,12 @@ def test_run_noise_is_step_noise() -> None:
 
 def test_crossval_cli_writes_the_csv(tmp_path) -> None:
     parser = argparse.ArgumentParser()
-    crossval.add_arguments(parser)
+    crossval_cli.add_arguments(parser)
     args = parser.parse_args(
         ["--runs", "1", "--scenario", "1", "--method", "WB-CBF", "--steps", str(N_STEPS)]
         + ["--mpc-warm-iterations", "50", "--no-progress", "--out", str(tmp_path)]
     )
-    assert crossval.run(args) == 0
+    assert crossval_cli.run(args) == 0
     df = pd.read_csv(tmp_path / "crossval.csv")
     assert len(df) == 1
     for col in ("max_du_safe", "diverge_step", "max_pos_div", "jax_min_distance",
@@ -113,7 +114,7 @@ def test_crossval_cli_writes_the_csv(tmp_path) -> None:
 
 def test_crossval_flags_are_checked() -> None:
     parser = argparse.ArgumentParser()
-    crossval.add_arguments(parser)
+    crossval_cli.add_arguments(parser)
     bad_flags = (
         ["--runs", "0"],
         ["--mpc-warm-iterations", "2,x"],
@@ -128,7 +129,7 @@ def test_crossval_flags_are_checked() -> None:
 def test_reference_refuses_a_filter_it_does_not_implement() -> None:
     """The CLI's method list is the reference's, and a Gaussian-filter Method is refused."""
     parser = argparse.ArgumentParser()
-    crossval.add_arguments(parser)
+    crossval_cli.add_arguments(parser)
     choices = next(a.choices for a in parser._actions if a.dest == "method")
     assert list(choices) == list(closed_loop.REFERENCE_METHODS)
     with pytest.raises(ValueError, match="no 'gauss' filter"):

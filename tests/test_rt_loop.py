@@ -16,6 +16,7 @@ import can
 import pytest
 from rt_world import World
 
+from wbjax.cli import main as cli_main
 from wbjax.rt.controller import Controller
 from wbjax.rt.loop import (
     DEFAULT_VEHICLE_TOML,
@@ -26,7 +27,6 @@ from wbjax.rt.loop import (
     read_log,
     replay,
 )
-from wbjax.vehicle_cli import main as cli_main
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("jax")
 
 from wbjax import sil  # noqa: E402
+from wbjax.cli import sil as sil_cli  # noqa: E402
 from wbjax.rt.can import CanAdapter, load_mapping  # noqa: E402
 from wbjax.rt.messages import Detection, GnssFix, VehicleFeedback  # noqa: E402
 from wbjax.rt.sil_bus import TICK_NEW_RUN, SimPeer, TickBus, parse_tick, tick_frame  # noqa: E402
@@ -33,7 +34,7 @@ def _ref():
 
 def _args(out, **kw) -> argparse.Namespace:
     p = argparse.ArgumentParser()
-    sil.add_arguments(p)
+    sil_cli.add_arguments(p)
     argv = ["--scenario", "2", "--runs", str(RUNS), "--out", str(out), "--no-progress"]
     for k, v in kw.items():
         flag = "--" + k.replace("_", "-")
@@ -43,7 +44,7 @@ def _args(out, **kw) -> argparse.Namespace:
 
 def test_cli_inprocess_agrees_with_jax_and_writes_the_csv(tmp_path, capsys):
     _ref()
-    assert sil.run(_args(tmp_path, transport="inprocess", logs=True)) == 0
+    assert sil_cli.run(_args(tmp_path, transport="inprocess", logs=True)) == 0
     rows = list(csv.DictReader((tmp_path / "sil.csv").open()))
     assert len(rows) == RUNS
     for col in ("run", "success", "min_distance_m", "jax_success", "jax_min_distance_m"):

@@ -18,14 +18,13 @@ the start of step k on the two paths:
 * each path's minimum distance and success (``rollout.RunMetrics``).
 
 The float64 batch path runs in this process with JAX's x64 mode on and the scenario built in
-float64. A float32 batch path (``--dtypes float32``) needs x64 off, so it runs in a subprocess,
+float64. A float32 batch path (``dtypes=("float32",)``) needs x64 off, so it runs in a subprocess,
 and its draws are float32 normals (a different stream from the float64 ones): those rows compare
 with a reference fed the same float32 draws (cast to float64).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -39,13 +38,10 @@ import numpy as np
 __all__ = [
     "CONTROL_TOL",
     "DIVERGE_M",
-    "HELP",
-    "DESCRIPTION",
-    "add_arguments",
     "compare_run",
     "crossval",
+    "cross_validate",
     "jax_runs",
-    "run",
     "summarize",
 ]
 
@@ -54,20 +50,6 @@ DIVERGE_M = 1e-2
 
 CONTROL_TOL = 1e-3
 """The bar on the per-step filtered-control difference (m/s^2 and rad)."""
-
-HELP = "cross-validate the JAX batch path against the paper's IPOPT stack, run by run"
-
-DESCRIPTION = (
-    "Run the JAX batch closed loop (rollout.batch_simulator, float64 with x64 on) and the "
-    "reference closed loop (numpy + IPOPT through CasADi: converged MPC and the paper's CVaR-CBF "
-    "NLP, float64) on the same scenario, method and run keys, hence the same sensor draws and "
-    "samples. Per run: the step at which the AV positions first differ by more than "
-    "--diverge-m metres (divergence), the largest per-step difference in the filtered control "
-    "before it (m/s^2 and rad), the same for the MPC's nominal control, the largest position "
-    "divergence, each path's minimum distance and success. Writes DIR/crossval.csv (one row per "
-    "run and JAX variant) and DIR/crossval.json (the summary and the command), and prints the "
-    "summary. The reference takes about 2 s per run (two IPOPT solves per step)."
-)
 
 _CSV_NAME = "crossval.csv"
 
@@ -222,7 +204,7 @@ def crossval(
     n_steps: int = 120,
     progress: bool = True,
 ):
-    """Cross-validate ``runs`` runs (see the module docstring); needs JAX's x64 mode on.
+    """Cross-validate ``runs`` runs (see the module docstring), in a JAX x64 scope.
 
     Args:
         scenario: the paper's scenario, 1, 2 or 3.
@@ -240,20 +222,23 @@ def crossval(
     Returns:
         A pandas DataFrame, one row per (run, dtype, warm iteration count).
     """
-    import jax
+    from wbjax.precision import x64_scope
+
+    bad = sorted(set(dtypes) - {"float64", "float32"})
+    if bad:
+        raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
+    with x64_scope(True):
+        return _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m,
+                         n_steps, progress)  # fmt: skip
+
+
+def _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress):
     import pandas as pd
     from tqdm import tqdm
 
     from wbjax import rollout
     from wbjax.reference.closed_loop import run_noise, simulate_reference
 
-    if not jax.config.jax_enable_x64:
-        raise RuntimeError(
-            "crossval needs JAX's x64 mode: jax.config.update('jax_enable_x64', True)"
-        )
-    bad = sorted(set(dtypes) - {"float64", "float32"})
-    if bad:
-        raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
     sc, m, config = _setup(scenario, method, "float64", n_steps)
     keys = rollout.run_keys(seed, runs)
     batches = {}
@@ -335,116 +320,7 @@ def summarize(df, control_tol: float = CONTROL_TOL):
     return pd.DataFrame(out)
 
 
-# ----------------------------------------------------------------------------- command line
-
-
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated integers, got {text!r}"
-        ) from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {text!r}")
-    return values
-
-
-def _dtype_list(text: str) -> tuple[str, ...]:
-    values = tuple(x.strip() for x in text.split(","))
-    if not values or any(v not in ("float64", "float32") for v in values):
-        raise argparse.ArgumentTypeError(f"expected float64 and/or float32, got {text!r}")
-    return values
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
-    return value
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of ``wbjax crossval`` (help texts end with their defaults)."""
-    from wbjax.cli import out_dir, positive_int
-    from wbjax.rollout import METHODS as ALL_METHODS
-
-    # the reference stack's filters (``reference.closed_loop.REFERENCE_FILTERS``; not imported
-    # here, so that ``wbjax --help`` does not load CasADi)
-    METHODS = [m for m, (_, f) in ALL_METHODS.items() if f in ("none", "point", "cvar")]
-
-    p.add_argument(
-        "--runs",
-        type=positive_int,
-        default=10,
-        metavar="N",
-        help="runs 0..N-1 of the seed's keys (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--scenario",
-        type=int,
-        choices=(1, 2, 3),
-        default=2,
-        metavar="K",
-        help="the paper's scenario 1, 2 or 3; default: %(default)s",
-    )
-    p.add_argument(
-        "--method",
-        choices=list(METHODS),
-        default="WB-CVaR-CBF",
-        metavar="M",
-        help=f"one of {', '.join(METHODS)}; default: %(default)s",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="S",
-        help="base seed; run r has key fold_in(PRNGKey(S), r); default: %(default)s",
-    )
-    p.add_argument(
-        "--mpc-warm-iterations",
-        type=_int_list,
-        default=(4,),
-        metavar="W[,W...]",
-        help="the JAX path's iLQR iterations per replan, one batch run per value "
-        "(the reference MPC is IPOPT-converged); default: 4 (the rollout's)",
-    )
-    p.add_argument(
-        "--dtypes",
-        type=_dtype_list,
-        default=("float64",),
-        metavar="D[,D]",
-        help="the JAX path's dtypes, float64 and/or float32 (float32 runs in a "
-        "subprocess with its own float32 draws, and the reference is re-run on "
-        "them); default: float64",
-    )
-    p.add_argument(
-        "--steps",
-        type=positive_int,
-        default=120,
-        metavar="T",
-        help="control steps per run (0.05 s each; the paper scenario lasts 6 s); "
-        "default: %(default)s",
-    )
-    p.add_argument(
-        "--diverge-m",
-        type=_positive_float,
-        default=DIVERGE_M,
-        metavar="M",
-        help="position difference (m) that counts as diverged; default: %(default)s",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
-    p.add_argument(
-        "--out",
-        type=out_dir,
-        default=Path("out/crossval"),
-        metavar="DIR",
-        help="output directory, created if missing; default: %(default)s",
-    )
+# ----------------------------------------------------------------------------- the command
 
 
 def _print_summary(summary) -> None:
@@ -461,47 +337,48 @@ def _print_summary(summary) -> None:
         )
 
 
-def run(args: argparse.Namespace) -> int:
-    """``wbjax crossval``: enables x64, runs :func:`crossval`, writes the CSV and JSON."""
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+def cross_validate(
+    out: str | Path,
+    *,
+    scenario: int,
+    method: str,
+    runs: int,
+    seed: int = 0,
+    warm_iterations: tuple[int, ...] = (4,),
+    dtypes: tuple[str, ...] = ("float64",),
+    diverge_m: float = DIVERGE_M,
+    n_steps: int = 120,
+    progress: bool = True,
+    argv: list[str] | None = None,
+):
+    """``wbjax crossval``: :func:`crossval`, then ``out/crossval.csv`` and ``out/crossval.json``
+    (the summary and ``argv``), and the summary printed; returns the summary frame."""
+    out = Path(out)
     t0 = time.perf_counter()
     df = crossval(
-        args.scenario,
-        args.method,
-        args.runs,
-        args.seed,
-        warm_iterations=tuple(args.mpc_warm_iterations),
-        dtypes=tuple(args.dtypes),
-        diverge_m=args.diverge_m,
-        n_steps=args.steps,
-        progress=not args.no_progress,
+        scenario,
+        method,
+        runs,
+        seed,
+        warm_iterations=tuple(warm_iterations),
+        dtypes=tuple(dtypes),
+        diverge_m=diverge_m,
+        n_steps=n_steps,
+        progress=progress,
     )
     summary = summarize(df)
-    args.out.mkdir(parents=True, exist_ok=True)
-    csv = args.out / _CSV_NAME
+    out.mkdir(parents=True, exist_ok=True)
+    csv = out / _CSV_NAME
     df.to_csv(csv, index=False)
     info = {
-        "argv": sys.argv,
-        "diverge_m": args.diverge_m,
+        "argv": argv,
+        "diverge_m": diverge_m,
         "control_tol": CONTROL_TOL,
         "seconds": time.perf_counter() - t0,
         "summary": summary.to_dict("records"),
     }
-    (args.out / "crossval.json").write_text(json.dumps(info, indent=2) + "\n")
+    (out / "crossval.json").write_text(json.dumps(info, indent=2) + "\n")
     _print_summary(summary)
     print(f"wrote {csv}")
-    print(f"wrote {args.out / 'crossval.json'}")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m wbjax.crossval`` (the same flags as ``wbjax crossval``)."""
-    p = argparse.ArgumentParser(prog="python -m wbjax.crossval", description=DESCRIPTION)
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    print(f"wrote {out / 'crossval.json'}")
+    return summary

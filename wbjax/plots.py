@@ -11,7 +11,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from wbjax import rollout  # noqa: E402
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario  # noqa: E402
 
 __all__ = ["trajectories", "COMPARED"]
@@ -22,18 +21,23 @@ COMPARED = ("CBF", "WB-CVaR-CBF")
 _R_VEHICLE, _R_OBSTACLE = 1.8, 1.0
 
 
-def trajectories(scenario: Scenario, k: int, spec, controller, path: Path) -> None:
-    """``path``: the AV paths of ``spec.trajectories`` runs (the same keys for both methods),
-    the VRU's path, and at each run's closest approach the VRU disc (1 m), the success clearance
-    (2.8 m, AV centre outside it) and the barrier's margin D around the VRU, with the AV disc."""
-    from wbjax.study import record_runs
+def trajectories(scenario: Scenario, k: int, recorded: dict, path: Path) -> None:
+    """``path``: per method of :data:`COMPARED`, the AV paths of the recorded runs (the same keys
+    for both methods), the VRU's path, and at each run's closest approach the VRU disc (1 m), the
+    success clearance (2.8 m, AV centre outside it) and the barrier's margin D around the VRU,
+    with the AV disc.
 
-    runs = list(range(spec.trajectories))
+    Args:
+        scenario: the scenario the runs ran (its barrier margin is drawn).
+        k: the scenario's number (for the titles).
+        recorded: method name -> ``(rollout.RunMetrics, rollout.Trajectory)`` of its runs, as
+            ``study.record_runs`` returns them (numpy arrays with a leading run axis).
+        path: the PNG to write.
+    """
     fig, axes = plt.subplots(1, len(COMPARED), figsize=(6.5 * len(COMPARED), 5.2), sharey=True)
     for ax, name in zip(np.atleast_1d(axes), COMPARED, strict=True):
-        m, tr = record_runs(
-            scenario, rollout.method(name), runs, seed=spec.seed, controller=controller
-        )
+        m, tr = recorded[name]
+        runs = range(len(np.asarray(m.success)))
         obs = np.asarray(tr.obstacle[0])
         ax.plot(obs[:, 0], obs[:, 1], color="0.35", lw=1.2, ls="--", label="VRU path")
         ax.annotate("", xy=obs[-1], xytext=obs[-8], arrowprops=dict(arrowstyle="->", color="0.35"))

@@ -57,6 +57,7 @@ from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
 from wbjax.gauss_cbf import barrier_moments
 from wbjax.gauss_cbf import solve as gauss_solve
+from wbjax.methods import ADAPTIVE_METHODS, FILTERS, FUSIONS, METHODS, PAPER_METHODS, PAPER_WEIGHTS
 from wbjax.mpc import (
     DEFAULT_CONFIG,
     MPCConfig,
@@ -93,36 +94,6 @@ __all__ = [
     "run_keys",
     "batch_simulator",
 ]
-
-FUSIONS = ("wb", "mean", "product", "ci")
-"""Fusion rules by code (index); names as in ``wbjax.fusion.FUSIONS``."""
-
-FILTERS = ("none", "point", "cvar", "gauss")
-"""Safety filters by code: MPC only, the one-row CBF at the point estimates, the sampled
-CVaR-CBF, the closed-form Gaussian-CVaR CBF (``wbjax.gauss_cbf``)."""
-
-METHODS: dict[str, tuple[str, str]] = {
-    "none": ("wb", "none"),
-    "CBF": ("mean", "point"),
-    "WB-CBF": ("wb", "point"),
-    "WB-CVaR-CBF": ("wb", "cvar"),
-    "Bayes-CVaR-CBF": ("product", "cvar"),
-    "CI-CVaR-CBF": ("ci", "cvar"),
-    "WB-Gauss-CBF": ("wb", "gauss"),
-    "WB-CVaR-CBF-adaptive": ("wb", "cvar"),
-}
-"""Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row); the last
-four go beyond the paper: product (Bayesian) fusion, covariance intersection, the Gaussian CVaR in
-closed form, and weights renormalised over the fresh readings under dropout
-(:data:`ADAPTIVE_METHODS`)."""
-
-PAPER_METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
-
-ADAPTIVE_METHODS = ("WB-CVaR-CBF-adaptive",)
-"""Methods that renormalise over the fresh readings under dropout; the others hold (module doc)."""
-
-PAPER_WEIGHTS = (0.4, 0.4, 0.2)
-"""The paper's sensor weights (lidar, camera, v2x)."""
 
 
 class Method(NamedTuple):

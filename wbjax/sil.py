@@ -33,7 +33,6 @@ Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -49,26 +48,12 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = [
-    "HELP",
-    "DESCRIPTION",
     "JaxReference",
     "World",
-    "add_arguments",
     "jax_reference",
-    "run",
+    "run_and_report",
     "run_sil",
 ]
-
-HELP = "software-in-the-loop: the vehicle loop on a CAN bus vs the JAX rollout, same noise"
-DESCRIPTION = (
-    "Play the paper's scenario K as a simulator (true motion, sensor readings from the JAX "
-    "rollout's own noise draws) against the real-time vehicle loop, which gets the readings as "
-    "CAN frames and sends actuator frames back, in a separate process over udp_multicast on "
-    "loopback (default) or in-process over the virtual interface; simulated time, so runs are "
-    "deterministic. Compares each run's verdict and minimum distance with the JAX rollout of "
-    "the same noise. Writes DIR/sil.csv (one row per run), DIR/sil_summary.json and, with "
-    "--logs, one vehicle log per run. Exit status 0 when every run completed, 1 otherwise."
-)
 
 CSV_FIELDS = (
     "run",
@@ -133,10 +118,16 @@ class JaxReference(NamedTuple):
 def jax_reference(
     scenario: int, runs: int, seed: int = 0, method: str = "WB-CVaR-CBF", eps: float = 0.05
 ) -> JaxReference:
-    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise."""
-    import jax
+    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise
+    (in a JAX x64 scope: the caller's mode is left as it was)."""
+    from wbjax.precision import x64_scope
 
-    jax.config.update("jax_enable_x64", True)
+    with x64_scope(True):
+        return _jax_reference(scenario, runs, seed, method, eps)
+
+
+def _jax_reference(scenario: int, runs: int, seed: int, method: str, eps: float) -> JaxReference:
+    import jax
     import jax.numpy as jnp
 
     from wbjax import rollout as R
@@ -553,130 +544,62 @@ def summary(rows: list[SilRow], **extra) -> dict:
     }
 
 
-# ----------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------- the command
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``wbjax sil``."""
-    from wbjax.rt.controller import METHODS
-
-    parser.add_argument(
-        "--scenario",
-        type=int,
-        required=True,
-        choices=(1, 2, 3),
-        metavar="K",
-        help="the paper scenario, 1, 2 or 3 (required: no default)",
-    )
-    parser.add_argument("--runs", type=int, default=100, metavar="N", help="runs; default: 100")
-    parser.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="S",
-        help="run r uses fold_in(PRNGKey(S), r); default: 0",
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/sil"),
-        metavar="DIR",
-        help="output directory; default: out/sil",
-    )
-    parser.add_argument(
-        "--method", default="WB-CVaR-CBF", choices=METHODS, help="the filter; default: WB-CVaR-CBF"
-    )
-    parser.add_argument("--eps", type=float, default=0.05, help="CVaR risk level; default: 0.05")
-    parser.add_argument(
-        "--transport",
-        choices=("process", "inprocess"),
-        default="process",
-        help="the vehicle loop in its own process over --interface (default), or in this "
-        "process over python-can's virtual interface",
-    )
-    parser.add_argument(
-        "--interface",
-        default=None,
-        help="python-can interface of --transport process (default udp_multicast)",
-    )
-    parser.add_argument(
-        "--channel",
-        default=None,
-        help="its channel; default: for udp_multicast the group 239.74.163.2",
-    )
-    parser.add_argument(
-        "--port", type=int, default=None, help="udp_multicast port (default: a random one)"
-    )
-    parser.add_argument(
-        "--logs",
-        action="store_true",
-        help="keep the vehicle loop's log of each run in DIR/logs; default: off",
-    )
-    parser.add_argument(
-        "--jax-samples",
-        action="store_true",
-        help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
-        "inprocess); default: off",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``wbjax sil``; returns the exit status."""
-    if args.runs < 1:
-        print("wbjax sil: --runs must be >= 1", file=sys.stderr)
-        return 2
-    if not 0.0 < args.eps < 1.0:
-        print("wbjax sil: --eps must lie in (0, 1)", file=sys.stderr)
-        return 2
-    if args.jax_samples and args.transport != "inprocess":
-        print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
-        return 2
+def run_and_report(
+    *,
+    scenario: int,
+    runs: int,
+    seed: int = 0,
+    method: str = "WB-CVaR-CBF",
+    eps: float = 0.05,
+    out: str | Path = Path("out/sil"),
+    transport: str = "process",
+    interface: str | None = None,
+    channel: str | None = None,
+    port: int | None = None,
+    logs: bool = False,
+    jax_samples: bool = False,
+    progress: bool = True,
+) -> int:
+    """``wbjax sil``: the JAX reference, :func:`run_sil`, ``out/sil_summary.json`` and a line of
+    agreement printed; returns the exit status (0, or 1 when a run could not complete)."""
     t0 = time.perf_counter()
-    print(f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method} ...")
-    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps)
+    print(f"JAX reference: scenario {scenario}, {runs} runs, {method} ...")
+    ref = jax_reference(scenario, runs, seed, method, eps)
     t_jax = time.perf_counter() - t0
     try:
         rows = run_sil(
             ref,
-            args.out,
-            transport=args.transport,
-            interface=args.interface,
-            channel=args.channel,
-            port=args.port,
-            logs=args.logs,
-            jax_samples=args.jax_samples,
-            progress=not args.no_progress,
+            out,
+            transport=transport,
+            interface=interface,
+            channel=channel,
+            port=port,
+            logs=logs,
+            jax_samples=jax_samples,
+            progress=progress,
         )
     except (RuntimeError, ValueError, OSError) as e:
         print(f"wbjax sil: {e}", file=sys.stderr)
         return 1
     s = summary(
         rows,
-        scenario=args.scenario,
-        method=args.method,
-        seed=args.seed,
-        transport=args.transport,
-        interface="virtual" if args.transport == "inprocess" else args.interface or "udp_multicast",
-        jax_samples=bool(args.jax_samples),
+        scenario=scenario,
+        method=method,
+        seed=seed,
+        transport=transport,
+        interface="virtual" if transport == "inprocess" else interface or "udp_multicast",
+        jax_samples=bool(jax_samples),
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )
-    Path(args.out, "sil_summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    Path(out, "sil_summary.json").write_text(json.dumps(s, indent=2) + "\n")
     print(
         f"verdict agreement SIL vs JAX: {s['agree']}/{s['runs']} ({100 * s['agreement']:.1f}%); "
         f"success SIL {100 * s['success_rate']:.1f}%, JAX {100 * s['jax_success_rate']:.1f}%; "
         f"|min distance SIL - JAX| mean {s['min_distance_abs_diff_mean_m']:.3f} m, max "
-        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(args.out, 'sil.csv')}"
+        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(out, 'sil.csv')}"
     )
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="wbjax sil", description=DESCRIPTION)
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -211,7 +211,14 @@ def reproduce(
         for k in spec.scenarios:
             scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
             path = out / f"trajectories_scenario{k}.png"
-            plots.trajectories(scen, k, spec, controller, path)
+            runs = range(spec.trajectories)
+            recorded = {
+                name: record_runs(
+                    scen, rollout.method(name), runs, seed=spec.seed, controller=controller
+                )
+                for name in plots.COMPARED
+            }
+            plots.trajectories(scen, k, recorded, path)
             figures.append(path.name)
     meta = {
         "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},

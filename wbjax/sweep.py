@@ -36,7 +36,6 @@ for bit (tested).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import itertools
@@ -49,6 +48,8 @@ import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+
+from wbjax.config_types import ConfigError
 
 __all__ = [
     "GRID_KEYS",
@@ -63,10 +64,7 @@ __all__ = [
     "run_cell",
     "run_sweep",
     "write_plots",
-    "HELP",
-    "DESCRIPTION",
-    "add_arguments",
-    "run",
+    "run_and_report",
 ]
 
 GRID_KEYS = (
@@ -127,10 +125,6 @@ _PRESET_SENSORS = {
     2: dict(sigma_gps=0.5, sigma_lidar=0.1, sigma_camera=0.2, sigma_v2x=1.0, mu_v2x=0.0),
     3: dict(sigma_gps=0.5, sigma_lidar=0.1, sigma_camera=0.2, sigma_v2x=1.0, mu_v2x=-1.0),
 }
-
-
-class ConfigError(ValueError):
-    """A sweep configuration the user must fix (the message says what and where)."""
 
 
 # ----------------------------------------------------------------------------- validation
@@ -414,20 +408,19 @@ def run_cell(
 ) -> dict:
     """One cell's summary row: its parameters and ``metrics.summarize``'s columns.
 
-    Runs on a Dask worker as well as in the driver (``x64``: JAX's x64 flag of the driver, set
-    here when it differs, so that every process runs the same program).
+    Runs on a Dask worker as well as in the driver (``x64``: JAX's x64 mode of the driver; the
+    cell runs in a scope of that mode, so that every process runs the same program and none has
+    its global setting changed).
     """
-    import jax
-
-    if x64 is not None and bool(jax.config.jax_enable_x64) != x64:
-        jax.config.update("jax_enable_x64", x64)
     from wbjax import metrics, study
+    from wbjax.precision import x64_scope
 
-    scen, method, config = build_cell(cell, n_steps)
-    frame = study.evaluate(
-        scen, method, n_runs=runs, seed=seed, config=config, chunk_size=chunk_size,
-        on_chunk=on_chunk,
-    )  # fmt: skip
+    with x64_scope(x64):
+        scen, method, config = build_cell(cell, n_steps)
+        frame = study.evaluate(
+            scen, method, n_runs=runs, seed=seed, config=config, chunk_size=chunk_size,
+            on_chunk=on_chunk,
+        )  # fmt: skip
     frame.insert(0, "method", cell["method"])
     frame.insert(0, "scenario", cell["scenario"])
     summary = metrics.summarize(frame).iloc[0].to_dict()
@@ -706,119 +699,76 @@ def write_plots(results, out: str | Path) -> list[Path]:
     return paths
 
 
-# ----------------------------------------------------------------------------- command line
-
-HELP = "sweep eps, sensor weights, noise, ... over a grid of cells (one process or Dask)"
-
-DESCRIPTION = (
-    "Run a sweep described by a TOML file (sweeps/README.md): scenarios x methods x the "
-    "Cartesian product of the [grid] axes (eps, weights, sigma_gps, sigma_lidar, sigma_camera, "
-    "sigma_v2x, mu_v2x, samples, vru_speed, detect_range, cbf_gains, v2x_dropout), RUNS runs per "
-    "cell, every cell on the same noise draws (common random numbers). Writes DIR/results.parquet "
-    "(one row per cell: the cell's parameters and wbjax reproduce's summary columns, rewritten as "
-    "each cell finishes), DIR/cells/ (one file per finished cell), DIR/sweep.json, "
-    "DIR/timings.json and the figures (SR and MDP against each swept axis with interval bands, SR "
-    "over the weight simplex). The closed loop compiles once per distinct samples value. "
-    "--resume skips the cells already written; --local-cluster N or --scheduler ADDRESS runs the "
-    "cells as Dask tasks, with results equal to one process's."
-)
+# ----------------------------------------------------------------------------- the command
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of ``wbjax sweep`` (help texts end with their defaults)."""
-    from wbjax.cli import out_dir, positive_int
+def run_and_report(
+    config: str | Path,
+    *,
+    out: str | Path | None = None,
+    runs: int | None = None,
+    resume: bool = False,
+    scheduler: str | None = None,
+    local_cluster: int | None = None,
+    plots: bool = True,
+    progress: bool = True,
+):
+    """``wbjax sweep``: load ``config``, run it (in this process, on a local Dask cluster of
+    ``local_cluster`` workers, or on the scheduler at ``scheduler``) with a progress bar, and
+    print the results table; returns the results frame.
 
-    p.add_argument("config", type=Path, metavar="CONFIG.toml",
-                   help="the sweep file (see sweeps/README.md); no default, required")  # fmt: skip
-    p.add_argument(
-        "--out",
-        type=out_dir,
-        default=None,
-        metavar="DIR",
-        help="output directory, created if missing; default: out/sweep/<CONFIG's stem>",
-    )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the sweep in DIR (same config), skipping the cells already written; "
-        "default: off (a DIR holding a sweep is refused)",
-    )
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="run the cells on the Dask scheduler at ADDRESS (e.g. tcp://host:8786; its workers "
-        "need wbjax installed); default: none (this process)",
-    )
-    where.add_argument(
-        "--local-cluster",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="start a local Dask cluster of N single-threaded worker processes and run the "
-        "cells on it; default: none (this process)",
-    )
-    p.add_argument(
-        "--runs",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="runs per cell, overriding the file's [sweep] runs; default: the file's",
-    )
-    p.add_argument("--no-plots", action="store_true", help="skip the figures; default: off")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    Args:
+        config: the sweep TOML file.
+        out: the output directory (default ``out/sweep/<config's stem>``).
+        runs: runs per cell, overriding the file's.
 
-
-def run(args: argparse.Namespace) -> int:
-    """``wbjax sweep``: validate, run, print the results table."""
+    Raises:
+        ConfigError: a bad config, an ``out`` holding another sweep, an unreachable scheduler.
+    """
     import sys
 
-    try:
-        spec = load_config(args.config)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.runs is not None:
-        spec = dataclasses.replace(spec, runs=args.runs)
-    out = args.out if args.out is not None else Path("out/sweep") / args.config.stem
+    config = Path(config)
+    spec = load_config(config)
+    if runs is not None:
+        spec = dataclasses.replace(spec, runs=runs)
+    out = Path(out) if out is not None else Path("out/sweep") / config.stem
     n_cells = len(cells(spec))
     samples = {v for k, vs in spec.grid if k == "samples" for v in vs} or {DEFAULTS["samples"]}
     print(
-        f"sweep {args.config}: {n_cells} cells ({len(spec.scenarios)} scenarios x "
+        f"sweep {config}: {n_cells} cells ({len(spec.scenarios)} scenarios x "
         f"{len(spec.methods)} methods x {n_cells // (len(spec.scenarios) * len(spec.methods))} "
         f"grid points), {spec.runs} runs per cell, seed {spec.seed}; compiles the closed loop "
         f"{len(samples)} time(s) per process (~20 s each) -> {out}",
         flush=True,
     )
     client = cluster = None
-    if args.scheduler or args.local_cluster:
+    if scheduler or local_cluster:
         from dask.distributed import Client, LocalCluster
 
-        if args.local_cluster:
+        if local_cluster:
             cluster = LocalCluster(
-                n_workers=args.local_cluster, threads_per_worker=1, processes=True,
+                n_workers=local_cluster, threads_per_worker=1, processes=True,
                 dashboard_address=None, memory_limit=0,
             )  # fmt: skip
             client = Client(cluster)
         else:
             try:
-                client = Client(args.scheduler)
+                client = Client(scheduler)
             except (OSError, ValueError, TimeoutError) as e:
-                print(f"error: cannot connect to the Dask scheduler {args.scheduler!r}: {e}",
-                      file=sys.stderr)  # fmt: skip
-                return 2
+                raise ConfigError(
+                    f"cannot connect to the Dask scheduler {scheduler!r}: {e}"
+                ) from None
         n_workers = len(client.scheduler_info()["workers"])
         print(f"dask: {n_workers} workers at {client.scheduler.address}")
         if n_workers == 0:
             print("dask: the scheduler has no workers yet; the cells wait until workers join")
     from tqdm import tqdm
 
-    n_done = n_cells - len(pending_cells(spec, out)) if args.resume else 0
+    n_done = n_cells - len(pending_cells(spec, out)) if resume else 0
     done = {"cells": n_done}
     try:
         with tqdm(
-            total=(n_cells - n_done) * spec.runs, unit="run", disable=args.no_progress,
+            total=(n_cells - n_done) * spec.runs, unit="run", disable=not progress,
             smoothing=0.1, postfix=f"cells {n_done}/{n_cells}",
         ) as bar:  # fmt: skip
 
@@ -826,14 +776,10 @@ def run(args: argparse.Namespace) -> int:
                 done["cells"] += 1
                 bar.set_postfix_str(f"cells {done['cells']}/{n_cells}")
 
-            try:
-                results = run_sweep(
-                    spec, out, resume=args.resume, client=client, progress=bar.update,
-                    on_cell=on_cell, plots=not args.no_plots, log=tqdm.write,
-                )  # fmt: skip
-            except ConfigError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
+            results = run_sweep(
+                spec, out, resume=resume, client=client, progress=bar.update,
+                on_cell=on_cell, plots=plots, log=tqdm.write,
+            )  # fmt: skip
     finally:
         if client is not None:
             client.close()
@@ -848,4 +794,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"{timing['cells_run']} cells in {timing['wall_s']:.1f} s: "
               f"{timing['cells_per_minute']:.2f} cells/min")  # fmt: skip
     print(f"wrote {out / 'results.parquet'}")
-    return 0
+    sys.stdout.flush()
+    return results

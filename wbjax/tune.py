@@ -39,7 +39,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -65,10 +64,7 @@ __all__ = [
     "setup",
     "held_out",
     "tune",
-    "HELP",
-    "DESCRIPTION",
-    "add_arguments",
-    "run",
+    "run_and_report",
 ]
 
 EPS_RANGE = (0.01, 0.5)
@@ -473,12 +469,18 @@ def tune(
     Order: held-out evaluation of the initial knobs and of the paper's (0.4, 0.4, 0.2, eps 0.05,
     gains 1), the training steps, the held-out evaluation of the final knobs.
     """
+    from wbjax.precision import x64_scope
+
+    with x64_scope(True if spec.dtype == "float64" else None):
+        return _tune(spec, Path(out), loss=loss, log=log, argv=argv)
+
+
+def _tune(spec, out, *, loss, log, argv) -> dict:
     import jax
     import optax
 
     from wbjax import rollout
 
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "tune.json"
     scenario, method, config = setup(spec)
@@ -652,225 +654,12 @@ def plot(record: dict, path: Path) -> None:
     plt.close(fig)
 
 
-# ----------------------------------------------------------------------------- command line
-
-HELP = "tune the sensor weights (and eps, the barrier gains) by gradient descent through the loop"
-
-DESCRIPTION = (
-    "Gradient-based tuning through the differentiable closed loop. Minimises a smooth surrogate "
-    "objective (soft penalties on true distances below the 2.8 m clearance and below the 5.8 m "
-    "barrier margin, plus lateral and speed tracking and input terms, so that braking to a stop "
-    "is not optimal) over the sensor weights (softmax on the simplex) and optionally eps "
-    "(sigmoid into (0.01, 0.5)) and the class-K gains (softplus), with optax (Adam by default). "
-    "Each step draws R fresh training runs shared by the value and the forward-mode gradient "
-    "(common random numbers); held-out runs 0..H-1 of the seed, disjoint from every training "
-    "run, are evaluated before, after, and with the paper's hand-set weights. Writes "
-    "DIR/tune.json (keys initial, final, objective (one value per step), history, held_out "
-    "with before, after and paper, each with success_rate, sr_ci_low, sr_ci_high, mdp_m; "
-    "rewritten after every step) and DIR/tune.png, and prints progress as it runs."
-)
+# ----------------------------------------------------------------------------- the command
 
 
-def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
-    import argparse
-
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        values = ()
-    if len(values) != n or not all(0 < v < math.inf for v in values):
-        raise argparse.ArgumentTypeError(
-            f"expected {n} comma-separated positive numbers ({what}), got {text!r}"
-        )
-    return values
-
-
-def init_weights(text: str) -> tuple[float, float, float]:
-    """Three comma-separated positive numbers (lidar,camera,v2x), normalised to sum 1."""
-    w = _floats(text, 3, "lidar,camera,v2x")
-    return tuple(x / sum(w) for x in w)
-
-
-def gain_pair(text: str) -> tuple[float, float]:
-    """Two comma-separated positive numbers (alpha1,alpha2)."""
-    return _floats(text, 2, "alpha1,alpha2")
-
-
-def group_list(text: str) -> tuple[str, ...]:
-    """Comma-separated groups out of weights,eps,gains, each at most once."""
-    import argparse
-
-    values = tuple(p.strip() for p in text.split(","))
-    bad = [v for v in values if v not in GROUPS]
-    if bad or len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(
-            f"--tune takes some of {','.join(GROUPS)} once each, got {text!r}"
-            + (f" (unknown: {', '.join(bad)})" if bad else "")
-        )
-    return values
-
-
-def risk_level(text: str) -> float:
-    """A number inside EPS_RANGE."""
-    import argparse
-
-    lo, hi = EPS_RANGE
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number in ({lo}, {hi}), got {text!r}"
-        ) from None
-    if not lo < value < hi:
-        raise argparse.ArgumentTypeError(f"must lie in ({lo}, {hi}), got {text!r}")
-    return value
-
-
-def add_arguments(p) -> None:
-    """The flags of ``wbjax tune`` (help texts end with their defaults)."""
-    from wbjax.cli import out_dir, positive_float, positive_int
-
-    d = TuneSpec()
-    p.add_argument(
-        "--scenario",
-        type=int,
-        choices=(1, 2, 3),
-        default=d.scenario,
-        metavar="K",
-        help="the paper's scenario 1, 2 or 3; default: %(default)s",
-    )
-    p.add_argument(
-        "--method",
-        choices=("WB-CBF", "WB-CVaR-CBF"),
-        default=d.method,
-        help="the filter whose knobs are tuned; default: %(default)s",
-    )
-    p.add_argument(
-        "--init",
-        type=init_weights,
-        default=d.init,
-        metavar="L,C,V",
-        help="starting sensor weights (lidar, camera, v2x), positive, normalised to "
-        "sum 1; default: 0.4,0.4,0.2 (the paper's)",
-    )
-    p.add_argument(
-        "--eps",
-        type=risk_level,
-        default=d.eps,
-        metavar="E",
-        help=f"starting CVaR risk level in {EPS_RANGE}; default: %(default)s",
-    )
-    p.add_argument(
-        "--gains",
-        type=gain_pair,
-        default=d.gains,
-        metavar="A1,A2",
-        help="starting class-K gains alpha1,alpha2 (1/s); default: 1,1",
-    )
-    p.add_argument(
-        "--tune",
-        type=group_list,
-        default=d.tune,
-        metavar="G,..",
-        help="what moves: some of weights,eps,gains; default: weights",
-    )
-    p.add_argument(
-        "--steps",
-        type=positive_int,
-        default=d.steps,
-        metavar="S",
-        help="optimiser steps (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--runs-per-step",
-        type=positive_int,
-        default=d.runs_per_step,
-        metavar="R",
-        help="fresh training runs per step (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--held-out",
-        type=positive_int,
-        default=d.held_out,
-        metavar="H",
-        help="held-out runs 0..H-1 for before/after/paper (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--lr",
-        type=positive_float,
-        default=d.learning_rate,
-        metavar="LR",
-        help="learning rate in the raw coordinates; default: %(default)s",
-    )
-    p.add_argument(
-        "--optimizer",
-        choices=OPTIMIZERS,
-        default=d.optimizer,
-        help="optax optimiser; default: %(default)s",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=d.seed,
-        help="key seed of training and held-out runs; default: %(default)s",
-    )
-    p.add_argument(
-        "--horizon",
-        type=positive_int,
-        default=d.n_steps,
-        metavar="T",
-        help="control steps per run (0.05 s each); default: %(default)s",
-    )
-    p.add_argument(
-        "--detect-range",
-        type=positive_float,
-        default=d.detect_range,
-        metavar="M",
-        help="late detection: the obstacle is seen only within M metres; "
-        "default: inf (the paper's setting)",
-    )
-    p.add_argument(
-        "--dtype",
-        choices=("float32", "float64"),
-        default=d.dtype,
-        help="floating-point type (float64 turns on JAX's x64 mode); default: %(default)s",
-    )
-    p.add_argument(
-        "--chunk-size",
-        type=positive_int,
-        default=d.chunk_size,
-        metavar="B",
-        help="held-out runs per compiled call; default: %(default)s",
-    )
-    p.add_argument("--out", type=out_dir, default=Path("out/tune"), metavar="DIR",
-                   help="output directory, created if missing; default: %(default)s")  # fmt: skip
-
-
-def run(args) -> int:
-    """``wbjax tune``: builds the :class:`TuneSpec`, runs :func:`tune`, prints where it wrote."""
-    import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    spec = TuneSpec(
-        scenario=args.scenario,
-        method=args.method,
-        init=args.init,
-        eps=args.eps,
-        gains=args.gains,
-        tune=args.tune,
-        steps=args.steps,
-        runs_per_step=args.runs_per_step,
-        held_out=args.held_out,
-        learning_rate=args.lr,
-        optimizer=args.optimizer,
-        seed=args.seed,
-        n_steps=args.horizon,
-        detect_range=args.detect_range,
-        dtype=args.dtype,
-        chunk_size=args.chunk_size,
-    )
+def run_and_report(spec: TuneSpec, out: str | Path, *, argv: Sequence[str] | None = None) -> dict:
+    """``wbjax tune``: :func:`tune` with its progress printed, then where it wrote."""
+    out = Path(out)
     print(
         f"tune: scenario {spec.scenario}, {spec.method}, tuning {','.join(spec.tune)}; "
         f"{spec.steps} steps x {spec.runs_per_step} runs, {spec.held_out} held-out runs, "
@@ -878,7 +667,7 @@ def run(args) -> int:
         "and its gradient first (a few minutes on 2 cores)",
         flush=True,
     )
-    tune(spec, args.out, log=lambda line: print(line, flush=True), argv=sys.argv)
-    print(f"wrote {args.out / 'tune.json'}")
-    print(f"wrote {args.out / 'tune.png'}")
-    return 0
+    record = tune(spec, out, log=lambda line: print(line, flush=True), argv=argv)
+    print(f"wrote {out / 'tune.json'}")
+    print(f"wrote {out / 'tune.png'}")
+    return record

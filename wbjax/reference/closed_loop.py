@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wbjax.methods import REFERENCE_FILTERS, REFERENCE_METHODS
 from wbjax.mpc import MPCWeights, Reference
 from wbjax.reference.cvar_qp import solve_ipopt
 from wbjax.reference.mpc import solve_mpc_ipopt
@@ -183,13 +184,6 @@ def _noise_fn(samples: tuple[int, int], dtype: str):
 def _cross_track(state: VehicleState, reference: Reference, j: int) -> float:
     xr, yr, pr = reference.x[j], reference.y[j], reference.psi[j]
     return float(-np.sin(pr) * (state.x - xr) + np.cos(pr) * (state.y - yr))
-
-
-REFERENCE_FILTERS = ("none", "point", "cvar")
-"""The filters the reference stack has NLPs for (not ``gauss``: ``wbjax.gauss_cbf`` has its own
-IPOPT check in the tests)."""
-
-REFERENCE_METHODS = tuple(m for m, (_, f) in METHODS.items() if f in REFERENCE_FILTERS)
 
 
 def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:

@@ -37,6 +37,7 @@ from typing import Any, NamedTuple
 
 import can
 
+from wbjax.config_types import ConfigError
 from wbjax.rt import messages as msgs
 from wbjax.rt.can import CanAdapter, SendFailed, load_mapping, send_frames
 from wbjax.rt.can.mapping import BUILTIN_MAPPINGS, MappingError
@@ -65,10 +66,6 @@ __all__ = [
 ]
 
 DEFAULT_VEHICLE_TOML = Path(__file__).parent / "data" / "vehicle.toml"
-
-
-class ConfigError(ValueError):
-    """A bad ``vehicle.toml``; the message names the key."""
 
 
 class CanConfig(NamedTuple):

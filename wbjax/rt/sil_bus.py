@@ -263,17 +263,30 @@ def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: fl
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
+    """``python -m wbjax.rt.sil_bus CONFIG [--log-dir DIR] [--idle S]``: :func:`serve`.
 
-    p = argparse.ArgumentParser(
-        prog="python -m wbjax.rt.sil_bus",
-        description="The vehicle side of `wbjax sil` in its own process (clocked by tick frames).",
+    The vehicle process that ``wbjax sil --transport process`` spawns (an internal entry with a
+    fixed command line, so its few words are read by hand: argparse belongs to ``wbjax.cli``).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    options: dict[str, str] = {}
+    for name in ("--log-dir", "--idle"):
+        if name in args:
+            i = args.index(name)
+            if i + 1 >= len(args):
+                args = []
+                break
+            options[name] = args[i + 1]
+            del args[i : i + 2]
+    if len(args) != 1:
+        print(
+            "usage: python -m wbjax.rt.sil_bus CONFIG [--log-dir DIR] [--idle S]", file=sys.stderr
+        )
+        return 2
+    log_dir = options.get("--log-dir")
+    return serve(
+        args[0], None if log_dir is None else Path(log_dir), float(options.get("--idle", 60.0))
     )
-    p.add_argument("config", type=Path, help="vehicle.toml (its [can] names the bus)")
-    p.add_argument("--log-dir", type=Path, default=None, help="one JSON Lines log per run here")
-    p.add_argument("--idle", type=float, default=60.0, help="exit after this long without a tick")
-    args = p.parse_args(argv)
-    return serve(args.config, args.log_dir, args.idle)
 
 
 if __name__ == "__main__":

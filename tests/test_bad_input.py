@@ -1,0 +1,114 @@
+"""Bad input through the real command line: exit status 2, a message naming the flag, key or
+file, and nothing left behind.
+
+Each case runs ``python -m wbjax ...`` in a fresh subprocess (the installed command as a user
+meets it). The cases are the ones issue 19 lists, and their obvious siblings. Flag errors are
+found while parsing, before JAX is imported, so each case costs a Python start (~0.3 s);
+config-file errors are found before any computation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SWEEP = '[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 2\nn_steps = 10\n'
+
+
+def _files(tmp: Path) -> dict[str, Path]:
+    """The input files the cases refer to, as ``{NAME}`` placeholders."""
+    f = {"TMP": tmp, "FILE": tmp / "a_file"}
+    f["FILE"].write_text("")
+    f["LATIN1_SWEEP"] = tmp / "latin1.toml"
+    f["LATIN1_SWEEP"].write_bytes((SWEEP + "# caf\xe9\n").encode("latin-1"))
+    f["SWEEP"] = tmp / "sweep.toml"
+    f["SWEEP"].write_text(SWEEP)
+    return f
+
+
+def _run(argv: list[str], tmp: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run(
+        [sys.executable, "-m", "wbjax", *argv], cwd=tmp, env=env, capture_output=True,
+        text=True, timeout=120,
+    )  # fmt: skip
+
+
+OUT = "{TMP}/out"
+"""Where each case would write: it must not exist afterwards."""
+
+CASES = [
+    # seeds: a documented range [0, 2^32), no aliasing, no overflow deep inside a run
+    ("seed beyond 64 bits", ["reproduce", "--seed", str(2**64 + 1), "--out", OUT],
+     ["--seed", "[0, 2^32)"]),
+    ("seed that aliases a small one", ["reproduce", "--seed", "4294967301", "--out", OUT],
+     ["--seed", "alias"]),
+    ("negative seed", ["demo", "--seed", "-1", "--out", OUT], ["--seed", "[0, 2^32)"]),
+    ("tune seed", ["tune", "--seed", str(2**40), "--out", OUT], ["--seed"]),
+    ("sil seed", ["sil", "--scenario", "2", "--seed", "1.5", "--out", OUT], ["--seed"]),
+    # output directories that can never be written
+    ("out under /proc", ["demo", "--out", "/proc/wbjax-test"], ["--out", "/proc"]),
+    ("out under a file", ["reproduce", "--out", "{FILE}/sub"], ["--out", "which is a file"]),
+    ("out is a file", ["sweep", "{SWEEP}", "--out", "{FILE}"], ["--out", "not a directory"]),
+    # numbers with explicit inf rules
+    ("tune lr inf", ["tune", "--lr", "inf", "--out", OUT], ["--lr", "finite"]),
+    ("tune lr nan", ["tune", "--lr", "nan", "--out", OUT], ["--lr", "finite"]),
+    ("tune held-out beyond the training offset", ["tune", "--held-out", "2000000", "--out", OUT],
+     ["--held-out", "1,000,000"]),
+    ("tune init overflowing", ["tune", "--init", "1e308,1e308,1e308", "--out", OUT],
+     ["--init", "overflows"]),
+    ("tune gains inf", ["tune", "--gains", "inf,1", "--out", OUT], ["--gains", "positive"]),
+    ("reproduce detect-range nan", ["reproduce", "--detect-range", "nan", "--out", OUT],
+     ["--detect-range", "finite"]),
+    ("crossval diverge inf", ["crossval", "--diverge-m", "inf", "--out", OUT],
+     ["--diverge-m", "finite"]),
+    ("sil eps 1", ["sil", "--scenario", "2", "--eps", "1", "--out", OUT], ["--eps", "< 1"]),
+    ("sil runs 0", ["sil", "--scenario", "2", "--runs", "0", "--out", OUT], ["--runs", ">= 1"]),
+    ("vehicle duration 0", ["vehicle", "--config", "{FILE}", "--duration", "0"],
+     ["--duration", "> 0"]),
+    # the Dask scheduler
+    ("empty scheduler address", ["sweep", "{SWEEP}", "--scheduler", "", "--out", OUT],
+     ["--scheduler", "empty"]),
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    return _files(tmp_path_factory.mktemp("bad_input"))
+
+
+@pytest.mark.parametrize(("argv", "needles"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input_exits_2_naming_it_and_writes_nothing(argv, needles, files, tmp_path):
+    names = {**files, "TMP": tmp_path}
+    argv = [a.format(**names) for a in argv]
+    proc = _run(argv, tmp_path)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    err = " ".join(proc.stderr.split())
+    for needle in needles:
+        assert needle in err, (needle, err[-800:])
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing else either
+
+
+def test_the_cases_run_before_jax_is_imported(files, tmp_path):
+    """A parse error costs no JAX import: the flag check runs in the light ``wbjax.cli``."""
+    code = (
+        "import sys, wbjax.cli\n"
+        "try:\n    wbjax.cli.main(['tune', '--lr', 'inf'])\n"
+        "except SystemExit as e:\n    print(e.code, 'jax' in sys.modules)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.split() == ["2", "False"], proc.stderr
+
+
+def test_table_covers_the_commands():
+    commands = {c[1][0] for c in CASES}
+    assert {"reproduce", "demo", "tune", "sweep", "crossval", "sil", "vehicle"} <= commands
+    assert json.dumps(CASES)  # (plain data)

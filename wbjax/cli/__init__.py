@@ -1,0 +1,94 @@
+"""The ``wbjax`` command line: a registry of sub-commands, each a thin module over the library.
+
+Each sub-command is one module of this package (:data:`COMMAND_MODULES`) holding its name,
+its help texts, its flags and the call into the library, nothing else:
+
+* ``NAME``, ``HELP`` (one line) and ``DESCRIPTION`` (its ``--help``);
+* ``add_arguments(parser)`` declares its flags (every help text ends with its default), typed
+  with :mod:`wbjax.cli.flags` (the argparse face of :mod:`wbjax.config_types`);
+* ``run(args) -> int`` calls the library with plain keywords and returns the exit status.
+
+Flags are checked while parsing, so a bad flag exits with status 2 and a message naming it
+before any work starts and before JAX is imported: the modules of this package import only the
+standard library, :mod:`wbjax.config_types` and :mod:`wbjax.methods` at the top; the library
+(which imports JAX) is imported inside ``run``. That also keeps ``wbjax --help`` fast.
+
+Adding a sub-command: a module with the five names above, imported and listed in
+:data:`COMMAND_MODULES`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+from wbjax import __version__
+from wbjax.cli import crossval, demo, presets, replay, reproduce, sil, sweep, tune, vehicle
+
+__all__ = ["COMMAND_MODULES", "COMMANDS", "Command", "register", "build_parser", "main"]
+
+AddArguments = Callable[[argparse.ArgumentParser], None]
+Run = Callable[[argparse.Namespace], int]
+
+
+class Command(NamedTuple):
+    """A registered sub-command: its flags, its action and its help texts."""
+
+    add_arguments: AddArguments
+    run: Run
+    help: str
+    description: str
+
+
+COMMANDS: dict[str, Command] = {}
+"""Sub-commands by name, in registration order (the order ``wbjax --help`` lists them)."""
+
+COMMAND_MODULES = (demo, presets, reproduce, crossval, sil, sweep, tune, vehicle, replay)
+"""The sub-command modules of this package, in the order ``wbjax --help`` lists them."""
+
+
+def register(
+    name: str, add_arguments: AddArguments, run: Run, *, help: str, description: str
+) -> None:
+    """Registers the sub-command ``name`` (``help``: one line; ``description``: its --help)."""
+    if name in COMMANDS:
+        raise ValueError(f"sub-command {name!r} is already registered")
+    COMMANDS[name] = Command(add_arguments, run, help, description)
+
+
+for _m in COMMAND_MODULES:
+    register(_m.NAME, _m.add_arguments, _m.run, help=_m.HELP, description=_m.DESCRIPTION)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with one sub-parser per registered command."""
+    parser = argparse.ArgumentParser(
+        prog="wbjax",
+        description=(
+            "Risk-aware safe control of autonomous vehicles with Wasserstein-barycenter sensor "
+            "fusion. Each sub-command writes machine-readable results into --out DIR."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"wbjax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, cmd in COMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.description)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs ``wbjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    Bad flags raise ``SystemExit(2)`` from argparse with a message on stderr.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args))
+    except BrokenPipeError:  # stdout closed early (e.g. piped into head): stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1

@@ -1,0 +1,127 @@
+"""``wbjax crossval``: the JAX batch path against the paper's IPOPT stack (``wbjax.crossval``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from wbjax.cli import flags
+from wbjax.methods import REFERENCE_METHODS
+
+NAME = "crossval"
+HELP = "cross-validate the JAX batch path against the paper's IPOPT stack, run by run"
+DESCRIPTION = (
+    "Run the JAX batch closed loop (rollout.batch_simulator, float64 with x64 on) and the "
+    "reference closed loop (numpy + IPOPT through CasADi: converged MPC and the paper's CVaR-CBF "
+    "NLP, float64) on the same scenario, method and run keys, hence the same sensor draws and "
+    "samples. Per run: the step at which the AV positions first differ by more than "
+    "--diverge-m metres (divergence), the largest per-step difference in the filtered control "
+    "before it (m/s^2 and rad), the same for the MPC's nominal control, the largest position "
+    "divergence, each path's minimum distance and success. Writes DIR/crossval.csv (one row per "
+    "run and JAX variant) and DIR/crossval.json (the summary and the command), and prints the "
+    "summary. The reference takes about 2 s per run (two IPOPT solves per step)."
+)
+
+DIVERGE_M = 1e-2
+"""The default of ``--diverge-m`` (``wbjax.crossval.DIVERGE_M``; a test keeps them equal)."""
+
+
+def _dtype_list(text: str) -> tuple[str, ...]:
+    values = tuple(x.strip() for x in text.split(","))
+    if not values or any(v not in ("float64", "float32") for v in values):
+        raise argparse.ArgumentTypeError(f"expected float64 and/or float32, got {text!r}")
+    return values
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--runs",
+        type=flags.positive_int,
+        default=10,
+        metavar="N",
+        help="runs 0..N-1 of the seed's keys (>= 1); default: %(default)s",
+    )
+    p.add_argument(
+        "--scenario",
+        type=int,
+        choices=(1, 2, 3),
+        default=2,
+        metavar="K",
+        help="the paper's scenario 1, 2 or 3; default: %(default)s",
+    )
+    p.add_argument(
+        "--method",
+        choices=list(REFERENCE_METHODS),
+        default="WB-CVaR-CBF",
+        metavar="M",
+        help=f"one of {', '.join(REFERENCE_METHODS)}; default: %(default)s",
+    )
+    p.add_argument(
+        "--seed",
+        type=flags.seed,
+        default=0,
+        metavar="S",
+        help=f"base seed, {flags.SEED_HELP}; run r has key fold_in(PRNGKey(S), r); "
+        "default: %(default)s",
+    )
+    p.add_argument(
+        "--mpc-warm-iterations",
+        type=flags.int_list,
+        default=(4,),
+        metavar="W[,W...]",
+        help="the JAX path's iLQR iterations per replan, one batch run per value "
+        "(the reference MPC is IPOPT-converged); default: 4 (the rollout's)",
+    )
+    p.add_argument(
+        "--dtypes",
+        type=_dtype_list,
+        default=("float64",),
+        metavar="D[,D]",
+        help="the JAX path's dtypes, float64 and/or float32 (float32 runs in a "
+        "subprocess with its own float32 draws, and the reference is re-run on "
+        "them); default: float64",
+    )
+    p.add_argument(
+        "--steps",
+        type=flags.positive_int,
+        default=120,
+        metavar="T",
+        help="control steps per run (0.05 s each; the paper scenario lasts 6 s); "
+        "default: %(default)s",
+    )
+    p.add_argument(
+        "--diverge-m",
+        type=flags.positive_float,
+        default=DIVERGE_M,
+        metavar="M",
+        help="position difference (m) that counts as diverged; default: %(default)s",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    p.add_argument(
+        "--out",
+        type=flags.out_dir,
+        default=Path("out/crossval"),
+        metavar="DIR",
+        help="output directory, created if missing; default: %(default)s",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from wbjax import crossval
+
+    crossval.run_command(
+        scenario=args.scenario,
+        method=args.method,
+        runs=args.runs,
+        seed=args.seed,
+        warm_iterations=tuple(args.mpc_warm_iterations),
+        dtypes=tuple(args.dtypes),
+        diverge_m=args.diverge_m,
+        n_steps=args.steps,
+        progress=not args.no_progress,
+        out=args.out,
+        argv=sys.argv,
+    )
+    return 0

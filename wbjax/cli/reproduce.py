@@ -1,0 +1,128 @@
+"""``wbjax reproduce``: the paper's Monte Carlo study (``wbjax.study.reproduce``)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from wbjax.cli import flags
+
+NAME = "reproduce"
+HELP = "the paper's Monte Carlo study: 3 scenarios x (none, CBF, WB-CBF, WB-CVaR-CBF)"
+DESCRIPTION = (
+    "Run the paper's closed-loop Monte Carlo study with N runs per cell: MPC nominal "
+    "control, the three safety filters and the MPC alone, on the three sensing scenarios, "
+    "all methods on the same noise draws. Writes DIR/summary.csv (one row per cell: "
+    "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95% Wilson), mdp_m, "
+    "mdp_std_m, infeasible_steps, ...), DIR/runs.parquet (per-run figures), DIR/cells/ "
+    "(each cell as it finishes), DIR/study.json and DIR/trajectories_scenario{K}.png, and "
+    "prints our table beside the paper's."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--runs",
+        type=flags.positive_int,
+        default=1000,
+        metavar="N",
+        help="runs per (scenario, method) cell; default: %(default)s",
+    )
+    p.add_argument(
+        "--seed",
+        type=flags.seed,
+        default=0,
+        help=f"study seed, {flags.SEED_HELP}; run r's key is fold_in(PRNGKey(seed), r), the "
+        "same for every method (common random numbers); default: %(default)s",
+    )
+    p.add_argument(
+        "--scenarios",
+        type=flags.scenario_list,
+        default=(1, 2, 3),
+        metavar="K,..",
+        help="paper scenarios to run; default: 1,2,3",
+    )
+    p.add_argument(
+        "--methods",
+        type=flags.method_list,
+        default=("none", "CBF", "WB-CBF", "WB-CVaR-CBF"),
+        metavar="M,..",
+        help="methods; default: none,CBF,WB-CBF,WB-CVaR-CBF",
+    )
+    p.add_argument(
+        "--detect-range",
+        type=flags.positive_or_inf,
+        default=float("inf"),
+        metavar="M",
+        help="late detection: the sensors see the obstacle only within M metres of "
+        "the AV; default: inf (always, the paper's setting)",
+    )
+    p.add_argument(
+        "--nominal-fallback",
+        action="store_true",
+        help="when the filter is infeasible apply u_nom instead of the "
+        "least-violation action (the naive fallback); default: off",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=flags.positive_int,
+        default=2048,
+        metavar="B",
+        help="runs per compiled batch (bounds memory); default: %(default)s",
+    )
+    p.add_argument(
+        "--trajectories",
+        type=flags.nonnegative_int,
+        default=8,
+        metavar="R",
+        help="runs drawn per scenario in the trajectory figures (0: no figures); "
+        "default: %(default)s",
+    )
+    p.add_argument(
+        "--out",
+        type=flags.out_dir,
+        default=Path("out/reproduce"),
+        metavar="DIR",
+        help="output directory, created if missing; default: %(default)s",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from wbjax import metrics, study
+
+    spec = study.StudySpec(
+        runs=args.runs,
+        seed=args.seed,
+        scenarios=args.scenarios,
+        methods=args.methods,
+        detect_range=args.detect_range,
+        nominal_fallback=args.nominal_fallback,
+        chunk_size=args.chunk_size,
+        trajectories=args.trajectories,
+    )
+    total = len(spec.scenarios) * len(spec.methods) * spec.runs
+    print(
+        f"reproduce: scenarios {list(spec.scenarios)} x methods {list(spec.methods)}, "
+        f"{spec.runs} runs per cell, seed {spec.seed}, detect_range {spec.detect_range} m; "
+        "the first batch includes compiling the closed loop once (~20 s)",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="run", disable=args.no_progress, smoothing=0.1) as bar:
+        summary = study.reproduce(spec, args.out, progress=bar.update)
+    wall = time.perf_counter() - t0
+    table = metrics.paper_frame(summary)
+    print(
+        f"\nours ({spec.runs} runs per cell, 95% Wilson interval) beside the paper's "
+        f"(100 runs per scenario); {wall:.1f} s wall"
+    )
+    print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+    for name in ("summary.csv", "runs.parquet", "study.json"):
+        print(f"wrote {args.out / name}")
+    for k in spec.scenarios if spec.trajectories else ():
+        print(f"wrote {args.out / f'trajectories_scenario{k}.png'}")
+    return 0
