@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+GOLDEN_LOG = REPO / "tests" / "data" / "golden" / "main" / "sil" / "logs" / "run_0001.jsonl"
+VEHICLE = (REPO / "wbjax" / "rt" / "data" / "vehicle.toml").read_text()
 SWEEP = '[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 2\nn_steps = 10\n'
 
 
@@ -29,6 +31,28 @@ def _files(tmp: Path) -> dict[str, Path]:
     f["LATIN1_SWEEP"].write_bytes((SWEEP + "# caf\xe9\n").encode("latin-1"))
     f["SWEEP"] = tmp / "sweep.toml"
     f["SWEEP"].write_text(SWEEP)
+    f["LATIN1_VEHICLE"] = tmp / "latin1_vehicle.toml"
+    f["LATIN1_VEHICLE"].write_bytes((VEHICLE + "# caf\xe9\n").encode("latin-1"))
+    f["NODEV_VEHICLE"] = tmp / "nodev.toml"
+    f["NODEV_VEHICLE"].write_text(
+        VEHICLE.replace('interface = "virtual"', 'interface = "socketcan"').replace(
+            'channel = "wbjax"', 'channel = "wbjaxnodev0"'
+        )
+    )
+    f["VEHICLE"] = tmp / "vehicle.toml"
+    f["VEHICLE"].write_text(VEHICLE)
+    lines = GOLDEN_LOG.read_text().splitlines(keepends=True)  # (made before logs had footers)
+    assert json.loads(lines[0])["type"] == "header" and json.loads(lines[-1])["type"] == "cycle"
+    logs = {
+        "NULL_LOG": lines[:3] + ["null\n"] + lines[3:],
+        "LIST_LOG": [lines[0], "[1, 2]\n"] + lines[1:],
+        "HEADER_ONLY_LOG": lines[:1],
+        "CUT_LOG": lines[:6],
+        "NO_HEADER_LOG": lines[1:],
+    }
+    for name, content in logs.items():
+        f[name] = tmp / f"{name.lower()}.jsonl"
+        f[name].write_text("".join(content))
     return f
 
 
@@ -75,6 +99,30 @@ CASES = [
     # the Dask scheduler
     ("empty scheduler address", ["sweep", "{SWEEP}", "--scheduler", "", "--out", OUT],
      ["--scheduler", "empty"]),
+    # config files that are not UTF-8
+    ("sweep TOML not UTF-8", ["sweep", "{LATIN1_SWEEP}", "--out", OUT],
+     ["latin1.toml", "not UTF-8"]),
+    ("vehicle config not UTF-8", ["vehicle", "--config", "{LATIN1_VEHICLE}"],
+     ["latin1_vehicle.toml", "not UTF-8"]),
+    # the vehicle's bus and log
+    ("missing CAN device", ["vehicle", "--config", "{NODEV_VEHICLE}", "--duration", "0.1"],
+     ["can.interface 'socketcan'", "wbjaxnodev0", "cannot open the bus"]),
+    ("log under /proc", ["vehicle", "--config", "{VEHICLE}", "--log", "/proc/wbjax.jsonl"],
+     ["--log", "/proc"]),
+    ("log under a file", ["vehicle", "--config", "{VEHICLE}", "--log", "{FILE}/v.jsonl"],
+     ["--log", "which is a file"]),
+    # replay: logs that are not complete vehicle logs (rc 1 means "a command differs")
+    ("replay a null line", ["replay", "{NULL_LOG}", "--out", OUT],
+     ["null_log.jsonl:4", "not a log record", "NoneType"]),
+    ("replay a list line", ["replay", "{LIST_LOG}", "--out", OUT],
+     ["list_log.jsonl:2", "not a log record", "list"]),
+    ("replay a header only", ["replay", "{HEADER_ONLY_LOG}", "--out", OUT],
+     ["no footer", "after 0 cycles"]),
+    ("replay a cut-off log", ["replay", "{CUT_LOG}", "--out", OUT],
+     ["no footer", "after 5 cycles", "--allow-incomplete"]),
+    ("replay without a header", ["replay", "{NO_HEADER_LOG}", "--out", OUT], ["no header"]),
+    ("replay a header only, allowed", ["replay", "{HEADER_ONLY_LOG}", "--allow-incomplete",
+     "--out", OUT], ["0 cycles", "nothing to compare"]),
 ]  # fmt: skip
 
 
@@ -95,6 +143,16 @@ def test_bad_input_exits_2_naming_it_and_writes_nothing(argv, needles, files, tm
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "out").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing else either
+
+
+def test_a_cut_off_log_replays_when_allowed(files, tmp_path):
+    """The sibling that succeeds: --allow-incomplete replays the 5 cycles there are and says
+    how many it compared."""
+    proc = _run(["replay", str(files["CUT_LOG"]), "--allow-incomplete"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["cycles"] == 5 and out["compared"] == 5 and out["complete"] is False
+    assert out["identical"] is True
 
 
 def test_the_cases_run_before_jax_is_imported(files, tmp_path):

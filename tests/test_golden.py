@@ -56,7 +56,8 @@ def test_demo_outputs_are_unchanged(tmp_path):
 def test_replay_of_the_stored_logs_is_unchanged(tmp_path, run):
     log = MAIN / "sil" / "logs" / f"run_{run:04d}.jsonl"
     out = tmp_path / "replay"
-    proc = _wbjax("replay", str(log), "--out", str(out))
+    # (main's vehicle logs of wbjax sil ended without a footer line; now one is written)
+    proc = _wbjax("replay", str(log), "--allow-incomplete", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     if run == 1:  # the stored replay was made from run 1's log
         assert compare_tree(MAIN / "replay", out) == []

@@ -11,6 +11,7 @@ only cost time).
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,7 +93,7 @@ BASE = '[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\nruns = 10\n'
         ("[grid]\neps = 0.1\n", "eps: expected a non-empty list"),
         ("[grid]\neps = []\n", "eps: expected a non-empty list"),
         ("[grid]\neps = [0.1, 0.1]\n", "eps: repeated values"),
-        ("[grid]\nweights = [[0.5, 0.5]]\n", "weights: each entry must be 3 numbers"),
+        ("[grid]\nweights = [[0.5, 0.5]]\n", "weights: expected 3 positive numbers"),
         ("[grid]\nweights = [[0.5, 0.6, -0.1]]\n", "must be 3 positive finite numbers"),
         ("[grid]\nweights = [[0.5, 0.5, 0.5]]\n", "must sum to 1"),
         ("[grid]\nweights = [0.4, 0.4, 0.2]\n", "weights: expected a list of lists"),
@@ -144,7 +145,7 @@ def test_cli_rejects_bad_configs_and_flags(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text(BASE + "[grid]\nweights = [[1, 2]]\n")
     assert cli.main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
-    assert "weights: each entry must be 3 numbers" in capsys.readouterr().err
+    assert "weights: expected 3 positive numbers" in capsys.readouterr().err
     for argv in (["--local-cluster", "0"], ["--local-cluster", "2", "--scheduler", "tcp://x:1"]):
         with pytest.raises(SystemExit) as exc:
             cli.main(["sweep", str(bad), *argv])
@@ -275,7 +276,7 @@ def test_killed_sweep_resumes_to_the_same_results(reference, spec, workdir):
     out = workdir / "killed"
     proc = subprocess.run(
         [sys.executable, "-c", _KILLED, str(workdir / "tiny.toml"), str(out)],
-        cwd=REPO, env=_env(workdir, WBJAX_SWEEP_KILL_AFTER="5"), capture_output=True, text=True,
+        cwd=REPO, env=_env(workdir, WBJAX_KILL_AT="sweep-cell:5"), capture_output=True, text=True,
         timeout=600,
     )  # fmt: skip
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
@@ -299,6 +300,27 @@ def test_killed_sweep_resumes_to_the_same_results(reference, spec, workdir):
         check_exact=True,
     )
     assert json.loads((out / "timings.json").read_text())["cells_run"] == 7
+
+
+def test_stray_cells_and_broken_manifests_are_refused_and_force_replaces(reference, spec, workdir):
+    """A directory with cells but no sweep.json (another run's leftovers) is never reused, an
+    empty sweep.json is an error, not a crash; --force swaps the old contents out."""
+    results, _ = reference
+    out = workdir / "stray"
+    (out / "cells").mkdir(parents=True)
+    shutil.copy(workdir / "single" / "cells" / "cell000000.parquet", out / "cells")
+    with pytest.raises(sweep.ConfigError, match="no sweep.json"):
+        sweep.run_sweep(spec, out, resume=True, plots=False)
+    (out / "sweep.json").write_text("")
+    with pytest.raises(sweep.ConfigError, match="not a readable manifest"):
+        sweep.run_sweep(spec, out, resume=True, plots=False)
+    one = sweep.SweepSpec(**{**spec.__dict__, "methods": spec.methods[:1],
+                             "grid": (("eps", (0.05,)),)})  # fmt: skip
+    got = sweep.run_sweep(one, out, force=True, plots=False, log=lambda s: None)
+    assert sorted(p.name for p in (out / "cells").iterdir()) == ["cell000000.parquet"]
+    assert json.loads((out / "sweep.json").read_text())["config"] == one.to_json()
+    cols = [c for c in results.columns if c != "cell"]
+    pd.testing.assert_frame_equal(got[cols], results.iloc[:1][cols], check_exact=True)
 
 
 def test_cli_writes_results_and_figures(reference, workdir, capsys):

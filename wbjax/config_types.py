@@ -11,7 +11,9 @@ Rules shared by every entry point:
 
 * **integers** are integers: ``1.5``, ``true`` and ``"1e3"`` are refused;
 * **numbers** are finite unless the type says ``inf`` is allowed (``positive_or_inf``: a range
-  such as ``--detect-range``, where ``inf`` means "unlimited"); ``nan`` is always refused;
+  such as ``--detect-range``, where ``inf`` means "unlimited"); ``nan`` is always refused; the
+  sweep's grid values must also be float32 numbers (:func:`float32`: ``eps = 1e-300`` would be
+  0 in the closed loop, ``mu_v2x = 1e300`` inf);
 * **seeds** are integers in ``[0, 2^32)`` (:data:`SEED_RANGE`): ``PRNGKey(seed)`` keeps the low
   32 bits of a seed in JAX's default 32-bit mode, so larger seeds would alias smaller ones
   (``4294967301`` would give the runs of ``5``), and negative ones the seeds ``2^32 - s``;
@@ -38,6 +40,7 @@ __all__ = [
     "nonnegative_int",
     "seed",
     "number",
+    "float32",
     "positive_float",
     "positive_or_inf",
     "open_unit",
@@ -47,6 +50,7 @@ __all__ = [
     "choice",
     "name_list",
     "out_dir",
+    "out_file",
     "in_file",
     "read_text",
 ]
@@ -59,6 +63,10 @@ SENSOR_NAMES = ("lidar", "camera", "v2x")
 
 WEIGHT_SUM_TOL = 1e-6
 """How far from 1 the sum of sensor weights may be."""
+
+FLOAT32_MAX = 3.4028234663852886e38
+FLOAT32_TINY = 1.1754943508222875e-38
+"""The largest and the smallest positive normal float32: the batch path's default dtype."""
 
 
 class ConfigError(ValueError):
@@ -153,6 +161,16 @@ def number(
     return v
 
 
+def float32(v: float) -> float:
+    """``v`` if float32 represents it as a finite normal number (or exactly 0, or inf where the
+    caller allowed it): a value the float32 closed loop would turn into inf or 0 is refused."""
+    if math.isfinite(v) and abs(v) > FLOAT32_MAX:
+        raise ConfigError(f"{v!r} overflows float32 (the closed loop's dtype; largest 3.4e38)")
+    if v != 0 and abs(v) < FLOAT32_TINY:
+        raise ConfigError(f"{v!r} underflows float32 (the closed loop's dtype; smallest 1.2e-38)")
+    return v
+
+
 def positive_float(x: Any) -> float:
     """A finite number > 0."""
     return number(x, lo=0.0)
@@ -189,15 +207,15 @@ def sensor_weights(x: Any, *, normalize: bool = False) -> tuple[float, float, fl
         normalize: False: they must sum to 1 within :data:`WEIGHT_SUM_TOL` and are returned as
             given; True: any positive triple, returned divided by its sum (which must be finite).
     """
-    parts = [p.strip() for p in x.split(",")] if isinstance(x, str) else x
+    text = isinstance(x, str)
+    parts = [p.strip() for p in x.split(",")] if text else x
+    shape = "comma-separated positive numbers L,C,V" if text else "positive numbers"
     if not isinstance(parts, Sequence) or isinstance(parts, str) or len(parts) != 3:
-        raise ConfigError(
-            f"expected 3 comma-separated positive numbers L,C,V (lidar, camera, v2x), got {x!r}"
-        )
+        raise ConfigError(f"expected 3 {shape} (lidar, camera, v2x), got {x!r}")
     try:
         values = tuple(number(p, allow_inf=True) for p in parts)
     except ConfigError:
-        raise ConfigError(f"expected 3 comma-separated numbers L,C,V, got {x!r}") from None
+        raise ConfigError(f"expected 3 {shape} (lidar, camera, v2x), got {x!r}") from None
     if not all(0 < v < math.inf for v in values):
         raise ConfigError(f"weights must be 3 positive finite numbers, got {x!r}")
     total = sum(values)
@@ -240,6 +258,19 @@ def name_list(x: Any, options: Sequence[str], what: str) -> tuple[str, ...]:
 _SYSTEM_DIRS = (Path("/proc"), Path("/sys"), Path("/dev"))
 
 
+def _writable_place(path: Path, shown: str) -> None:
+    """Refuses a path under ``/proc``, ``/sys``, ``/dev`` or under an existing file."""
+    resolved = path.resolve()
+    for system in _SYSTEM_DIRS:
+        if resolved == system or system in resolved.parents:
+            raise ConfigError(f"{shown!r} lies under {system}, which holds no user files")
+    for parent in resolved.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{shown!r} lies under {str(parent)!r}, which is a file")
+            break
+
+
 def out_dir(x: Any) -> Path:
     """An output directory (created later if missing).
 
@@ -251,15 +282,19 @@ def out_dir(x: Any) -> Path:
     path = Path(x)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{str(x)!r} exists and is not a directory")
-    resolved = path.resolve()
-    for system in _SYSTEM_DIRS:
-        if resolved == system or system in resolved.parents:
-            raise ConfigError(f"{str(x)!r} lies under {system}, which holds no user files")
-    for parent in resolved.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ConfigError(f"{str(x)!r} lies under {str(parent)!r}, which is a file")
-            break
+    _writable_place(path, str(x))
+    return path
+
+
+def out_file(x: Any) -> Path:
+    """An output file (its directory created later if missing): not an existing directory, not
+    under a file, not under ``/proc``, ``/sys`` or ``/dev``."""
+    if not isinstance(x, str | Path) or not str(x):
+        raise ConfigError(f"expected a file path, got {x!r}")
+    path = Path(x)
+    if path.is_dir():
+        raise ConfigError(f"{str(x)!r} is a directory, not a file")
+    _writable_place(path, str(x))
     return path
 
 

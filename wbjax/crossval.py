@@ -25,7 +25,6 @@ with a reference fed the same float32 draws (cast to float64).
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -35,10 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
+from wbjax import outputs
+
 __all__ = [
     "CONTROL_TOL",
     "DIVERGE_M",
     "compare_run",
+    "check_out",
     "crossval",
     "cross_validate",
     "jax_runs",
@@ -337,6 +339,16 @@ def _print_summary(summary) -> None:
         )
 
 
+def check_out(out: str | Path, config: dict, *, force: bool = False) -> None:
+    """Whether :func:`cross_validate` may write into ``out`` (empty, missing, or ``force``).
+
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
+    """
+    outputs.claim(out, "crossval.json", config, force=force, what="cross-validation",
+                  resumable=False)  # fmt: skip
+
+
 def cross_validate(
     out: str | Path,
     *,
@@ -350,10 +362,18 @@ def cross_validate(
     n_steps: int = 120,
     progress: bool = True,
     argv: list[str] | None = None,
+    force: bool = False,
 ):
-    """``wbjax crossval``: :func:`crossval`, then ``out/crossval.csv`` and ``out/crossval.json``
-    (the summary and ``argv``), and the summary printed; returns the summary frame."""
+    """``wbjax crossval``: ``out/crossval.json`` first (the configuration, ``complete:
+    false``), :func:`crossval`, then ``out/crossval.csv`` and ``out/crossval.json`` (the summary
+    and ``argv``, complete), each written atomically, and the summary printed; returns the
+    summary frame. ``out`` must be empty or missing unless ``force``."""
     out = Path(out)
+    config = dict(scenario=scenario, method=method, runs=runs, seed=seed,
+                  warm_iterations=list(warm_iterations), dtypes=list(dtypes),
+                  diverge_m=diverge_m, n_steps=n_steps)  # fmt: skip
+    check_out(out, config, force=force)
+    outputs.start(out, "crossval.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
     df = crossval(
         scenario,
@@ -367,17 +387,18 @@ def cross_validate(
         progress=progress,
     )
     summary = summarize(df)
-    out.mkdir(parents=True, exist_ok=True)
     csv = out / _CSV_NAME
-    df.to_csv(csv, index=False)
+    outputs.atomic_write(csv, lambda tmp: df.to_csv(tmp, index=False))
     info = {
         "argv": argv,
         "diverge_m": diverge_m,
         "control_tol": CONTROL_TOL,
         "seconds": time.perf_counter() - t0,
         "summary": summary.to_dict("records"),
+        "config": config,
+        "complete": True,
     }
-    (out / "crossval.json").write_text(json.dumps(info, indent=2) + "\n")
+    outputs.atomic_write_json(out / "crossval.json", info)
     _print_summary(summary)
     print(f"wrote {csv}")
     print(f"wrote {out / 'crossval.json'}")

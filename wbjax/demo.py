@@ -19,7 +19,6 @@ scenario, weights and positions are traced). The statistics are numpy, outside j
 
 from __future__ import annotations
 
-import json
 import math
 import platform
 from collections.abc import Sequence
@@ -36,7 +35,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 import wbjax
-from wbjax import sensors
+from wbjax import outputs, sensors
 from wbjax.fusion import FUSIONS, validate_inputs
 
 __all__ = [
@@ -298,8 +297,11 @@ def _record(run: FusionDemoRun, table: pd.DataFrame) -> dict:
     }
 
 
-def write_fusion_demo(run: FusionDemoRun, table: pd.DataFrame, out_dir: Path) -> list[Path]:
-    """Writes ``fusion_demo.csv``, ``.json`` and ``.png`` into ``out_dir`` (created if missing).
+def write_fusion_demo(
+    run: FusionDemoRun, table: pd.DataFrame, out_dir: Path, *, force: bool = False
+) -> list[Path]:
+    """Writes ``fusion_demo.csv``, ``.json`` and ``.png`` into ``out_dir`` (created if missing;
+    with ``force`` whatever it held is swapped out first), each atomically, the JSON last.
 
     The figures are written rounded to :data:`WRITE_DECIMALS` decimals (the fusion runs in
     float32, so further digits are rounding noise).
@@ -308,13 +310,27 @@ def write_fusion_demo(run: FusionDemoRun, table: pd.DataFrame, out_dir: Path) ->
         The three paths written.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     csv, js, png = (out_dir / f"fusion_demo.{ext}" for ext in ("csv", "json", "png"))
     table = table.round(WRITE_DECIMALS)
-    table.to_csv(csv, index=False)
-    js.write_text(json.dumps(_record(run, table), indent=2) + "\n")
+    record = _record(run, table)
+    if force and out_dir.is_dir() and any(out_dir.iterdir()):
+        outputs.replace_dir(out_dir, {})
+    out_dir.mkdir(parents=True, exist_ok=True)
     plot_fusion_demo(run, png)
+    outputs.atomic_write(csv, lambda tmp: table.to_csv(tmp, index=False))
+    outputs.atomic_write_json(js, record)  # last: the record says the demo is complete
     return [csv, js, png]
+
+
+def check_out(out_dir: str | Path, *, force: bool = False) -> None:
+    """Whether :func:`write_fusion_demo` may write into ``out_dir`` (empty, missing or
+    ``force``).
+
+    Raises:
+        ConfigError: ``out_dir`` holds files and not ``force``.
+    """
+    outputs.claim(out_dir, "fusion_demo.json", {}, force=force, what="demo", config_key="inputs",
+                  resumable=False)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- plot
@@ -417,4 +433,4 @@ def plot_fusion_demo(run: FusionDemoRun, path: Path, step: int = 0) -> None:
         f"Fusion demo, scenario {run.scenario} ({sensors.PRESETS[run.scenario]}), "
         f"seed {run.seed}, weights {w}; dashed: 1-sigma, solid: 95% ellipse"
     )
-    fig.savefig(path, dpi=100)
+    outputs.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))

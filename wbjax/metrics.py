@@ -17,7 +17,16 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-__all__ = ["Z95", "wilson_interval", "summarize", "SUMMARY_COLUMNS", "PAPER_TABLE", "paper_frame"]
+__all__ = [
+    "Z95",
+    "wilson_interval",
+    "summarize",
+    "degenerate",
+    "DEGENERATE_SHARE",
+    "SUMMARY_COLUMNS",
+    "PAPER_TABLE",
+    "paper_frame",
+]
 
 Z95 = 1.959963984540054
 """The two-sided 95% standard-normal quantile."""
@@ -120,6 +129,36 @@ def summarize(runs: pd.DataFrame, by: Sequence[str] = ("scenario", "method")) ->
     frame = pd.DataFrame(rows)
     order = [c for c in SUMMARY_COLUMNS if c in frame.columns]
     return frame[order + [c for c in frame.columns if c not in order]]
+
+
+DEGENERATE_SHARE = 0.5
+"""A cell whose filter was infeasible at this share of its steps or more is degenerate."""
+
+
+def degenerate(runs: pd.DataFrame) -> str | None:
+    """Why a cell's success rate says nothing about its filter, or None.
+
+    A cell is degenerate when its per-run figures are not finite (an overflow: a sensor bias
+    of 1e30 m in float32), or when the filter was infeasible at :data:`DEGENERATE_SHARE` or
+    more of the steps it ran (``infeasible_steps / filter_steps`` over all runs): then every
+    command was the least-violation fallback, not the filter's solution (eps = 1e-300), and an
+    SR of 100% is the fallback's.
+
+    Args:
+        runs: per-run figures of one cell (``study.evaluate``'s columns).
+    """
+    figures = runs[["min_distance", "max_decel", "max_lateral", "progress"]].to_numpy(float)
+    bad = int((~np.isfinite(figures)).any(axis=1).sum())
+    if bad:
+        return f"{bad} of {len(runs)} runs have non-finite figures (an overflow)"
+    steps = float(runs["filter_steps"].sum()) if "filter_steps" in runs else 0.0
+    share = float(runs["infeasible_steps"].sum()) / steps if steps > 0 else 0.0
+    if share >= DEGENERATE_SHARE:
+        return (
+            f"the filter was infeasible at {100 * share:.1f}% of its steps (least-violation "
+            "fallback): the success rate is the fallback's, not the filter's"
+        )
+    return None
 
 
 def paper_frame(summary: pd.DataFrame) -> pd.DataFrame:

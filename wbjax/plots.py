@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from wbjax.outputs import atomic_write  # noqa: E402
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario  # noqa: E402
 
 __all__ = ["trajectories", "COMPARED"]
@@ -84,5 +85,5 @@ def trajectories(scenario: Scenario, k: int, recorded: dict, path: Path) -> None
     np.atleast_1d(axes)[0].set_ylabel("y (m)")
     fig.suptitle("AV paths (blue: success, red: collision), same sensor noise for both filters")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)

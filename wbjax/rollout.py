@@ -50,6 +50,7 @@ import numpy as np
 from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
+from wbjax import config_types
 from wbjax import fusion as fusion_lib
 from wbjax._small import inv2, mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
@@ -128,8 +129,9 @@ def method(
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose one of {list(METHODS)}")
     w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+    if w.shape != (3,):
         raise ValueError(f"weights must be 3 positive numbers (lidar, camera, v2x), got {weights}")
+    w = np.asarray(config_types.sensor_weights(w.tolist(), normalize=True))
     e = float(eps)
     if not 0.0 < e < 1.0:
         raise ValueError(f"eps must lie in (0, 1), got {eps}")
@@ -137,7 +139,7 @@ def method(
     return Method(
         fusion=jnp.asarray(FUSIONS.index(fusion), jnp.int32),
         filter=jnp.asarray(FILTERS.index(filt), jnp.int32),
-        weights=jnp.asarray(w / w.sum(), dtype),
+        weights=jnp.asarray(w, dtype),
         eps=jnp.asarray(e, dtype),
         hold=jnp.asarray(name not in ADAPTIVE_METHODS),
     )

@@ -34,6 +34,7 @@ Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -47,10 +48,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from wbjax import outputs
+
 __all__ = [
     "JaxReference",
     "World",
     "jax_reference",
+    "check_out",
     "run_and_report",
     "run_sil",
 ]
@@ -266,7 +270,7 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
     for name, table in nested.items():
         lines += ["", f"[controller.{name}]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-    path.write_text("\n".join(lines) + "\n")
+    outputs.atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 # ----------------------------------------------------------------------------- the links
@@ -495,31 +499,31 @@ def run_sil(
         _InProcess(cfg, log_dir) if transport == "inprocess" else _Process(cfg, cfg_path, log_dir)
     )
     rows = []
+    table = io.StringIO()  # sil.csv, rewritten atomically after every run
+    w = csv.writer(table)
+    w.writerow(CSV_FIELDS)
     try:
-        with (out_dir / "sil.csv").open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(CSV_FIELDS)
-            bar = tqdm(range(len(ref.runs)), desc="sil", unit="run", disable=not progress)
-            for r in bar:
-                row = _one_run(ref, r, link, peer, jax_samples)
-                rows.append(row)
-                w.writerow(
-                    [
-                        row.run,
-                        int(row.success),
-                        f"{row.min_distance_m:.6f}",
-                        int(row.jax_success),
-                        f"{row.jax_min_distance_m:.6f}",
-                        int(row.agree),
-                        f"{row.t_min_distance_s:.2f}",
-                        f"{row.jax_t_min_distance_s:.2f}",
-                        f"{row.max_abs_du:.6f}",
-                        row.infeasible_cycles,
-                        row.stop_cycles,
-                    ]
-                )
-                fh.flush()
-                bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
+        bar = tqdm(range(len(ref.runs)), desc="sil", unit="run", disable=not progress)
+        for r in bar:
+            row = _one_run(ref, r, link, peer, jax_samples)
+            rows.append(row)
+            w.writerow(
+                [
+                    row.run,
+                    int(row.success),
+                    f"{row.min_distance_m:.6f}",
+                    int(row.jax_success),
+                    f"{row.jax_min_distance_m:.6f}",
+                    int(row.agree),
+                    f"{row.t_min_distance_s:.2f}",
+                    f"{row.jax_t_min_distance_s:.2f}",
+                    f"{row.max_abs_du:.6f}",
+                    row.infeasible_cycles,
+                    row.stop_cycles,
+                ]
+            )
+            outputs.atomic_write_text(out_dir / "sil.csv", table.getvalue())
+            bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
     finally:
         link.close()
     return rows
@@ -547,6 +551,16 @@ def summary(rows: list[SilRow], **extra) -> dict:
 # ----------------------------------------------------------------------------- the command
 
 
+def check_out(out: str | Path, config: dict, *, force: bool = False) -> None:
+    """Whether :func:`run_and_report` may write into ``out`` (empty, missing, or ``force``).
+
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
+    """
+    outputs.claim(out, "sil_summary.json", config, force=force, what="SIL run",
+                  resumable=False)  # fmt: skip
+
+
 def run_and_report(
     *,
     scenario: int,
@@ -562,9 +576,21 @@ def run_and_report(
     logs: bool = False,
     jax_samples: bool = False,
     progress: bool = True,
+    force: bool = False,
 ) -> int:
-    """``wbjax sil``: the JAX reference, :func:`run_sil`, ``out/sil_summary.json`` and a line of
-    agreement printed; returns the exit status (0, or 1 when a run could not complete)."""
+    """``wbjax sil``: ``out/sil_summary.json`` first (the configuration, ``complete: false``),
+    the JAX reference, :func:`run_sil`, then ``out/sil_summary.json`` with the figures
+    (``complete: true``) and a line of agreement printed; returns the exit status (0, or 1
+    when a run could not complete). ``out`` must be empty or missing unless ``force``.
+
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
+    """
+    config = dict(scenario=scenario, runs=runs, seed=seed, method=method, eps=eps,
+                  transport=transport, interface=interface, channel=channel, port=port,
+                  logs=logs, jax_samples=jax_samples)  # fmt: skip
+    check_out(out, config, force=force)
+    outputs.start(out, "sil_summary.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
     print(f"JAX reference: scenario {scenario}, {runs} runs, {method} ...")
     ref = jax_reference(scenario, runs, seed, method, eps)
@@ -595,7 +621,8 @@ def run_and_report(
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )
-    Path(out, "sil_summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    outputs.atomic_write_json(Path(out, "sil_summary.json"), {**s, "config": config,
+                                                              "complete": True})  # fmt: skip
     print(
         f"verdict agreement SIL vs JAX: {s['agree']}/{s['runs']} ({100 * s['agreement']:.1f}%); "
         f"success SIL {100 * s['success_rate']:.1f}%, JAX {100 * s['jax_success_rate']:.1f}%; "

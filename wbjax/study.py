@@ -8,15 +8,14 @@ device count, to the last bit, for a given ``chunk_size``). Run r always has the
 ``fold_in(PRNGKey(seed), r)``: the same for every method and scenario (common random numbers).
 
 ``reproduce`` is the paper's study (``wbjax reproduce``): the three scenarios times the paper's
-three methods plus ``none``, each cell's per-run figures appended to ``DIR/cells/`` as soon as the
-cell is done, and ``summary.csv`` rewritten after every cell, so an interrupted study keeps what
-it computed.
+three methods plus ``none``, each cell's per-run figures written to ``DIR/cells/`` as soon as the
+cell is done, and ``summary.csv`` rewritten after every cell, every file atomically and
+``study.json`` first, so an interrupted study keeps what it computed and ``resume`` finishes it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -27,13 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from wbjax import metrics, rollout, scenarios
+from wbjax import metrics, outputs, rollout, scenarios
 
 __all__ = [
     "evaluate",
     "record_runs",
     "StudySpec",
     "reproduce",
+    "check_out",
+    "spec_record",
     "REPRODUCE_METHODS",
 ]
 
@@ -162,26 +163,78 @@ def _cell_path(out: Path, k: int, name: str) -> Path:
     return out / "cells" / f"scenario{k}_{name}.parquet"
 
 
+MANIFEST = "study.json"
+"""The study's manifest: its spec, the cells finished (with their seconds), ``complete``."""
+
+
+def spec_record(spec: StudySpec) -> dict:
+    """The JSON form of ``spec`` that ``study.json`` holds (``detect_range`` as a string)."""
+    return {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)}
+
+
+def check_out(spec: StudySpec, out: str | Path, *, resume: bool = False, force: bool = False):
+    """Whether ``reproduce(spec, out, resume=, force=)`` may write into ``out`` (see
+    ``wbjax.outputs.claim``); returns the manifest of the study to resume, or None.
+
+    Raises:
+        ConfigError: ``out`` holds another study (or this one, without ``resume``/``force``).
+    """
+    return outputs.claim(
+        out, MANIFEST, spec_record(spec), resume=resume, force=force, config_key="spec"
+    )
+
+
 def reproduce(
     spec: StudySpec,
     out: Path,
     *,
+    resume: bool = False,
+    force: bool = False,
     progress: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
 ) -> pd.DataFrame:
-    """Runs the study, writing ``out/cells/*.parquet`` as cells finish, then ``runs.parquet``,
-    ``summary.csv``, ``study.json`` (spec, timings, versions) and the trajectory figures.
+    """Runs the study into ``out``: ``study.json`` first (the spec, ``complete: false``), then
+    ``cells/*.parquet`` as cells finish (``summary.csv`` of the cells so far rewritten after
+    each, ``study.json`` listing them), then ``runs.parquet``, ``summary.csv``, the trajectory
+    figures and ``study.json`` again (``complete: true``, timings, versions).
+
+    Every file is written atomically (``wbjax.outputs``). ``out`` must be empty or missing,
+    or hold this study with ``resume`` (its finished cells are kept, the others run), or
+    anything with ``force`` (swapped out in one step before the study starts). A study killed
+    at any point leaves the old results (if it had not started) or a partial one that
+    ``resume`` completes, bit for bit as a straight run.
 
     Returns:
         The summary DataFrame (one row per cell, :data:`metrics.SUMMARY_COLUMNS`).
+
+    Raises:
+        ConfigError: ``out`` holds another study, or this one without ``resume`` or ``force``.
     """
     out = Path(out)
-    (out / "cells").mkdir(parents=True, exist_ok=True)
+    old = check_out(spec, out, resume=resume, force=force)
+    record = {
+        "spec": spec_record(spec),
+        "complete": False,
+        "seconds_per_cell": dict(old.get("seconds_per_cell", {})) if old else {},
+        "figures": [],
+    }
+    outputs.kill_point("claimed")
+    outputs.start(out, MANIFEST, record, force=force)
+    outputs.kill_point("manifest")
+    (out / "cells").mkdir(exist_ok=True)
+    if record["seconds_per_cell"]:
+        log(f"resume: {len(record['seconds_per_cell'])} cells already written in {out}")
     controller = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=spec.nominal_fallback)
-    frames, timings = [], {}
+    frames = []
     for k in spec.scenarios:
         scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
         for name in spec.methods:
+            key, path = f"scenario{k}/{name}", _cell_path(out, k, name)
+            if key in record["seconds_per_cell"] and path.exists():
+                frames.append(pd.read_parquet(path))
+                if progress is not None:
+                    progress(spec.runs)
+                continue
             t0 = time.perf_counter()
             runs = evaluate(
                 scen,
@@ -192,19 +245,27 @@ def reproduce(
                 chunk_size=spec.chunk_size,
                 on_chunk=progress,
             )
-            timings[f"scenario{k}/{name}"] = time.perf_counter() - t0
             runs.insert(0, "method", name)
             runs.insert(0, "scenario", k)
-            runs.to_parquet(_cell_path(out, k, name), index=False)
+            outputs.atomic_write(path, lambda tmp, runs=runs: runs.to_parquet(tmp, index=False))
             frames.append(runs)
-            metrics.summarize(pd.concat(frames, ignore_index=True)).to_csv(
-                out / "summary.csv", index=False
+            reason = metrics.degenerate(runs)
+            if reason:
+                record.setdefault("degenerate", {})[key] = reason
+                log(f"warning: {key} is degenerate: {reason}")
+            outputs.kill_point("cell-file")
+            record["seconds_per_cell"][key] = time.perf_counter() - t0
+            outputs.atomic_write_json(out / MANIFEST, record)
+            summary = metrics.summarize(pd.concat(frames, ignore_index=True))
+            outputs.atomic_write(
+                out / "summary.csv", lambda tmp, s=summary: s.to_csv(tmp, index=False)
             )
+            outputs.kill_point("cell")
     all_runs = pd.concat(frames, ignore_index=True)
-    all_runs.to_parquet(out / "runs.parquet", index=False)
+    outputs.atomic_write(out / "runs.parquet", lambda tmp: all_runs.to_parquet(tmp, index=False))
     summary = metrics.summarize(all_runs)
-    summary.to_csv(out / "summary.csv", index=False)
-    figures = []
+    outputs.atomic_write(out / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False))
+    outputs.kill_point("runs")
     if spec.trajectories:
         from wbjax import plots  # matplotlib only when figures are asked for
 
@@ -219,13 +280,12 @@ def reproduce(
                 for name in plots.COMPARED
             }
             plots.trajectories(scen, k, recorded, path)
-            figures.append(path.name)
-    meta = {
-        "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},
-        "seconds_per_cell": timings,
-        "figures": figures,
-        "jax": jax.__version__,
-        "devices": [str(d) for d in jax.local_devices()],
-    }
-    (out / "study.json").write_text(json.dumps(meta, indent=2))
+            record["figures"].append(path.name)
+            outputs.kill_point("figure")
+    record.update(
+        complete=True,
+        jax=jax.__version__,
+        devices=[str(d) for d in jax.local_devices()],
+    )
+    outputs.atomic_write_json(out / MANIFEST, record)
     return summary

@@ -41,15 +41,14 @@ import hashlib
 import itertools
 import json
 import math
-import os
-import signal
 import time
 import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from wbjax.config_types import ConfigError
+from wbjax import config_types, outputs
+from wbjax.config_types import ConfigError, read_text
 
 __all__ = [
     "GRID_KEYS",
@@ -135,16 +134,15 @@ def _is_number(x) -> bool:
 
 
 def _number(key: str, x, *, lo=None, hi=None, lo_open=True, hi_open=True, finite=True) -> float:
-    if not _is_number(x):
+    """A grid value: ``config_types.number`` within the bounds, and a float32 number."""
+    if not _is_number(x):  # (TOML: a string "0.1" is not a number here)
         raise ConfigError(f"[grid] {key}: expected a number, got {x!r}")
-    v = float(x)
-    if math.isnan(v) or (finite and math.isinf(v)):
-        raise ConfigError(f"[grid] {key}: expected a finite number, got {x!r}")
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        raise ConfigError(f"[grid] {key}: {x!r} must be {'>' if lo_open else '>='} {lo}")
-    if hi is not None and (v >= hi if hi_open else v > hi):
-        raise ConfigError(f"[grid] {key}: {x!r} must be {'<' if hi_open else '<='} {hi}")
-    return v
+    try:
+        v = config_types.number(x, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open,
+                                allow_inf=not finite)  # fmt: skip
+        return config_types.float32(v)
+    except ConfigError as e:
+        raise ConfigError(f"[grid] {key}: {e}") from None
 
 
 def _value(key: str, x):
@@ -160,15 +158,13 @@ def _value(key: str, x):
     if key == "v2x_dropout":
         return _number(key, x, lo=0.0, hi=1.0, lo_open=False)
     if key == "weights":
-        if not isinstance(x, list) or len(x) != 3 or not all(_is_number(w) for w in x):
-            raise ConfigError(
-                f"[grid] weights: each entry must be 3 numbers [lidar, camera, v2x], got {x!r}"
-            )
-        if not all(0 < w < math.inf for w in x):
-            raise ConfigError(f"[grid] weights: {x!r} must be 3 positive finite numbers")
-        if abs(sum(x) - 1.0) > 1e-6:
-            raise ConfigError(f"[grid] weights: {x!r} must sum to 1 (within 1e-6), not {sum(x)}")
-        return tuple(float(w) for w in x)
+        if not isinstance(x, list):
+            raise ConfigError(f"[grid] weights: each entry must be a list [lidar, camera, v2x], "
+                              f"got {x!r}")  # fmt: skip
+        try:
+            return config_types.sensor_weights(x)
+        except ConfigError as e:
+            raise ConfigError(f"[grid] weights: {e}") from None
     if key == "samples":
         ok = isinstance(x, list) and len(x) == 2
         if not ok or not all(isinstance(n, int) and not isinstance(n, bool) for n in x):
@@ -299,13 +295,10 @@ def load_config(path: str | Path) -> SweepSpec:
     """Reads and validates a sweep TOML file.
 
     Raises:
-        ConfigError: on a missing file, a TOML syntax error or an invalid config.
+        ConfigError: on a missing or non-UTF-8 file, a TOML syntax error or an invalid config.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"cannot read {str(path)!r}: {e.strerror}") from None
+    text = read_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -352,6 +345,10 @@ def cells(spec: SweepSpec) -> list[dict]:
                 }
             )
     return out
+
+
+DEGENERATE_KEY = "_degenerate"
+"""The key of :func:`run_cell`'s row holding ``metrics.degenerate``'s verdict."""
 
 
 def _cell_file(out: Path, cell: dict) -> Path:
@@ -406,7 +403,9 @@ def run_cell(
     x64: bool | None = None,
     on_chunk: Callable[[int], None] | None = None,
 ) -> dict:
-    """One cell's summary row: its parameters and ``metrics.summarize``'s columns.
+    """One cell's summary row: its parameters and ``metrics.summarize``'s columns, and under
+    :data:`DEGENERATE_KEY` ``metrics.degenerate``'s verdict (None, or why the cell's SR says
+    nothing about its filter; printed, not stored in the cell's file).
 
     Runs on a Dask worker as well as in the driver (``x64``: JAX's x64 mode of the driver; the
     cell runs in a scope of that mode, so that every process runs the same program and none has
@@ -424,24 +423,15 @@ def run_cell(
     frame.insert(0, "method", cell["method"])
     frame.insert(0, "scenario", cell["scenario"])
     summary = metrics.summarize(frame).iloc[0].to_dict()
-    return {**cell, **{k: summary[k] for k in metrics.SUMMARY_COLUMNS if k in summary}}
+    row = {**cell, **{k: summary[k] for k in metrics.SUMMARY_COLUMNS if k in summary}}
+    return {**row, DEGENERATE_KEY: metrics.degenerate(frame)}
 
 
 # ----------------------------------------------------------------------------- the sweep
 
 
 def _atomic_parquet(frame, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    frame.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
-
-
-def _kill_hook(done_now: int) -> None:
-    """Testing hook: ``WBJAX_SWEEP_KILL_AFTER=k`` SIGKILLs this process once k cells are written
-    in this session (a crash between cells, for the resume test)."""
-    limit = os.environ.get("WBJAX_SWEEP_KILL_AFTER")
-    if limit is not None and done_now >= int(limit):
-        os.kill(os.getpid(), signal.SIGKILL)
+    outputs.atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
 
 
 def _column_order(frame):
@@ -451,11 +441,24 @@ def _column_order(frame):
     return frame[list(PARAM_COLUMNS) + summary]
 
 
+def check_out(spec: SweepSpec, out: str | Path, *, resume: bool = False, force: bool = False):
+    """Whether :func:`run_sweep` may write ``spec`` into ``out`` (``wbjax.outputs.claim``).
+
+    Raises:
+        ConfigError: ``out`` holds another sweep, files without ``sweep.json`` (stray cells of
+            some other run: never reused), an unreadable ``sweep.json``, or this sweep without
+            ``resume``.
+    """
+    return outputs.claim(out, "sweep.json", spec.to_json(), resume=resume, force=force,
+                         what="sweep")  # fmt: skip
+
+
 def run_sweep(
     spec: SweepSpec,
     out: str | Path,
     *,
     resume: bool = False,
+    force: bool = False,
     client=None,
     progress: Callable[[int], None] | None = None,
     on_cell: Callable[[dict], None] | None = None,
@@ -469,30 +472,25 @@ def run_sweep(
         out: the output directory (created).
         resume: continue a sweep in ``out`` (same config), skipping the cells already written;
             without it an ``out`` that holds a sweep is refused.
+        force: replace whatever ``out`` holds (swapped out in one step, ``outputs.replace_dir``).
         client: a ``dask.distributed.Client`` to run the cells on (None: this process).
         progress: called with a number of finished runs (a progress bar's ``update``).
         on_cell: called with each finished cell's row.
         plots: write the figures at the end.
 
     Raises:
-        ConfigError: ``out`` holds another sweep, or a sweep without ``resume``.
+        ConfigError: ``out`` holds another sweep (or files but no readable ``sweep.json``), or
+            this sweep without ``resume``.
     """
     import pandas as pd
 
     out = Path(out)
-    (out / "cells").mkdir(parents=True, exist_ok=True)
-    meta_path = out / "sweep.json"
     config = spec.to_json()
-    if meta_path.exists():
-        old = json.loads(meta_path.read_text()).get("config")
-        if not resume:
-            raise ConfigError(
-                f"{out} already holds a sweep; pass --resume to continue it or choose another --out"
-            )
-        if old != config:
-            raise ConfigError(f"{out} holds a different sweep (its sweep.json); cannot resume it")
-    else:
-        meta_path.write_text(json.dumps({"config": config, "hash": _hash(config)}, indent=2))
+    check_out(spec, out, resume=resume, force=force)
+    manifest = {"config": config, "hash": _hash(config)}
+    if force or not (out / "sweep.json").exists():
+        outputs.start(out, "sweep.json", manifest, force=force)
+    (out / "cells").mkdir(exist_ok=True)
     todo = cells(spec)
     rows = {c["cell"]: None for c in todo}
     for c in todo:
@@ -510,9 +508,15 @@ def run_sweep(
     done_now = 0
     finish_s = []
 
+    degenerate = {}
+
     def finish(cell: dict, row: dict) -> None:
         nonlocal done_now
         finish_s.append(time.perf_counter() - t0)
+        reason = row.pop(DEGENERATE_KEY, None)
+        if reason:
+            degenerate[cell["cell"]] = reason
+            log(f"warning: cell {cell['cell']} is degenerate: {reason}")
         _atomic_parquet(pd.DataFrame([row]), _cell_file(out, cell))
         rows[cell["cell"]] = row
         finished = [r for r in rows.values() if r is not None]
@@ -520,7 +524,7 @@ def run_sweep(
         done_now += 1
         if on_cell is not None:
             on_cell(row)
-        _kill_hook(done_now)
+        outputs.kill_point("sweep-cell")  # (the crash tests: WBJAX_KILL_AT=sweep-cell:N)
 
     args = (spec.runs, spec.seed, spec.chunk_size, spec.n_steps, x64)
     if client is None:
@@ -547,8 +551,9 @@ def run_sweep(
         "workers": None if client is None else len(client.scheduler_info()["workers"]),
         "cell_finish_s": finish_s,
         "jax": jax.__version__,
+        "degenerate_cells": {str(k): v for k, v in sorted(degenerate.items())},
     }
-    (out / "timings.json").write_text(json.dumps(timing, indent=2))
+    outputs.atomic_write_json(out / "timings.json", timing)
     if plots:
         for path in write_plots(results, out):
             log(f"wrote {path}")
@@ -708,6 +713,7 @@ def run_and_report(
     out: str | Path | None = None,
     runs: int | None = None,
     resume: bool = False,
+    force: bool = False,
     scheduler: str | None = None,
     local_cluster: int | None = None,
     plots: bool = True,
@@ -732,6 +738,7 @@ def run_and_report(
     if runs is not None:
         spec = dataclasses.replace(spec, runs=runs)
     out = Path(out) if out is not None else Path("out/sweep") / config.stem
+    check_out(spec, out, resume=resume, force=force)  # before connecting to a cluster
     n_cells = len(cells(spec))
     samples = {v for k, vs in spec.grid if k == "samples" for v in vs} or {DEFAULTS["samples"]}
     print(
@@ -764,7 +771,7 @@ def run_and_report(
             print("dask: the scheduler has no workers yet; the cells wait until workers join")
     from tqdm import tqdm
 
-    n_done = n_cells - len(pending_cells(spec, out)) if resume else 0
+    n_done = n_cells - len(pending_cells(spec, out)) if resume and not force else 0
     done = {"cells": n_done}
     try:
         with tqdm(
@@ -777,7 +784,7 @@ def run_and_report(
                 bar.set_postfix_str(f"cells {done['cells']}/{n_cells}")
 
             results = run_sweep(
-                spec, out, resume=resume, client=client, progress=bar.update,
+                spec, out, resume=resume, force=force, client=client, progress=bar.update,
                 on_cell=on_cell, plots=plots, log=tqdm.write,
             )  # fmt: skip
     finally:
@@ -790,6 +797,8 @@ def run_and_report(
     show += ["mdp_m", "infeasible_steps"]
     print(results[show].to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     timing = json.loads((out / "timings.json").read_text())
+    for cell, reason in timing["degenerate_cells"].items():
+        print(f"warning: cell {cell} is degenerate (its SR is not the filter's): {reason}")
     if timing["cells_per_minute"]:
         print(f"{timing['cells_run']} cells in {timing['wall_s']:.1f} s: "
               f"{timing['cells_per_minute']:.2f} cells/min")  # fmt: skip

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -45,6 +44,8 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from wbjax import config_types, outputs
 
 __all__ = [
     "EPS_RANGE",
@@ -295,12 +296,15 @@ class TuneSpec:
     chunk_size: int = 500
 
     def __post_init__(self):
-        w = np.asarray(self.init, float)
-        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        try:
+            init = config_types.sensor_weights(list(np.ravel(self.init)), normalize=True)
+            if np.shape(self.init) != (3,):
+                raise config_types.ConfigError("not 3 numbers")
+        except config_types.ConfigError as e:
             raise ValueError(
-                f"init must be 3 positive numbers (lidar, camera, v2x), got {self.init}"
-            )
-        object.__setattr__(self, "init", tuple(float(x) for x in w / w.sum()))
+                f"init must be 3 positive numbers (lidar, camera, v2x), got {self.init}: {e}"
+            ) from None
+        object.__setattr__(self, "init", init)
         lo, hi = EPS_RANGE
         if not lo < self.eps < hi:
             raise ValueError(f"eps must lie in ({lo}, {hi}), got {self.eps}")
@@ -450,9 +454,18 @@ def _held_line(name: str, s: dict) -> str:
 
 
 def _write_json(path: Path, record: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    tmp.replace(path)  # atomic: a crash never leaves a half-written tune.json
+    outputs.atomic_write_json(path, record)  # a crash never leaves a half-written tune.json
+
+
+def check_out(spec: TuneSpec, out: str | Path, *, force: bool = False) -> None:
+    """Whether :func:`tune` may write into ``out``: empty or missing, or ``force``.
+
+    Raises:
+        ConfigError: ``out`` holds files (another tuning, or this one: there is no resume).
+    """
+    record = {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)}
+    outputs.claim(out, "tune.json", record, force=force, what="tuning", config_key="spec",
+                  resumable=False)  # fmt: skip
 
 
 def tune(
@@ -462,26 +475,32 @@ def tune(
     loss: LossWeights = DEFAULT_LOSS,
     log: Callable[[str], None] = print,
     argv: Sequence[str] | None = None,
+    force: bool = False,
 ) -> dict:
     """Tunes the spec's groups by ``spec.steps`` optimiser steps; writes ``out/tune.json``
-    (rewritten after every step and evaluation) and ``out/tune.png``; returns the record.
+    (first, then rewritten atomically after every step and evaluation, ``complete`` at the end)
+    and ``out/tune.png``; returns the record. ``out`` must be empty or missing, unless
+    ``force`` (its old contents are swapped out in one step when the tuning starts).
 
     Order: held-out evaluation of the initial knobs and of the paper's (0.4, 0.4, 0.2, eps 0.05,
     gains 1), the training steps, the held-out evaluation of the final knobs.
+
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
     """
     from wbjax.precision import x64_scope
 
+    check_out(spec, out, force=force)
     with x64_scope(True if spec.dtype == "float64" else None):
-        return _tune(spec, Path(out), loss=loss, log=log, argv=argv)
+        return _tune(spec, Path(out), loss=loss, log=log, argv=argv, force=force)
 
 
-def _tune(spec, out, *, loss, log, argv) -> dict:
+def _tune(spec, out, *, loss, log, argv, force) -> dict:
     import jax
     import optax
 
     from wbjax import rollout
 
-    out.mkdir(parents=True, exist_ok=True)
     path = out / "tune.json"
     scenario, method, config = setup(spec)
     dtype = scenario.obstacle.dtype
@@ -509,7 +528,8 @@ def _tune(spec, out, *, loss, log, argv) -> dict:
         record["seconds"] = time.perf_counter() - t_start
         _write_json(path, record)
 
-    save()
+    record["seconds"] = 0.0
+    outputs.start(out, "tune.json", record, force=force)
     per_run = {}
     for name, r in (("before", raw), ("paper", paper)):
         t0 = time.perf_counter()
@@ -650,14 +670,16 @@ def plot(record: dict, path: Path) -> None:
     tuned = ",".join(spec["tune"])
     fig.suptitle(f"wbjax tune: scenario {spec['scenario']}, {spec['method']}, tuning {tuned}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    outputs.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- the command
 
 
-def run_and_report(spec: TuneSpec, out: str | Path, *, argv: Sequence[str] | None = None) -> dict:
+def run_and_report(
+    spec: TuneSpec, out: str | Path, *, argv: Sequence[str] | None = None, force: bool = False
+) -> dict:
     """``wbjax tune``: :func:`tune` with its progress printed, then where it wrote."""
     out = Path(out)
     print(
@@ -667,7 +689,7 @@ def run_and_report(spec: TuneSpec, out: str | Path, *, argv: Sequence[str] | Non
         "and its gradient first (a few minutes on 2 cores)",
         flush=True,
     )
-    record = tune(spec, out, log=lambda line: print(line, flush=True), argv=argv)
+    record = tune(spec, out, log=lambda line: print(line, flush=True), argv=argv, force=force)
     print(f"wrote {out / 'tune.json'}")
     print(f"wrote {out / 'tune.png'}")
     return record

@@ -19,7 +19,8 @@ DESCRIPTION = (
     "before it (m/s^2 and rad), the same for the MPC's nominal control, the largest position "
     "divergence, each path's minimum distance and success. Writes DIR/crossval.csv (one row per "
     "run and JAX variant) and DIR/crossval.json (the summary and the command), and prints the "
-    "summary. The reference takes about 2 s per run (two IPOPT solves per step)."
+    "summary. The reference takes about 2 s per run (two IPOPT solves per step). A DIR "
+    "holding files is refused unless --force."
 )
 
 DIVERGE_M = 1e-2
@@ -104,24 +105,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="output directory, created if missing; default: %(default)s",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds (swapped out in one step when the run starts); "
+        "default: off (a DIR holding files is refused)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
 
     from wbjax import crossval
+    from wbjax.config_types import ConfigError
 
-    crossval.run_command(
-        scenario=args.scenario,
-        method=args.method,
-        runs=args.runs,
-        seed=args.seed,
-        warm_iterations=tuple(args.mpc_warm_iterations),
-        dtypes=tuple(args.dtypes),
-        diverge_m=args.diverge_m,
-        n_steps=args.steps,
-        progress=not args.no_progress,
-        out=args.out,
-        argv=sys.argv,
-    )
+    try:
+        crossval.cross_validate(
+            args.out,
+            scenario=args.scenario,
+            method=args.method,
+            runs=args.runs,
+            seed=args.seed,
+            warm_iterations=tuple(args.mpc_warm_iterations),
+            dtypes=tuple(args.dtypes),
+            diverge_m=args.diverge_m,
+            n_steps=args.steps,
+            progress=not args.no_progress,
+            argv=sys.argv,
+            force=args.force,
+        )
+    except ConfigError as e:
+        print(f"wbjax crossval: error: --out: {e}", file=sys.stderr)
+        return 2
     return 0

@@ -17,7 +17,7 @@ DESCRIPTION = (
     "against the truth, the empirical error std, the std the fused covariance claims, and "
     "the coverage of its 95% ellipse (truth inside it; chi2(2) quantile 5.991). Writes "
     "DIR/fusion_demo.csv, DIR/fusion_demo.json (figures, inputs, versions) and "
-    "DIR/fusion_demo.png."
+    "DIR/fusion_demo.png (a DIR holding files is refused unless --force)."
 )
 
 
@@ -53,16 +53,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=flags.out_dir, default=Path("out/demo"), metavar="DIR",
                    help="output directory, created if missing; default: %(default)s")  # fmt: skip
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds; default: off (a DIR holding files is refused)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from wbjax import demo
+    import sys
 
+    from wbjax import demo
+    from wbjax.config_types import ConfigError
+
+    try:
+        demo.check_out(args.out, force=args.force)
+    except ConfigError as e:
+        print(f"wbjax demo: error: --out: {e}", file=sys.stderr)
+        return 2
     run = demo.simulate(
         scenario=args.scenario, seed=args.seed, steps=args.steps, weights=args.weights
     )
     table = demo.summarize(run)
-    paths = demo.write_fusion_demo(run, table, args.out)
+    paths = demo.write_fusion_demo(run, table, args.out, force=args.force)
     w = ",".join(f"{x:g}" for x in args.weights)
     print(
         f"fusion demo: scenario {args.scenario}, seed {args.seed}, {args.steps} steps, "

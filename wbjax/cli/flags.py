@@ -26,6 +26,7 @@ __all__ = [
     "sensor_weights",
     "normalized_weights",
     "out_dir",
+    "out_file",
     "in_file",
     "scenario_list",
     "method_list",
@@ -65,6 +66,7 @@ open_unit = flag(ct.open_unit)
 sensor_weights = flag(ct.sensor_weights)
 normalized_weights = flag(functools.partial(ct.sensor_weights, normalize=True), "weights")
 out_dir = flag(ct.out_dir)
+out_file = flag(ct.out_file)
 in_file = flag(ct.in_file)
 
 

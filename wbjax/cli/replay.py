@@ -11,8 +11,10 @@ NAME = "replay"
 HELP = "re-run the controller on a vehicle log and check the commands"
 DESCRIPTION = (
     "Re-run a fresh controller on the inputs logged by `wbjax vehicle --log` and compare its "
-    "commands with the logged ones exactly. Writes DIR/replay.jsonl and DIR/replay_summary.json "
-    "with --out. Exit status 0 when every command is reproduced, 1 otherwise."
+    "commands with the logged ones exactly; prints how many cycles it replayed and compared. "
+    "Writes DIR/replay.jsonl and DIR/replay_summary.json with --out. Exit status 0 when every "
+    "command is reproduced, 1 when one is not, 2 when the log is not a complete vehicle log "
+    "(cut off before its footer, or with no command to compare)."
 )
 
 
@@ -30,6 +32,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="write replay.jsonl and replay_summary.json here (default: nothing written)",
     )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds; default: off (a DIR holding files is refused)",
+    )
+    parser.add_argument(
+        "--allow-incomplete",
+        action="store_true",
+        help="replay a log cut off before its footer line (a crashed run); default: refused",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from wbjax.rt.loop import replay
 
     try:
-        res = replay(args.log, args.out)
+        res = replay(args.log, args.out, allow_incomplete=args.allow_incomplete, force=args.force)
     except (OSError, ValueError, KeyError) as e:
         print(f"wbjax replay: {args.log}: {e}", file=sys.stderr)
         return 2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -16,8 +17,10 @@ DESCRIPTION = (
     "all methods on the same noise draws. Writes DIR/summary.csv (one row per cell: "
     "scenario, method, runs, success_rate, sr_ci_low, sr_ci_high (95% Wilson), mdp_m, "
     "mdp_std_m, infeasible_steps, ...), DIR/runs.parquet (per-run figures), DIR/cells/ "
-    "(each cell as it finishes), DIR/study.json and DIR/trajectories_scenario{K}.png, and "
-    "prints our table beside the paper's."
+    "(each cell as it finishes), DIR/study.json (written first: the flags, the cells done, "
+    "complete or not) and DIR/trajectories_scenario{K}.png, every file atomically, and "
+    "prints our table beside the paper's. A DIR holding a study is refused unless --resume "
+    "(the same study: its finished cells are kept) or --force."
 )
 
 
@@ -86,6 +89,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="output directory, created if missing; default: %(default)s",
     )
+    again = p.add_mutually_exclusive_group()
+    again.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the study in DIR (the same flags), keeping the cells already written; "
+        "default: off (a DIR holding a study is refused)",
+    )
+    again.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds (swapped out in one step when the study starts); "
+        "default: off",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
 
@@ -93,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from wbjax import metrics, study
+    from wbjax.config_types import ConfigError
 
     spec = study.StudySpec(
         runs=args.runs,
@@ -104,6 +121,11 @@ def run(args: argparse.Namespace) -> int:
         chunk_size=args.chunk_size,
         trajectories=args.trajectories,
     )
+    try:
+        study.check_out(spec, args.out, resume=args.resume, force=args.force)
+    except ConfigError as e:
+        print(f"wbjax reproduce: error: --out: {e}", file=sys.stderr)
+        return 2
     total = len(spec.scenarios) * len(spec.methods) * spec.runs
     print(
         f"reproduce: scenarios {list(spec.scenarios)} x methods {list(spec.methods)}, "
@@ -113,7 +135,10 @@ def run(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     with tqdm(total=total, unit="run", disable=args.no_progress, smoothing=0.1) as bar:
-        summary = study.reproduce(spec, args.out, progress=bar.update)
+        summary = study.reproduce(
+            spec, args.out, resume=args.resume, force=args.force, progress=bar.update,
+            log=tqdm.write,
+        )  # fmt: skip
     wall = time.perf_counter() - t0
     table = metrics.paper_frame(summary)
     print(

@@ -17,7 +17,8 @@ DESCRIPTION = (
     "loopback (default) or in-process over the virtual interface; simulated time, so runs are "
     "deterministic. Compares each run's verdict and minimum distance with the JAX rollout of "
     "the same noise. Writes DIR/sil.csv (one row per run), DIR/sil_summary.json and, with "
-    "--logs, one vehicle log per run. Exit status 0 when every run completed, 1 otherwise."
+    "--logs, one vehicle log per run. Exit status 0 when every run completed, 1 otherwise; a "
+    "DIR holding files is refused unless --force."
 )
 
 
@@ -93,6 +94,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
         "inprocess); default: off",
     )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds (swapped out in one step when the run starts); "
+        "default: off (a DIR holding files is refused)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
 
@@ -103,19 +110,25 @@ def run(args: argparse.Namespace) -> int:
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
         return 2
     from wbjax import sil
+    from wbjax.config_types import ConfigError
 
-    return sil.run_and_report(
-        scenario=args.scenario,
-        runs=args.runs,
-        seed=args.seed,
-        method=args.method,
-        eps=args.eps,
-        out=args.out,
-        transport=args.transport,
-        interface=args.interface,
-        channel=args.channel,
-        port=args.port,
-        logs=args.logs,
-        jax_samples=args.jax_samples,
-        progress=not args.no_progress,
-    )
+    try:
+        return sil.run_and_report(
+            scenario=args.scenario,
+            runs=args.runs,
+            seed=args.seed,
+            method=args.method,
+            eps=args.eps,
+            out=args.out,
+            transport=args.transport,
+            interface=args.interface,
+            channel=args.channel,
+            port=args.port,
+            logs=args.logs,
+            jax_samples=args.jax_samples,
+            progress=not args.no_progress,
+            force=args.force,
+        )
+    except ConfigError as e:
+        print(f"wbjax sil: error: --out: {e}", file=sys.stderr)
+        return 2

@@ -33,11 +33,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="output directory, created if missing; default: out/sweep/<CONFIG's stem>",
     )
-    p.add_argument(
+    again = p.add_mutually_exclusive_group()
+    again.add_argument(
         "--resume",
         action="store_true",
         help="continue the sweep in DIR (same config), skipping the cells already written; "
         "default: off (a DIR holding a sweep is refused)",
+    )
+    again.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds (swapped out in one step when the sweep starts); "
+        "default: off",
     )
     where = p.add_mutually_exclusive_group()
     where.add_argument(
@@ -79,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             out=args.out,
             runs=args.runs,
             resume=args.resume,
+            force=args.force,
             scheduler=args.scheduler,
             local_cluster=args.local_cluster,
             plots=not args.no_plots,

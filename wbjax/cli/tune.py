@@ -22,7 +22,8 @@ DESCRIPTION = (
     "run, are evaluated before, after, and with the paper's hand-set weights. Writes "
     "DIR/tune.json (keys initial, final, objective (one value per step), history, held_out "
     "with before, after and paper, each with success_rate, sr_ci_low, sr_ci_high, mdp_m; "
-    "rewritten after every step) and DIR/tune.png, and prints progress as it runs."
+    "rewritten after every step) and DIR/tune.png, and prints progress as it runs. A DIR "
+    "holding files is refused unless --force."
 )
 
 # The library's constants and TuneSpec defaults, repeated so that parsing imports no JAX
@@ -222,12 +223,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=flags.out_dir, default=Path("out/tune"), metavar="DIR",
                    help="output directory, created if missing; default: %(default)s")  # fmt: skip
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace whatever DIR holds (swapped out in one step when tuning starts); "
+        "default: off (a DIR holding files is refused)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
 
     from wbjax import tune
+    from wbjax.config_types import ConfigError
 
     spec = tune.TuneSpec(
         scenario=args.scenario,
@@ -247,5 +255,10 @@ def run(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         chunk_size=args.chunk_size,
     )
-    tune.run_and_report(spec, args.out, argv=sys.argv)
+    try:
+        tune.check_out(spec, args.out, force=args.force)
+    except ConfigError as e:
+        print(f"wbjax tune: error: --out: {e}", file=sys.stderr)
+        return 2
+    tune.run_and_report(spec, args.out, argv=sys.argv, force=args.force)
     return 0

@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--log",
-        type=Path,
+        type=flags.out_file,
         default=None,
         metavar="PATH",
         help="JSON Lines log of every cycle (default: [loop] log)",
@@ -48,7 +48,12 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"wbjax vehicle: {args.config}: {e}", file=sys.stderr)
         return 2
-    with VehicleLoop(cfg, log_path=args.log) as loop:
+    try:
+        loop = VehicleLoop(cfg, log_path=args.log)
+    except ConfigError as e:
+        print(f"wbjax vehicle: {args.config}: {e}", file=sys.stderr)
+        return 2
+    with loop:
         res = loop.run(duration=args.duration)
     print(json.dumps(res._asdict()))
     if not res.ok:

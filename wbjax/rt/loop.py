@@ -37,7 +37,8 @@ from typing import Any, NamedTuple
 
 import can
 
-from wbjax.config_types import ConfigError
+from wbjax.config_types import ConfigError, read_text
+from wbjax.outputs import atomic_write, atomic_write_json, claim, replace_dir
 from wbjax.rt import messages as msgs
 from wbjax.rt.can import CanAdapter, SendFailed, load_mapping, send_frames
 from wbjax.rt.can.mapping import BUILTIN_MAPPINGS, MappingError
@@ -61,6 +62,7 @@ __all__ = [
     "ReplayResult",
     "VehicleLoop",
     "load_vehicle_config",
+    "open_bus",
     "read_log",
     "replay",
 ]
@@ -123,9 +125,7 @@ def load_vehicle_config(path: str | Path) -> VehicleConfig:
     """
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read: {e}") from None
+        raw = tomllib.loads(read_text(path))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     for k in raw:
@@ -174,6 +174,25 @@ def load_vehicle_config(path: str | Path) -> VehicleConfig:
     except MappingError as e:
         raise ConfigError(f"can.mapping: {e}") from None
     return cfg
+
+
+def open_bus(can_cfg: CanConfig) -> can.BusABC:
+    """The python-can bus of ``[can]``.
+
+    Raises:
+        ConfigError: the interface cannot be opened (no such device, no driver, no permission),
+            naming ``can.interface`` and ``can.channel``.
+    """
+    kw = dict(can_cfg.options)
+    if can_cfg.bitrate is not None:
+        kw["bitrate"] = can_cfg.bitrate
+    try:
+        return can.Bus(interface=can_cfg.interface, channel=can_cfg.channel, **kw)
+    except (can.CanError, OSError, ImportError, ValueError) as e:
+        raise ConfigError(
+            f"can.interface {can_cfg.interface!r}, can.channel {can_cfg.channel!r}: cannot "
+            f"open the bus: {e}"
+        ) from None
 
 
 def _mapping_path(cfg: VehicleConfig) -> str | Path:
@@ -262,10 +281,7 @@ class VehicleLoop:
         self.controller = controller if controller is not None else Controller(config.controller)
         self._own_bus = bus is None
         if bus is None:
-            kw = dict(config.can.options)
-            if config.can.bitrate is not None:
-                kw["bitrate"] = config.can.bitrate
-            bus = can.Bus(interface=config.can.interface, channel=config.can.channel, **kw)
+            bus = open_bus(config.can)
         self.bus = bus
         self.clock, self.sleep = clock, sleep
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -277,10 +293,18 @@ class VehicleLoop:
         self.last_timings: dict[str, float] = {}
         log_path = log_path if log_path is not None else config.loop.log
         self._log = None
+        self._footer_written = False
         if log_path is not None:
             log_path = Path(log_path)
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            self._log = log_path.open("w", buffering=1)
+            try:
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+                self._log = log_path.open("w", buffering=1)
+            except OSError as e:
+                if self._own_bus:
+                    self.bus.shutdown()
+                raise ConfigError(
+                    f"log {str(log_path)!r}: cannot write it: {e.strerror or e}"
+                ) from None
             self._write(
                 {
                     "type": "header",
@@ -436,11 +460,16 @@ class VehicleLoop:
             **self.stats,
         )
         self._write({"type": "footer", **res._asdict()})
+        self._footer_written = True
         return res
 
     def close(self) -> None:
-        """Close the log and the bus if this loop opened it."""
+        """Close the log (ending it with a footer, reason ``"closed"``, when :meth:`run` did not
+        write one: a loop driven by :meth:`cycle`, as in ``wbjax sil``) and the bus if this loop
+        opened it. A log without a footer is one cut off by a crash."""
         if self._log is not None:
+            if not self._footer_written:
+                self._finish("closed")
             self._log.close()
             self._log = None
         if self._own_bus:
@@ -467,6 +496,10 @@ def read_log(path: str | Path) -> tuple[dict, list[dict], dict | None]:
                 rec = json.loads(line)
             except json.JSONDecodeError as e:
                 raise ValueError(f"{path}:{i}: not a JSON line: {e}") from None
+            if not isinstance(rec, dict):
+                raise ValueError(
+                    f"{path}:{i}: not a log record (a JSON object), got {type(rec).__name__}"
+                )
             kind = rec.get("type")
             if kind == "header":
                 header = rec
@@ -480,51 +513,85 @@ def read_log(path: str | Path) -> tuple[dict, list[dict], dict | None]:
 
 
 class ReplayResult(NamedTuple):
-    """Cycles replayed, how many commands differ from the log, the first such cycle."""
+    """Cycles replayed, how many commands differ from the log, the first such cycle, how many
+    cycles had a logged command to compare (``compared``), and whether the log ends with its
+    footer (``complete``)."""
 
     cycles: int
     mismatches: int
     first_mismatch: int | None
+    compared: int = 0
+    complete: bool = True
 
     @property
     def identical(self) -> bool:
-        return self.mismatches == 0
+        return self.mismatches == 0 and self.compared > 0
 
 
-def replay(log_path: str | Path, out_dir: str | Path | None = None) -> ReplayResult:
+def replay(
+    log_path: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    allow_incomplete: bool = False,
+    force: bool = False,
+) -> ReplayResult:
     """Re-run a fresh controller (the header's config) on the logged inputs, cycle by cycle.
 
     Compares each command with the logged one field by field, exactly (JSON keeps floats
     exact). Cycles where the logged controller raised are fed again but not compared. With
     ``out_dir``: ``replay.jsonl`` (per cycle: k, logged and replayed command, equal) and
-    ``replay_summary.json``.
+    ``replay_summary.json``, each written atomically once the replay is done (``out_dir`` must
+    be empty or missing, unless ``force``: then its old contents are swapped out first).
+
+    Raises:
+        ConfigError: ``out_dir`` holds files and not ``force``.
+        ValueError: the log is not a vehicle log, a record is malformed, it has no cycle with a
+            command to compare, or it is cut off (no footer line) and not ``allow_incomplete``;
+            nothing is written then.
     """
-    header, cycles, _ = read_log(log_path)
-    ctl = Controller(config_from_dict(header["controller"], "header.controller"))
-    out = None
+    log_path = Path(log_path)
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        out = (out_dir / "replay.jsonl").open("w")
-    mismatches, first = 0, None
+        claim(out_dir, "replay_summary.json", {}, force=force, what="replay", config_key="log",
+              resumable=False)  # fmt: skip
+    header, cycles, footer = read_log(log_path)
+    if footer is None and not allow_incomplete:
+        raise ValueError(
+            f"{log_path}: no footer line: the run was cut off after {len(cycles)} cycles "
+            "(replay it anyway with --allow-incomplete)"
+        )
     try:
-        for rec in cycles:
+        ctl = Controller(config_from_dict(header["controller"], "header.controller"))
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{log_path}: header: no controller config ({e!r})") from None
+    rows, mismatches, first, compared = [], 0, None, 0
+    for rec in cycles:
+        try:
             cmd = msgs.message_to_dict(ctl.step(StepInputs.from_dict(rec["inputs"])))
             logged = None if rec["record"] is None else rec["record"]["command"]
-            equal = logged is None or cmd == logged
-            if not equal:
-                mismatches += 1
-                first = rec["k"] if first is None else first
-            if out is not None:
-                out.write(
-                    json.dumps({"k": rec["k"], "logged": logged, "replayed": cmd, "equal": equal})
-                    + "\n"
-                )
-    finally:
-        if out is not None:
-            out.close()
-    res = ReplayResult(len(cycles), mismatches, first)
+            k = rec["k"]
+        except (KeyError, TypeError, AttributeError) as e:
+            where = rec.get("k", "?")
+            raise ValueError(
+                f"{log_path}: cycle {where}: malformed record ({type(e).__name__}: {e})"
+            ) from None
+        equal = logged is None or cmd == logged
+        compared += logged is not None
+        if not equal:
+            mismatches += 1
+            first = k if first is None else first
+        rows.append({"k": k, "logged": logged, "replayed": cmd, "equal": equal})
+    if compared == 0:
+        raise ValueError(
+            f"{log_path}: {len(cycles)} cycles and none with a logged command: nothing to compare"
+        )
+    res = ReplayResult(len(cycles), mismatches, first, compared, footer is not None)
     if out_dir is not None:
+        out_dir = Path(out_dir)
+        if force and out_dir.is_dir() and any(out_dir.iterdir()):
+            replace_dir(out_dir, {})
+        out_dir.mkdir(parents=True, exist_ok=True)
+        text = "".join(json.dumps(row) + "\n" for row in rows)
+        atomic_write(out_dir / "replay.jsonl", lambda tmp: tmp.write_text(text))
         summary = {**res._asdict(), "identical": res.identical, "log": str(log_path)}
-        (out_dir / "replay_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        atomic_write_json(out_dir / "replay_summary.json", summary)
     return res
