@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = replay(args.log, args.out, allow_incomplete=args.allow_incomplete, force=args.force)
     except (OSError, ValueError, KeyError) as e:
-        print(f"wbjax replay: {args.log}: {e}", file=sys.stderr)
+        print(f"wbjax replay: error: {e}", file=sys.stderr)  # (each message names the file)
         return 2
     print(json.dumps({**res._asdict(), "identical": res.identical}))
     return 0 if res.identical else 1

@@ -43,16 +43,19 @@ def run(args: argparse.Namespace) -> int:
 
     from wbjax.rt.loop import ConfigError, VehicleLoop, load_vehicle_config
 
+    def refuse(e: Exception) -> int:
+        where = "" if str(args.config) in str(e) else f"{args.config}: "
+        print(f"wbjax vehicle: error: {where}{e}", file=sys.stderr)
+        return 2
+
     try:
         cfg = load_vehicle_config(args.config)
     except ConfigError as e:
-        print(f"wbjax vehicle: {args.config}: {e}", file=sys.stderr)
-        return 2
+        return refuse(e)
     try:
         loop = VehicleLoop(cfg, log_path=args.log)
     except ConfigError as e:
-        print(f"wbjax vehicle: {args.config}: {e}", file=sys.stderr)
-        return 2
+        return refuse(e)
     with loop:
         res = loop.run(duration=args.duration)
     print(json.dumps(res._asdict()))
