@@ -20,6 +20,5 @@ $W tune --steps 2 --runs-per-step 4 --held-out 4 --horizon 30 --chunk-size 4 --t
 $W crossval --runs 1 --scenario 1 --method WB-CBF --steps 20 --no-progress \
   --out "$OUT/crossval" > /dev/null
 $W sil --scenario 2 --runs 2 --transport inprocess --logs --no-progress --out "$OUT/sil" > /dev/null
-mkdir -p "$OUT/replay"
-$W replay "$OUT/sil/logs/run_0001.jsonl" --out "$OUT/replay" > "$OUT/replay/stdout.json"
+$W replay "$OUT/sil/logs/run_0001.jsonl" --out "$OUT/replay" > "$OUT/replay_stdout.json"
 echo "golden outputs in $OUT"
