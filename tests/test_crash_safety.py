@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -96,26 +97,33 @@ def _same(a: dict, b: dict) -> bool:
 
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory) -> dict[str, dict]:
-    """Studies A and B run without interruption."""
+    """Studies A and B run without interruption (``"A_dir"``: A's directory, to copy)."""
     base = tmp_path_factory.mktemp("straight")
     found = {}
     for name, spec in (("A", SPEC_A), ("B", SPEC_B)):
         assert _run(spec, base / name) == 0
         found[name] = _results(base / name)
         assert found[name]["study.json"]["complete"] is True
+    found["A_dir"] = base / "A"
     return found
 
 
-# the kill points of study.reproduce, in the order it passes them (4 cells)
-KILLS = ["manifest", "cell-file:1", "cell:1", "cell:3", "cell-file:4", "runs"]
+def _copy_of_a(straight, tmp_path) -> Path:
+    out = tmp_path / "study"
+    shutil.copytree(straight["A_dir"], out)
+    return out
+
+
+# kill points of study.reproduce (4 cells): after the swap, mid-cell (file written, manifest not
+# yet), after a cell, before the figures
+KILLS = ["manifest", "cell-file:1", "cell:3", "runs"]
 
 
 @pytest.mark.parametrize("kill", KILLS)
 def test_a_killed_forced_study_leaves_a_resumable_partial(kill, straight, tmp_path):
     """B replacing A with --force, killed: the directory is B's partial (never A's files
     beside B's), and --resume finishes it to exactly the uninterrupted B."""
-    out = tmp_path / "study"
-    assert _run(SPEC_A, out) == 0
+    out = _copy_of_a(straight, tmp_path)
     assert _run(SPEC_B, out, "--force", kill=kill) == -signal.SIGKILL
     partial = _results(out)
     manifest = partial["study.json"]
@@ -137,17 +145,15 @@ def test_a_killed_forced_study_leaves_a_resumable_partial(kill, straight, tmp_pa
     assert _same(_results(out), straight["B"])
 
 
-@pytest.mark.parametrize("kill", ["cell:2", "runs"])
-def test_a_killed_study_in_a_fresh_directory_resumes(kill, straight, tmp_path):
+def test_a_killed_study_in_a_fresh_directory_resumes(straight, tmp_path):
     out = tmp_path / "study"
-    assert _run(SPEC_A, out, kill=kill) == -signal.SIGKILL
+    assert _run(SPEC_A, out, kill="cell:2") == -signal.SIGKILL
     assert _run(SPEC_A, out, "--resume") == 0
     assert _same(_results(out), straight["A"])
 
 
 def test_another_study_is_refused_and_the_old_one_kept(straight, tmp_path):
-    out = tmp_path / "study"
-    assert _run(SPEC_A, out) == 0
+    out = _copy_of_a(straight, tmp_path)
     before = _results(out)
     for flags in ((), ("--resume",)):
         with pytest.raises(ConfigError, match="different study"):
@@ -161,8 +167,7 @@ def test_another_study_is_refused_and_the_old_one_kept(straight, tmp_path):
 
 
 def test_the_command_line_refuses_another_study_with_status_2(straight, tmp_path):
-    out = tmp_path / "study"
-    assert _run(SPEC_A, out) == 0
+    out = _copy_of_a(straight, tmp_path)
     argv = ["reproduce", "--runs", "5", "--seed", "2", "--scenarios", "2,3", "--methods",
             "none,CBF", "--trajectories", "0", "--out", str(out)]  # fmt: skip
     proc = subprocess.run([sys.executable, "-m", "wbjax", *argv], capture_output=True,

@@ -16,6 +16,7 @@ cell is done, and ``summary.csv`` rewritten after every cell, every file atomica
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -168,8 +169,11 @@ MANIFEST = "study.json"
 
 
 def spec_record(spec: StudySpec) -> dict:
-    """The JSON form of ``spec`` that ``study.json`` holds (``detect_range`` as a string)."""
-    return {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)}
+    """The JSON form of ``spec`` that ``study.json`` holds (``detect_range`` as a string,
+    tuples as lists: what reading the manifest back gives)."""
+    return json.loads(
+        json.dumps({**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)})
+    )
 
 
 def check_out(spec: StudySpec, out: str | Path, *, resume: bool = False, force: bool = False):

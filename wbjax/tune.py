@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -464,6 +465,7 @@ def check_out(spec: TuneSpec, out: str | Path, *, force: bool = False) -> None:
         ConfigError: ``out`` holds files (another tuning, or this one: there is no resume).
     """
     record = {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)}
+    record = json.loads(json.dumps(record))  # (tuples as lists: what reading tune.json gives)
     outputs.claim(out, "tune.json", record, force=force, what="tuning", config_key="spec",
                   resumable=False)  # fmt: skip
 
