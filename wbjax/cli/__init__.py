@@ -26,7 +26,18 @@ from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 from wbjax import __version__
-from wbjax.cli import crossval, demo, presets, replay, reproduce, sil, sweep, tune, vehicle
+from wbjax.cli import (
+    crossval,
+    demo,
+    presets,
+    replay,
+    reproduce,
+    scenario,
+    sil,
+    sweep,
+    tune,
+    vehicle,
+)
 
 __all__ = ["COMMAND_MODULES", "COMMANDS", "Command", "register", "build_parser", "main"]
 
@@ -46,7 +57,18 @@ class Command(NamedTuple):
 COMMANDS: dict[str, Command] = {}
 """Sub-commands by name, in registration order (the order ``wbjax --help`` lists them)."""
 
-COMMAND_MODULES = (demo, presets, reproduce, crossval, sil, sweep, tune, vehicle, replay)
+COMMAND_MODULES = (
+    demo,
+    presets,
+    reproduce,
+    crossval,
+    sil,
+    sweep,
+    tune,
+    scenario,
+    vehicle,
+    replay,
+)
 """The sub-command modules of this package, in the order ``wbjax --help`` lists them."""
 
 
