@@ -117,27 +117,37 @@ class JaxReference(NamedTuple):
     noise_dropout_u: np.ndarray
     noise_av: np.ndarray
     noise_obs: np.ndarray
+    steer_rate: float | None = None
 
 
 def jax_reference(
-    scenario: int, runs: int, seed: int = 0, method: str = "WB-CVaR-CBF", eps: float = 0.05
+    scenario: int,
+    runs: int,
+    seed: int = 0,
+    method: str = "WB-CVaR-CBF",
+    eps: float = 0.05,
+    steer_rate: float | None = None,
 ) -> JaxReference:
     """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise
-    (in a JAX x64 scope: the caller's mode is left as it was)."""
+    (in a JAX x64 scope: the caller's mode is left as it was); ``steer_rate`` (rad/s at the road
+    wheels): the steering actuator's rate limit in both loops (``RolloutConfig.steer_rate``,
+    ``ControllerConfig.steer_rate`` and the simulator's plant)."""
     from wbjax.precision import x64_scope
 
     with x64_scope(True):
-        return _jax_reference(scenario, runs, seed, method, eps)
+        return _jax_reference(scenario, runs, seed, method, eps, steer_rate)
 
 
-def _jax_reference(scenario: int, runs: int, seed: int, method: str, eps: float) -> JaxReference:
+def _jax_reference(
+    scenario: int, runs: int, seed: int, method: str, eps: float, steer_rate: float | None
+) -> JaxReference:
     import jax
     import jax.numpy as jnp
 
     from wbjax import rollout as R
     from wbjax.scenarios import paper_scenario
 
-    cfg = R.RolloutConfig(record=True)
+    cfg = R.RolloutConfig(record=True, steer_rate=steer_rate)
     sc = paper_scenario(scenario, dtype=jnp.float64)
     m = R.method(method, eps=eps, dtype=jnp.float64)
     keys = R.run_keys(seed, runs)
@@ -178,6 +188,7 @@ def _jax_reference(scenario: int, runs: int, seed: int, method: str, eps: float)
         noise_dropout_u=f(noise.sensors.dropout_u),
         noise_av=f(noise.av),
         noise_obs=f(noise.obstacle),
+        steer_rate=steer_rate,
     )
 
 
@@ -237,6 +248,8 @@ def controller_config(ref: JaxReference, seed: int = 0):
         y_ref=0.0,
         barrier=BarrierParams(*sc.barrier),
         seed=seed,
+        steer_rate=ref.steer_rate,
+        control_period=sc.dt,
     )
 
 
@@ -263,7 +276,7 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
         lines.append(f"[{name}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
         lines.append("")
-    ctl = config_to_dict(controller)
+    ctl = {k: v for k, v in config_to_dict(controller).items() if v is not None}  # (None: unset)
     nested = {k: v for k, v in ctl.items() if isinstance(v, dict)}
     lines.append("[controller]")
     lines += [f"{k} = {_toml_value(v)}" for k, v in ctl.items() if k not in nested]
@@ -423,6 +436,9 @@ def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow
         infeasible += int(fields.get("feasible", 1.0) < 0.5)
         stops += int(fields.get("brake", 0.0) > 0.5)
         du = max(du, float(np.max(np.abs(np.array([accel, steer]) - ref.traj["u_safe"][r, k]))))
+        if ref.steer_rate is not None:  # the steering actuator reaches +- rate dt per step
+            reach = ref.steer_rate * sc.dt
+            steer = min(max(steer, steer_fb - reach), steer_fb + reach)
         state = bicycle_step(state, (accel, steer), sc.dt, DEFAULT_PARAMS, sc.substeps)
         steer_fb = min(max(steer, DEFAULT_PARAMS.delta_min), DEFAULT_PARAMS.delta_max)
     T = sc.n_steps
@@ -575,6 +591,7 @@ def run_and_report(
     port: int | None = None,
     logs: bool = False,
     jax_samples: bool = False,
+    steer_rate: float | None = None,
     progress: bool = True,
     force: bool = False,
 ) -> int:
@@ -588,12 +605,12 @@ def run_and_report(
     """
     config = dict(scenario=scenario, runs=runs, seed=seed, method=method, eps=eps,
                   transport=transport, interface=interface, channel=channel, port=port,
-                  logs=logs, jax_samples=jax_samples)  # fmt: skip
+                  logs=logs, jax_samples=jax_samples, steer_rate=steer_rate)  # fmt: skip
     check_out(out, config, force=force)
     outputs.start(out, "sil_summary.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
     print(f"JAX reference: scenario {scenario}, {runs} runs, {method} ...")
-    ref = jax_reference(scenario, runs, seed, method, eps)
+    ref = jax_reference(scenario, runs, seed, method, eps, steer_rate)
     t_jax = time.perf_counter() - t0
     try:
         rows = run_sil(
@@ -618,6 +635,7 @@ def run_and_report(
         transport=transport,
         interface="virtual" if transport == "inprocess" else interface or "udp_multicast",
         jax_samples=bool(jax_samples),
+        steer_rate=steer_rate,
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )

@@ -95,6 +95,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "inprocess); default: off",
     )
     parser.add_argument(
+        "--steer-rate",
+        type=flags.positive_float,
+        default=None,
+        metavar="R",
+        help="the steering actuator's rate limit at the road wheels, rad/s, in both loops "
+        "(the JAX rollout, the vehicle controller and the simulated plant); default: none",
+    )
+    parser.add_argument(
         "--force",
         action="store_true",
         help="replace whatever DIR holds (swapped out in one step when the run starts); "
@@ -126,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
             port=args.port,
             logs=args.logs,
             jax_samples=args.jax_samples,
+            steer_rate=args.steer_rate,
             progress=not args.no_progress,
             force=args.force,
         )

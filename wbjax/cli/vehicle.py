@@ -13,7 +13,9 @@ DESCRIPTION = (
     "Run the controller at a fixed rate on the python-can interface named in a vehicle.toml "
     "(see wbjax/rt/data/vehicle.toml), with a deadline monitor and a command watchdog, and log "
     "every cycle as JSON Lines. Exit status 0 on a normal stop, 2 on a bad config, 3 when a "
-    "CAN send failed or the bus went off (commanding stopped)."
+    "CAN send failed or the bus went off (commanding stopped). With a mapping that has "
+    "[[actuator]] tables, SIGUSR1 (kill -USR1 PID) or a line 'engage [ACTUATOR]' on stdin "
+    "(--engage-stdin) requests re-engagement after an operator override or a fault."
 )
 
 
@@ -35,11 +37,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="JSON Lines log of every cycle (default: [loop] log)",
     )
+    parser.add_argument(
+        "--engage-stdin",
+        action="store_true",
+        help="read re-engage requests from stdin, one line 'engage' (all actuators) or "
+        "'engage NAME' each (default: off; SIGUSR1 always requests all)",
+    )
+
+
+def _stdin_requests(loop, stream) -> None:
+    """Forward 'engage [NAME]' lines of ``stream`` to ``loop.request_engage`` (a thread)."""
+    import sys
+
+    for line in stream:
+        words = line.split()
+        if words and words[0] == "engage":
+            loop.request_engage(words[1] if len(words) > 1 else None)
+        elif words:
+            print(f"wbjax vehicle: ignored stdin line {line.strip()!r}", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
     import json
+    import signal
     import sys
+    import threading
 
     from wbjax.rt.loop import ConfigError, VehicleLoop, load_vehicle_config
 
@@ -57,7 +79,16 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         return refuse(e)
     with loop:
-        res = loop.run(duration=args.duration)
+        previous = None
+        if hasattr(signal, "SIGUSR1"):
+            previous = signal.signal(signal.SIGUSR1, lambda *_: loop.request_engage())
+        if args.engage_stdin:
+            threading.Thread(target=_stdin_requests, args=(loop, sys.stdin), daemon=True).start()
+        try:
+            res = loop.run(duration=args.duration)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGUSR1, previous)
     print(json.dumps(res._asdict()))
     if not res.ok:
         print(f"wbjax vehicle: stopped commanding: {res.reason}", file=sys.stderr)
