@@ -97,7 +97,7 @@ def jax_batch(scenario: int, method: str, runs: int, repeats: int, warm: int = 4
     m = rollout.method(method, dtype=dtype)
     keys = rollout.run_keys(0, runs)
     config = rollout.RolloutConfig(mpc_warm_iterations=warm)
-    args = (sc, m, keys, rollout.DEFAULT_CONTROLLER)
+    args = (sc, m, keys, rollout.DEFAULT_CONTROLLER_PARAMS)
     t0 = time.perf_counter()
     compiled = rollout.batch_simulator(config).lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -188,8 +188,8 @@ def vehicle_path(scenario: int, method: str, runs: int) -> dict:
     ctl_config = ControllerConfig(
         method=method,
         sigma_gps=float(sc.suite.gps.std[0]),
-        accel_std=float(rollout.DEFAULT_CONTROLLER.accel_std),
-        v0_std=float(rollout.DEFAULT_CONTROLLER.init_speed_std),
+        accel_std=float(rollout.DEFAULT_CONTROLLER_PARAMS.accel_std),
+        v0_std=float(rollout.DEFAULT_CONTROLLER_PARAMS.init_speed_std),
     )
 
     def one(r: int) -> tuple[float, float, float]:

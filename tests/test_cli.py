@@ -120,7 +120,7 @@ def test_demo_writes_the_three_files(demo_out):
     out, printed = demo_out
     table = pd.read_csv(out / "fusion_demo.csv")
     assert tuple(table.columns) == demo.RESULT_COLUMNS
-    assert tuple(table["method"]) == demo.METHODS
+    assert tuple(table["method"]) == demo.FUSION_RULES
     assert np.all(np.isfinite(table.drop(columns="method").to_numpy()))
     assert ((table["coverage_95"] >= 0) & (table["coverage_95"] <= 1)).all()
 
@@ -137,7 +137,7 @@ def test_demo_writes_the_three_files(demo_out):
     png = (out / "fusion_demo.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
-    for method in demo.METHODS:
+    for method in demo.FUSION_RULES:
         assert method in printed
     assert "fusion_demo.png" in printed
 
@@ -165,7 +165,7 @@ def _numpy_reference(weights: np.ndarray) -> pd.DataFrame:
         **{m: (z.transpose(0, 2, 1) @ a / a.sum(), 1 / np.sqrt(a.sum())) for m, a in info.items()},
     }
     rows = []
-    for method in demo.METHODS:
+    for method in demo.FUSION_RULES:
         mean, std = fused[method]
         err = mean - truth
         cover = np.mean(np.sum(err**2, axis=1) / std**2 <= 5.991464547107979)
@@ -202,17 +202,17 @@ def test_demo_fusion_compiles_once(demo_out):
     before = demo._fuse_steps._cache_size()
     assert before >= 1
     for scenario, seed, w in [(1, 1, (0.2, 0.3, 0.5)), (2, 2, (1 / 3, 1 / 3, 1 / 3))]:
-        demo.simulate(scenario=scenario, seed=seed, steps=STEPS, weights=w)
+        demo.draw_and_fuse(scenario=scenario, seed=seed, steps=STEPS, weights=w)
     assert demo._fuse_steps._cache_size() == before
 
 
 def test_simulate_validates_at_the_edge():
     with pytest.raises(ValueError, match="steps"):
-        demo.simulate(steps=0)
+        demo.draw_and_fuse(steps=0)
     with pytest.raises(ValueError, match="sum to 1"):
-        demo.simulate(steps=1, weights=(0.5, 0.5, 0.5))
+        demo.draw_and_fuse(steps=1, weights=(0.5, 0.5, 0.5))
     with pytest.raises(ValueError, match="preset"):
-        demo.simulate(scenario=4, steps=1)
+        demo.draw_and_fuse(scenario=4, steps=1)
 
 
 @pytest.mark.parametrize(

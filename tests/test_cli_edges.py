@@ -56,11 +56,9 @@ def test_reproduce_flags_default_to_the_study_spec():
 def test_crossval_and_sil_defaults_match_the_library():
     from wbjax import crossval
     from wbjax.cli import crossval as crossval_cli
-    from wbjax.rt.controller import METHODS as RT_METHODS
 
     assert crossval_cli.DIVERGE_M == crossval.DIVERGE_M
     assert _defaults("crossval").diverge_m == crossval.DIVERGE_M
-    assert tuple(RT_METHODS) == methods.VEHICLE_METHODS
 
 
 def test_the_method_table_is_the_rollouts():

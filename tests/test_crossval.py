@@ -38,7 +38,9 @@ def scenario():
 
 
 def _jax(scenario, m, keys):
-    metrics, traj = rollout.batch_simulator(CONFIG)(scenario, m, keys, rollout.DEFAULT_CONTROLLER)
+    metrics, traj = rollout.batch_simulator(CONFIG)(
+        scenario, m, keys, rollout.DEFAULT_CONTROLLER_PARAMS
+    )
     return jax.tree.map(np.asarray, metrics), jax.tree.map(np.asarray, traj)
 
 
@@ -71,7 +73,7 @@ def test_reference_matches_jax_run_by_run(scenario, name: str) -> None:
 
 def test_tracker_step_is_the_rollout_tracker() -> None:
     rng = np.random.default_rng(0)
-    ctl = rollout.Controller()
+    ctl = rollout.ControllerParams()
     tr_j = rollout._tracker_init(jnp.float64)
     tr_n = closed_loop.tracker_init()
     for k in range(30):

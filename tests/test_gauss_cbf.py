@@ -108,13 +108,13 @@ def test_filter_matches_ipopt(ipopt):
     C = np.stack([c for _, c in moments])
     U = np.stack([c["u_nom"] for c in cases])
     E = np.array([c["eps"] for c in cases])
-    solve = jax.jit(jax.vmap(gauss_cbf.solve, (0, 0, 0, 0, None, None)))
+    solve = jax.jit(jax.vmap(gauss_cbf.solve_gaussian_cvar, (0, 0, 0, 0, None, None)))
     sol = jax.device_get(solve(M, C, U, E, LO, HI))
     # one Kelley step, so that the Newton polish finishes most feasible solves (with the
     # default budget Kelley certifies every feasible instance here by itself)
     short = gauss_cbf.GaussOptions(iters=1)
     solve_short = jax.jit(
-        jax.vmap(lambda *a: gauss_cbf.solve(*a, LO, HI, options=short), (0, 0, 0, 0))
+        jax.vmap(lambda *a: gauss_cbf.solve_gaussian_cvar(*a, LO, HI, options=short), (0, 0, 0, 0))
     )
     sol_short = jax.device_get(solve_short(M, C, U, E))
     n_polished = 0

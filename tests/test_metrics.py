@@ -76,3 +76,28 @@ def test_summary_errors():
 def test_paper_frame_puts_the_paper_beside_ours():
     t = metrics.paper_frame(metrics.summarize(_runs()))
     assert t["paper_sr"].iloc[0] == 1.0 and t["paper_mdp_m"].iloc[0] == 6.15
+
+
+def _cell_runs(n=10, filter_steps=100, infeasible=0, min_distance=6.0):
+    return pd.DataFrame(
+        {
+            "min_distance": np.full(n, min_distance),
+            "max_decel": np.zeros(n),
+            "max_lateral": np.zeros(n),
+            "progress": np.full(n, 40.0),
+            "filter_steps": np.full(n, filter_steps),
+            "infeasible_steps": np.full(n, infeasible),
+        }
+    )
+
+
+def test_degenerate_flags_an_infeasible_filter_and_overflows():
+    assert metrics.degenerate(_cell_runs(infeasible=2)) is None  # late detection: a few steps
+    assert metrics.degenerate(_cell_runs(filter_steps=0)) is None  # MPC only: no filter steps
+    why = metrics.degenerate(_cell_runs(infeasible=100))  # eps ~ 0: every step infeasible
+    assert why is not None and "infeasible at 100.0% of its steps" in why
+    assert metrics.degenerate(_cell_runs(infeasible=49)) is None
+    assert "50.0%" in metrics.degenerate(_cell_runs(infeasible=50))
+    runs = _cell_runs()
+    runs.loc[3, "min_distance"] = np.nan  # an overflow somewhere in the run
+    assert "1 of 10 runs have non-finite figures" in metrics.degenerate(runs)

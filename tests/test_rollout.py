@@ -18,7 +18,7 @@ BATCH = rollout.batch_simulator(CFG)
 N = 6
 
 
-def _run(scenario, name, keys, controller=rollout.DEFAULT_CONTROLLER):
+def _run(scenario, name, keys, controller=rollout.DEFAULT_CONTROLLER_PARAMS):
     return jax.device_get(BATCH(scenario, rollout.method(name), keys, controller))
 
 
@@ -133,7 +133,7 @@ def test_late_detection_gates_the_filter():
         tr.filtered, np.logical_or.accumulate(in_range, axis=1) & in_range
     )
     assert np.any(~tr.feasible)  # 9 m at 8 m/s is too late for the 5.8 m margin
-    naive = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=True)
+    naive = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=True)
     m2, tr2 = _run(scen, "WB-CVaR-CBF", keys, naive)
     first = np.argmax(~tr2.feasible, axis=1)
     for r in range(N):

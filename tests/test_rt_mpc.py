@@ -40,10 +40,7 @@ def _cases(n: int, seed: int = 0):
 
 
 def test_config_and_weights_equal_the_batch_paths():
-    assert mpc.MPCConfig._fields == jmpc.MPCConfig._fields
-    assert tuple(mpc.MPCConfig()) == tuple(jmpc.MPCConfig())
-    assert mpc.MPCWeights._fields == jmpc.MPCWeights._fields
-    assert [float(w) for w in jmpc.MPCWeights()] == list(mpc.MPCWeights())
+    assert jmpc.MPCConfig is mpc.MPCConfig and jmpc.MPCWeights is mpc.MPCWeights  # one of each
 
 
 @pytest.fixture(scope="module")

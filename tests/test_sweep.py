@@ -22,7 +22,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from wbjax import cli, metrics, rollout, scenarios, sensors, study, sweep
+from wbjax import cli, metrics, rollout, scenarios, sensors, study, sweep, sweep_config
+from wbjax.config_types import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,7 +51,7 @@ def workdir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def spec(workdir):
-    return sweep.load_config(workdir / "tiny.toml")
+    return sweep_config.load_config(workdir / "tiny.toml")
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,7 @@ def reference(spec, workdir):
     """The uninterrupted single-process sweep: (results frame, compilations it added)."""
     from jax.experimental.compilation_cache import compilation_cache
 
-    config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
+    config = sweep.build_cell(sweep_config.cells(spec)[0], spec.n_steps)[2]
     before = rollout.n_compiled(config)
     # this one compilation also goes to the persistent cache the workers and subprocess read
     jax.config.update("jax_compilation_cache_dir", str(workdir / "jax_cache"))
@@ -77,7 +78,7 @@ def reference(spec, workdir):
 def _parse(text: str):
     import tomllib
 
-    return sweep.parse_config(tomllib.loads(text))
+    return sweep_config.parse_config(tomllib.loads(text))
 
 
 BASE = '[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\nruns = 10\n'
@@ -107,7 +108,7 @@ BASE = '[sweep]\nscenarios = [2]\nmethods = ["WB-CVaR-CBF"]\nruns = 10\n'
     ],
 )
 def test_grid_validation_names_the_fault(extra, match):
-    with pytest.raises(sweep.ConfigError, match=match):
+    with pytest.raises(ConfigError, match=match):
         _parse(BASE + extra)
 
 
@@ -125,20 +126,20 @@ def test_grid_validation_names_the_fault(extra, match):
     ],
 )
 def test_sweep_table_validation_names_the_fault(text, match):
-    with pytest.raises(sweep.ConfigError, match=match):
+    with pytest.raises(ConfigError, match=match):
         _parse(text)
 
 
 def test_load_config_reports_file_and_syntax_errors(tmp_path):
-    with pytest.raises(sweep.ConfigError, match="cannot read"):
-        sweep.load_config(tmp_path / "missing.toml")
+    with pytest.raises(ConfigError, match="cannot read"):
+        sweep_config.load_config(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[sweep\nruns = 1\n")
-    with pytest.raises(sweep.ConfigError, match="not valid TOML"):
-        sweep.load_config(bad)
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        sweep_config.load_config(bad)
     bad.write_text(BASE + "[grid]\neps = [2.0]\n")
-    with pytest.raises(sweep.ConfigError, match=r"bad.toml: \[grid\] eps"):
-        sweep.load_config(bad)
+    with pytest.raises(ConfigError, match=r"bad.toml: \[grid\] eps"):
+        sweep_config.load_config(bad)
 
 
 def test_cli_rejects_bad_configs_and_flags(tmp_path, capsys):
@@ -171,9 +172,9 @@ def test_shipped_configs_parse_and_expand():
     expect = {"paper": 12, "risk_levels": 32, "sensor_weights": 72, "noise": 60, "dropout": 24}
     expect["all_methods"] = 21
     for name, n in expect.items():
-        spec = sweep.load_config(REPO / "sweeps" / f"{name}.toml")
-        assert len(sweep.cells(spec)) == n, name
-    w = sweep.load_config(REPO / "sweeps" / "sensor_weights.toml").grid[0][1]
+        spec = sweep_config.load_config(REPO / "sweeps" / f"{name}.toml")
+        assert len(sweep_config.cells(spec)) == n, name
+    w = sweep_config.load_config(REPO / "sweeps" / "sensor_weights.toml").grid[0][1]
     assert all(min(x) >= 0.1 - 1e-12 and abs(sum(x) - 1) < 1e-9 for x in w)
 
 
@@ -181,7 +182,7 @@ def test_default_cell_is_the_paper_scenario_bit_for_bit():
     """A cell at the defaults builds exactly reproduce's scenario and method (so paper.toml's
     cells are reproduce's), including the preset sensors this module mirrors."""
     spec = _parse('[sweep]\nscenarios = [1, 2, 3]\nmethods = ["WB-CVaR-CBF"]\nruns = 1\n')
-    for cell in sweep.cells(spec):
+    for cell in sweep_config.cells(spec):
         scen, method, config = sweep.build_cell(cell)
         ref = scenarios.paper_scenario(cell["scenario"])
         assert config == rollout.DEFAULT_ROLLOUT
@@ -204,7 +205,7 @@ def test_sweep_compiles_once_for_all_methods_and_cells(reference, spec):
     assert set(results["method"]) == {"WB-CVaR-CBF", "WB-Gauss-CBF"}
     assert compiled == 1  # 12 cells over eps, weights and two methods: one compilation
     names = list(results.columns)
-    assert names[: len(sweep.PARAM_COLUMNS)] == list(sweep.PARAM_COLUMNS)
+    assert names[: len(sweep_config.PARAM_COLUMNS)] == list(sweep_config.PARAM_COLUMNS)
     assert set(metrics.SUMMARY_COLUMNS) <= set(names)
 
 
@@ -250,7 +251,7 @@ def test_two_worker_local_cluster_equals_one_process(reference, spec, workdir, m
         argv = ["sweep", str(workdir / "tiny.toml"), "--out", str(out), "--no-progress"]
         argv += ["--no-plots", "--scheduler", cluster.scheduler_address]
         assert cli.main(argv) == 0
-        config = sweep.build_cell(sweep.cells(spec)[0], spec.n_steps)[2]
+        config = sweep.build_cell(sweep_config.cells(spec)[0], spec.n_steps)[2]
         with Client(cluster) as client:
             per_worker = client.run(lambda: rollout.n_compiled(config))
     assert json.loads((out / "timings.json").read_text())["workers"] == 2
@@ -267,7 +268,7 @@ import sys
 import jax
 jax.config.update("jax_enable_x64", True)
 from wbjax import sweep
-sweep.run_sweep(sweep.load_config(sys.argv[1]), sys.argv[2], plots=False)
+sweep.run_sweep(sweep_config.load_config(sys.argv[1]), sys.argv[2], plots=False)
 """
 
 
@@ -286,10 +287,10 @@ def test_killed_sweep_resumes_to_the_same_results(reference, spec, workdir):
     ]
     partial = pd.read_parquet(out / "results.parquet")
     pd.testing.assert_frame_equal(partial, results.iloc[:5], check_exact=True)
-    with pytest.raises(sweep.ConfigError, match="pass --resume"):
+    with pytest.raises(ConfigError, match="pass --resume"):
         sweep.run_sweep(spec, out, plots=False)
-    other = sweep.SweepSpec(**{**spec.__dict__, "seed": 2})
-    with pytest.raises(sweep.ConfigError, match="different sweep"):
+    other = sweep_config.SweepSpec(**{**spec.__dict__, "seed": 2})
+    with pytest.raises(ConfigError, match="different sweep"):
         sweep.run_sweep(other, out, resume=True, plots=False)
     assert len(sweep.pending_cells(spec, out)) == 7
     resumed = sweep.run_sweep(spec, out, resume=True, plots=False, log=lambda s: None)
@@ -309,12 +310,12 @@ def test_stray_cells_and_broken_manifests_are_refused_and_force_replaces(referen
     out = workdir / "stray"
     (out / "cells").mkdir(parents=True)
     shutil.copy(workdir / "single" / "cells" / "cell000000.parquet", out / "cells")
-    with pytest.raises(sweep.ConfigError, match="no sweep.json"):
+    with pytest.raises(ConfigError, match="no sweep.json"):
         sweep.run_sweep(spec, out, resume=True, plots=False)
     (out / "sweep.json").write_text("")
-    with pytest.raises(sweep.ConfigError, match="not a readable manifest"):
+    with pytest.raises(ConfigError, match="not a readable manifest"):
         sweep.run_sweep(spec, out, resume=True, plots=False)
-    one = sweep.SweepSpec(**{**spec.__dict__, "methods": spec.methods[:1],
+    one = sweep_config.SweepSpec(**{**spec.__dict__, "methods": spec.methods[:1],
                              "grid": (("eps", (0.05,)),)})  # fmt: skip
     got = sweep.run_sweep(one, out, force=True, plots=False, log=lambda s: None)
     assert sorted(p.name for p in (out / "cells").iterdir()) == ["cell000000.parquet"]
@@ -335,3 +336,27 @@ def test_cli_writes_results_and_figures(reference, workdir, capsys):
         assert (out / name).stat().st_size > 10_000
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["config"]["grid"]["eps"] == [0.05, 0.2]
+
+
+def test_a_degenerate_cell_is_printed_and_recorded(tmp_path, monkeypatch):
+    """A cell whose filter was infeasible at every step gets a warning with the share, in the
+    log and in timings.json, and its row stays as computed (run_cell stubbed: no compilation)."""
+    spec = _parse(BASE + "[grid]\neps = [0.05, 0.2]\n")
+    summary = {c: 1.0 for c in metrics.SUMMARY_COLUMNS if c not in ("scenario", "method")}
+
+    def fake_run_cell(cell, *args, on_chunk=None):
+        reason = "the filter was infeasible at 100.0% of its steps" if cell["cell"] == 1 else None
+        return {**cell, **summary, sweep.DEGENERATE_KEY: reason}
+
+    monkeypatch.setattr(sweep, "run_cell", fake_run_cell)
+    lines = []
+    results = sweep.run_sweep(spec, tmp_path / "s", plots=False, log=lines.append)
+    assert lines == [
+        "warning: cell 1 is degenerate: the filter was infeasible at 100.0% of its steps"
+    ]
+    timing = json.loads((tmp_path / "s" / "timings.json").read_text())
+    assert timing["degenerate_cells"] == {"1": "the filter was infeasible at 100.0% of its steps"}
+    assert sweep.DEGENERATE_KEY not in results.columns
+    assert sweep.DEGENERATE_KEY not in pd.read_parquet(
+        tmp_path / "s" / "cells" / "cell000001.parquet"
+    )

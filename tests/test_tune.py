@@ -53,7 +53,7 @@ def problem():
 def _grad(raw, scenario, method, keys):
     fn = tune.objective_and_grad(CONFIG)
     return jax.device_get(
-        fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER, tune.DEFAULT_LOSS)
+        fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER_PARAMS, tune.DEFAULT_LOSS)
     )
 
 
@@ -64,7 +64,7 @@ def gradient(problem):
 
 def _objective(raw, scenario, method, keys) -> float:
     fn = tune.run_figures(CONFIG)
-    terms, _ = fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER, tune.DEFAULT_LOSS)
+    terms, _ = fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER_PARAMS, tune.DEFAULT_LOSS)
     return float(np.sum(np.mean(np.asarray(terms), axis=0)))
 
 

@@ -32,9 +32,16 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pandas as pd
+from tqdm import tqdm
 
-from wbjax import outputs
+from wbjax import outputs, rollout
+from wbjax.precision import x64_scope
+from wbjax.reference.closed_loop import run_noise, simulate_reference
+from wbjax.scenarios import Timing, paper_scenario
 
 __all__ = [
     "CONTROL_TOL",
@@ -61,10 +68,6 @@ _CSV_NAME = "crossval.csv"
 
 def _setup(scenario: int, method: str, dtype: str, n_steps: int):
     """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``."""
-    import jax.numpy as jnp
-
-    from wbjax import rollout
-    from wbjax.scenarios import Timing, paper_scenario
 
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     timing = Timing(n_steps=n_steps)
@@ -89,15 +92,12 @@ def jax_runs(
         (metrics, trajectory): dicts of numpy arrays with a leading run axis, the fields of
         ``rollout.RunMetrics`` and ``rollout.Trajectory``.
     """
-    import jax
-
-    from wbjax import rollout
 
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
     sc, m, config = _setup(scenario, method, dtype, n_steps)
     config = config._replace(record=True, mpc_warm_iterations=mpc_warm_iterations)
     keys = rollout.run_keys(seed, runs)
-    metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER)
+    metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER_PARAMS)
     metrics, traj = jax.block_until_ready((metrics, traj))
     to_np = lambda t: {k: np.asarray(v) for k, v in t._asdict().items()}  # noqa: E731
     return to_np(metrics), to_np(traj)
@@ -224,7 +224,6 @@ def crossval(
     Returns:
         A pandas DataFrame, one row per (run, dtype, warm iteration count).
     """
-    from wbjax.precision import x64_scope
 
     bad = sorted(set(dtypes) - {"float64", "float32"})
     if bad:
@@ -235,11 +234,6 @@ def crossval(
 
 
 def _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress):
-    import pandas as pd
-    from tqdm import tqdm
-
-    from wbjax import rollout
-    from wbjax.reference.closed_loop import run_noise, simulate_reference
 
     sc, m, config = _setup(scenario, method, "float64", n_steps)
     keys = rollout.run_keys(seed, runs)
@@ -293,7 +287,6 @@ def summarize(df, control_tol: float = CONTROL_TOL):
     MDPs (mean minimum distance over each path's successful runs) and ``d_mdp``; the largest
     per-run |min distance difference|; the counts of ``cause``.
     """
-    import pandas as pd
 
     out = []
     keys = ["scenario", "method", "jax_dtype", "mpc_warm_iterations"]

@@ -2,7 +2,7 @@
 
 For one scenario preset (:func:`wbjax.sensors.preset`), a fixed true obstacle position ``Zo`` and
 AV position, ``T`` independent steps of readings are drawn (step ``t`` from
-``jax.random.split(jax.random.key(seed), T)[t]``) and fused by every method in :data:`METHODS`.
+``jax.random.split(jax.random.key(seed), T)[t]``) and fused by every rule in :data:`FUSION_RULES`.
 Per method, over the T steps, with ``e_t = m_t - Zo`` the error of the fused mean ``m_t`` and
 ``P_t`` the fused covariance:
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import platform
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,9 +30,6 @@ import jax.numpy as jnp
 import matplotlib
 import numpy as np
 import pandas as pd
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 import wbjax
 from wbjax import outputs, sensors
@@ -43,15 +40,14 @@ __all__ = [
     "DEFAULT_AV_POSITION",
     "DEFAULT_OBSTACLE_POSITION",
     "DEFAULT_STEPS",
-    "METHODS",
-    "METHOD_LABELS",
+    "FUSION_RULES",
+    "FUSION_LABELS",
     "PAPER_WEIGHTS",
     "RESULT_COLUMNS",
     "WRITE_DECIMALS",
     "FusionDemoRun",
-    "plot_fusion_demo",
     "preset_table",
-    "simulate",
+    "draw_and_fuse",
     "summarize",
     "fusion_demo",
     "write_fusion_demo",
@@ -69,10 +65,10 @@ DEFAULT_AV_POSITION: tuple[float, float] = (0.0, 0.0)
 DEFAULT_OBSTACLE_POSITION: tuple[float, float] = (10.0, 2.0)
 """True obstacle position (m), 10 m ahead of the AV and 2 m to its left."""
 
-METHODS: tuple[str, ...] = ("wb", "mean", "product", "ci")
+FUSION_RULES: tuple[str, ...] = ("wb", "mean", "product", "ci")
 """Fusions compared, :data:`wbjax.fusion.FUSIONS` keys: the paper's method first."""
 
-METHOD_LABELS: dict[str, str] = {
+FUSION_LABELS: dict[str, str] = {
     "wb": "W2 barycenter (paper)",
     "mean": "mean (CBF baseline)",
     "product": "product (Bayes)",
@@ -111,7 +107,7 @@ class FusionDemoRun(NamedTuple):
         readings: (T, 3, 2) obstacle readings per step and sensor, m.
         reading_covs: (T, 3, 2, 2) the nominal covariances the sensors report, m^2.
         present: (T, 3) bool, sensor present at the step.
-        means: (M, T, 2) fused means per method (``METHODS`` order) and step, m.
+        means: (M, T, 2) fused means per method (``FUSION_RULES`` order) and step, m.
         covs: (M, T, 2, 2) fused covariances, m^2.
     """
 
@@ -136,7 +132,7 @@ def _fuse_steps(keys, suite, weights, av_position, obstacle_position):
 
     def one(key):
         r = sensors.sample_readings(key, suite, av_position, obstacle_position)
-        fused = [FUSIONS[m](r.obstacle, r.obstacle_cov, weights, r.present) for m in METHODS]
+        fused = [FUSIONS[m](r.obstacle, r.obstacle_cov, weights, r.present) for m in FUSION_RULES]
         means = jnp.stack([g.mean for g in fused])
         covs = jnp.stack([g.cov for g in fused])
         return r.obstacle, r.obstacle_cov, r.present, means, covs
@@ -144,7 +140,7 @@ def _fuse_steps(keys, suite, weights, av_position, obstacle_position):
     return jax.vmap(one)(keys)
 
 
-def simulate(
+def draw_and_fuse(
     scenario: int = 3,
     seed: int = 0,
     steps: int = DEFAULT_STEPS,
@@ -220,7 +216,7 @@ def summarize(run: FusionDemoRun) -> pd.DataFrame:
     """The per-method figures of a run: one row per method, columns :data:`RESULT_COLUMNS`."""
     rows = [
         {"method": m, **_method_stats(run.means[i], run.covs[i], run.obstacle_position)}
-        for i, m in enumerate(METHODS)
+        for i, m in enumerate(FUSION_RULES)
     ]
     return pd.DataFrame(rows, columns=list(RESULT_COLUMNS))
 
@@ -231,8 +227,8 @@ def fusion_demo(
     steps: int = DEFAULT_STEPS,
     weights: Sequence[float] = PAPER_WEIGHTS,
 ) -> pd.DataFrame:
-    """``summarize(simulate(...))``: the demo's table (see the module docstring)."""
-    return summarize(simulate(scenario=scenario, seed=seed, steps=steps, weights=weights))
+    """``summarize(draw_and_fuse(...))``: the demo's table (see the module docstring)."""
+    return summarize(draw_and_fuse(scenario=scenario, seed=seed, steps=steps, weights=weights))
 
 
 def preset_table(scenarios: Sequence[int] | None = None) -> pd.DataFrame:
@@ -298,7 +294,12 @@ def _record(run: FusionDemoRun, table: pd.DataFrame) -> dict:
 
 
 def write_fusion_demo(
-    run: FusionDemoRun, table: pd.DataFrame, out_dir: Path, *, force: bool = False
+    run: FusionDemoRun,
+    table: pd.DataFrame,
+    out_dir: Path,
+    *,
+    draw: Callable[[FusionDemoRun, Path], None] | None = None,
+    force: bool = False,
 ) -> list[Path]:
     """Writes ``fusion_demo.csv``, ``.json`` and ``.png`` into ``out_dir`` (created if missing;
     with ``force`` whatever it held is swapped out first), each atomically, the JSON last.
@@ -306,8 +307,12 @@ def write_fusion_demo(
     The figures are written rounded to :data:`WRITE_DECIMALS` decimals (the fusion runs in
     float32, so further digits are rounding noise).
 
+    Args:
+        draw: the figure, ``draw(run, path)`` (``wbjax.figures.fusion_demo.plot_fusion_demo``;
+            None: no PNG).
+
     Returns:
-        The three paths written.
+        The paths written.
     """
     out_dir = Path(out_dir)
     csv, js, png = (out_dir / f"fusion_demo.{ext}" for ext in ("csv", "json", "png"))
@@ -316,10 +321,11 @@ def write_fusion_demo(
     if force and out_dir.is_dir() and any(out_dir.iterdir()):
         outputs.replace_dir(out_dir, {})
     out_dir.mkdir(parents=True, exist_ok=True)
-    plot_fusion_demo(run, png)
+    if draw is not None:
+        draw(run, png)
     outputs.atomic_write(csv, lambda tmp: table.to_csv(tmp, index=False))
     outputs.atomic_write_json(js, record)  # last: the record says the demo is complete
-    return [csv, js, png]
+    return [csv, js] + ([png] if draw is not None else [])
 
 
 def check_out(out_dir: str | Path, *, force: bool = False) -> None:
@@ -331,106 +337,3 @@ def check_out(out_dir: str | Path, *, force: bool = False) -> None:
     """
     outputs.claim(out_dir, "fusion_demo.json", {}, force=force, what="demo", config_key="inputs",
                   resumable=False)  # fmt: skip
-
-
-# ----------------------------------------------------------------------------- plot
-
-_SENSOR_COLORS = {"lidar": "tab:blue", "camera": "tab:green", "v2x": "tab:orange"}
-_METHOD_COLORS = {"wb": "tab:red", "mean": "tab:purple", "product": "tab:brown", "ci": "tab:cyan"}
-_CHI2_2_1SIGMA = 1.0  # the "1-sigma" ellipse: Mahalanobis radius 1
-
-
-def _ellipse(mean: np.ndarray, cov: np.ndarray, chi2: float, n: int = 120) -> np.ndarray:
-    """(n, 2) points of ``{x : (x - mean)^T cov^-1 (x - mean) = chi2}``."""
-    t = np.linspace(0.0, 2.0 * np.pi, n)
-    circle = np.stack([np.cos(t), np.sin(t)], axis=-1)
-    return mean + math.sqrt(chi2) * circle @ np.linalg.cholesky(cov).T
-
-
-def _plot_step(ax: Axes, run: FusionDemoRun, step: int) -> None:
-    """One step: readings (dots) with 1-sigma (dashed) and 95% (solid) ellipses, the fused
-    means (squares) with their 95% ellipses, the truth (star)."""
-    for s, name in enumerate(sensors.OBSTACLE_SENSORS):
-        if not run.present[step, s]:
-            continue
-        m, c, col = run.readings[step, s], run.reading_covs[step, s], _SENSOR_COLORS[name]
-        ax.plot(*_ellipse(m, c, _CHI2_2_1SIGMA).T, color=col, lw=1.0, ls="--")
-        ax.plot(*_ellipse(m, c, CHI2_2_95).T, color=col, lw=1.0, label=f"{name} reading, 95%")
-        ax.plot(*m, "o", color=col, ms=5)
-    for i, meth in enumerate(METHODS):
-        m, c, col = run.means[i, step], run.covs[i, step], _METHOD_COLORS[meth]
-        lw = 2.4 if meth == "wb" else 1.4
-        ax.plot(*_ellipse(m, c, CHI2_2_95).T, color=col, lw=lw, label=f"{METHOD_LABELS[meth]}, 95%")
-        ax.plot(*m, "s", color=col, ms=5, mec="k", mew=0.5)
-    ax.plot(*run.obstacle_position, "k*", ms=13, label="truth", zorder=5)
-
-
-def _zoom_limits(run: FusionDemoRun, step: int) -> tuple[np.ndarray, np.ndarray]:
-    """A square window around the truth holding the lidar, camera, product and CI ellipses."""
-    pts = [run.obstacle_position[None]]
-    for s in range(2):  # lidar, camera
-        pts.append(_ellipse(run.readings[step, s], run.reading_covs[step, s], CHI2_2_95))
-    for i in (METHODS.index("product"), METHODS.index("ci")):
-        pts.append(_ellipse(run.means[i, step], run.covs[i, step], CHI2_2_95))
-    pts = np.concatenate(pts)
-    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-    half = 0.55 * float(np.max(pts.max(axis=0) - pts.min(axis=0)))
-    return centre - half, centre + half
-
-
-def _plot_step_panel(ax: Axes, run: FusionDemoRun, step: int) -> None:
-    """:func:`_plot_step` with a zoomed inset (lower right) on the tight ellipses."""
-    _plot_step(ax, run, step)
-    ax.set_title(f"one step (step {step}): sensor readings and fused Gaussians")
-    inset = ax.inset_axes((0.62, 0.02, 0.36, 0.36))
-    _plot_step(inset, run, step)
-    lo, hi = _zoom_limits(run, step)
-    inset.set_xlim(lo[0], hi[0])
-    inset.set_ylim(lo[1], hi[1])
-    inset.set_aspect("equal")
-    inset.tick_params(labelsize=7)
-    inset.set_title("zoom", fontsize=8, pad=2)
-    ax.indicate_inset_zoom(inset, edgecolor="0.4")
-
-
-_SCATTER_MARKERS = {"wb": "o", "mean": "^", "product": "+", "ci": "x"}
-
-
-def _plot_scatter(ax: Axes, run: FusionDemoRun) -> None:
-    """The T fused means per method (their average: big X), each method's 95% ellipse (step 0
-    covariance) drawn around the truth (dotted), the truth (star)."""
-    for i, meth in enumerate(METHODS):
-        col, mk = _METHOD_COLORS[meth], _SCATTER_MARKERS[meth]
-        ax.scatter(*run.means[i].T, s=14, marker=mk, color=col, alpha=0.5, lw=0.9,
-                   label=f"{METHOD_LABELS[meth]}")  # fmt: skip
-        ax.plot(*_ellipse(run.obstacle_position, run.covs[i, 0], CHI2_2_95).T, color=col,
-                lw=1.2, ls=":")  # fmt: skip
-    for i, meth in enumerate(METHODS):
-        ax.plot(*run.means[i].mean(axis=0), "X", color=_METHOD_COLORS[meth], ms=11, mec="k",
-                mew=0.8, zorder=6)  # fmt: skip
-    ax.plot(*run.obstacle_position, "k*", ms=13, label="truth", zorder=7)
-    ax.set_title(f"{run.means.shape[1]} fused means (X: average); dotted: claimed 95% around truth")
-
-
-def plot_fusion_demo(run: FusionDemoRun, path: Path, step: int = 0) -> None:
-    """Saves the demo figure to ``path``: one step's fusion (left), the T fused means (right).
-
-    Uses matplotlib's Agg canvas directly (no pyplot, no global backend change).
-    """
-    fig = Figure(figsize=(15, 8), layout="constrained")
-    FigureCanvasAgg(fig)
-    left, right = fig.subplots(1, 2)
-    _plot_step_panel(left, run, step)
-    _plot_scatter(right, run)
-    for ax in (left, right):
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("east x (m)")
-        ax.set_ylabel("north y (m)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=9)
-    w = ", ".join(f"{n} {x:g}" for n, x in zip(sensors.OBSTACLE_SENSORS, run.weights, strict=True))
-    fig.suptitle(
-        f"Fusion demo, scenario {run.scenario} ({sensors.PRESETS[run.scenario]}), "
-        f"seed {run.seed}, weights {w}; dashed: 1-sigma, solid: 95% ellipse"
-    )
-    outputs.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))

@@ -14,7 +14,7 @@ so ``CBC(u) ~ N(mu(u), sigma(u)^2)`` with ``g = (u_0, u_1, 1)``, ``mu = r_bar . 
 assumption, with no samples and no sorting. ``r_bar`` is exactly WB-CBF's point row, so this is
 WB-CBF's constraint tightened by ``kappa sigma(u)``.
 
-**Filter** (:func:`solve`)::
+**Filter** (:func:`solve_gaussian_cvar`)::
 
     min_u 1/2 ||u - u_nom||^2   s.t.   c(u) = r_bar . g - kappa ||Sigma^1/2 g|| >= 0,  u in box,
 
@@ -45,11 +45,17 @@ from wbjax.cvar_qp import QPSolution, _maximize_model, _project
 
 Array = jax.Array
 
-__all__ = ["GaussOptions", "DEFAULT_GAUSS", "gaussian_cvar_factor", "barrier_moments", "solve"]
+__all__ = [
+    "GaussOptions",
+    "DEFAULT_GAUSS",
+    "gaussian_cvar_factor",
+    "barrier_moments",
+    "solve_gaussian_cvar",
+]
 
 
 class GaussOptions(NamedTuple):
-    """Static settings of :func:`solve`.
+    """Static settings of :func:`solve_gaussian_cvar`.
 
     Attributes:
         iters: most cutting-plane steps; the solver stops earlier at the first feasible
@@ -189,7 +195,7 @@ def _polish(u0, u_nom, mean, cov, kappa, u_min, u_max, tol_u, tol_c, empty, step
     return jnp.clip(pick, u_min, u_max)
 
 
-def solve(
+def solve_gaussian_cvar(
     mean: Array,
     cov: Array,
     u_nom: Array,

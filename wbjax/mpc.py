@@ -43,7 +43,6 @@ from wbjax._small import mtv as _mtv
 from wbjax._small import mv as _mv
 from wbjax.dynamics import (
     DEFAULT_PARAMS,
-    SUBSTEPS,
     BicycleParams,
     VehicleState,
     bicycle_step,
@@ -51,13 +50,11 @@ from wbjax.dynamics import (
     integrate,
     rollout_open_loop,
 )
+from wbjax.rt.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights
 
 Array = jax.Array
 
 __all__ = [
-    "MPCConfig",
-    "DEFAULT_CONFIG",
-    "MPCWeights",
     "Reference",
     "MPCSolution",
     "MPCPolicy",
@@ -70,48 +67,6 @@ __all__ = [
     "mpc_cost",
     "solve_mpc",
 ]
-
-
-class MPCConfig(NamedTuple):
-    """Static MPC settings (hashable; pass as a static argument).
-
-    Attributes:
-        horizon: H steps of the MPC's own grid. 10 steps of 0.1 s look 1 s (8 m at 8 m/s)
-            ahead: DESIGN.md asks for 1-2 s; 1 s is enough to settle a 3 m offset in closed loop
-            with the default weights, and a short horizon keeps the solve cheap.
-        dt: the MPC's step, s (zero-order hold of each input over dt). The closed loop replans
-            every ``dt`` (10 Hz) while the safety filter runs at the control rate (20 Hz); the
-            nominal input is the plan's current entry.
-        iterations: fixed number of iLQR iterations for a cold start (15: from U = 0 the test
-            states reach IPOPT's solution to ~1e-7 in 10-15). Warm starts pass fewer.
-        substeps: RK4 sub-steps per MPC step (2: h = 0.05 s, the plant's integration step).
-    """
-
-    horizon: int = 10
-    dt: float = 0.1
-    iterations: int = 15
-    substeps: int = SUBSTEPS
-
-
-DEFAULT_CONFIG = MPCConfig()
-"""H = 10 steps of 0.1 s (1 s), 15 iterations, 2 RK4 sub-steps."""
-
-
-class MPCWeights(NamedTuple):
-    """Cost weights (traced; sweep or tune them without recompiling). See the module docstring.
-
-    Units: q_y per m^2, q_psi per rad^2, q_v per (m/s)^2, r_a and s_a per (m/s^2)^2, r_delta and
-    s_delta per rad^2; terminal is dimensionless.
-    """
-
-    q_y: ArrayLike = 1.0
-    q_psi: ArrayLike = 1.0
-    q_v: ArrayLike = 1.0
-    r_a: ArrayLike = 0.05
-    r_delta: ArrayLike = 0.5
-    s_a: ArrayLike = 0.05
-    s_delta: ArrayLike = 2.0
-    terminal: ArrayLike = 10.0
 
 
 class Reference(NamedTuple):

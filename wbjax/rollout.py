@@ -56,19 +56,16 @@ from wbjax._small import inv2, mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
-from wbjax.gauss_cbf import barrier_moments
-from wbjax.gauss_cbf import solve as gauss_solve
+from wbjax.gauss_cbf import barrier_moments, solve_gaussian_cvar
 from wbjax.methods import ADAPTIVE_METHODS, FILTERS, FUSIONS, METHODS, PAPER_METHODS, PAPER_WEIGHTS
 from wbjax.mpc import (
-    DEFAULT_CONFIG,
-    MPCConfig,
     MPCSolution,
-    MPCWeights,
     cross_track_error,
     shift_policy,
     solve_mpc,
     zero_solution,
 )
+from wbjax.rt.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
 from wbjax.sensors import Noise, readings_from_noise
 
@@ -85,8 +82,8 @@ __all__ = [
     "method",
     "RolloutConfig",
     "DEFAULT_ROLLOUT",
-    "Controller",
-    "DEFAULT_CONTROLLER",
+    "ControllerParams",
+    "DEFAULT_CONTROLLER_PARAMS",
     "StepNoise",
     "step_noise",
     "RunMetrics",
@@ -188,7 +185,7 @@ class RolloutConfig(NamedTuple):
 DEFAULT_ROLLOUT = RolloutConfig()
 
 
-class Controller(NamedTuple):
+class ControllerParams(NamedTuple):
     """Traced controller settings shared by every method.
 
     Attributes:
@@ -206,7 +203,7 @@ class Controller(NamedTuple):
     nominal_fallback: ArrayLike = False
 
 
-DEFAULT_CONTROLLER = Controller()
+DEFAULT_CONTROLLER_PARAMS = ControllerParams()
 
 
 class StepNoise(NamedTuple):
@@ -306,7 +303,7 @@ def _tracker_init(dtype) -> _Tracker:
 
 
 def _tracker_step(
-    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: Controller
+    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: ControllerParams
 ) -> _Tracker:
     """Predict over dt (white-noise acceleration), then update with ``z ~ N(p, R)`` if seen.
 
@@ -381,7 +378,7 @@ def simulate(
     method: Method,
     key: Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
-    controller: Controller = DEFAULT_CONTROLLER,
+    controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
 ) -> RunMetrics | tuple[RunMetrics, Trajectory]:
     """One closed-loop run (see the module docstring); vmap over ``key`` for a batch.
 
@@ -434,7 +431,7 @@ def simulate(
                 gps, gps_std, fused.mean, fused.cov, state.psi, state.v, v_o,
                 scenario.barrier, params.wheelbase, u_nom[1],
             )  # fmt: skip
-            sol = gauss_solve(mean, cov, u_nom, method.eps, u_min, u_max)
+            sol = solve_gaussian_cvar(mean, cov, u_nom, method.eps, u_min, u_max)
             return sol.u, sol.feasible
 
         return [filt_none, filt_point, filt_cvar, filt_gauss]

@@ -25,8 +25,9 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike, DTypeLike
 
 from wbjax.dynamics import VehicleState, collision_course, obstacle_position
-from wbjax.mpc import DEFAULT_CONFIG, MPCConfig, Reference
+from wbjax.mpc import Reference
 from wbjax.rt.cbf import BarrierParams
+from wbjax.rt.mpc import DEFAULT_CONFIG, MPCConfig
 from wbjax.sensors import SensorSuite, preset
 
 Array = jax.Array

@@ -46,9 +46,23 @@ import uuid
 from pathlib import Path
 from typing import NamedTuple
 
+import can
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from wbjax import outputs
+from wbjax import rollout as R
+from wbjax.precision import x64_scope
+from wbjax.rt.can import load_mapping
+from wbjax.rt.cbf import BarrierParams
+from wbjax.rt.controller import Controller, ControllerConfig, StepInputs, config_to_dict
+from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
+from wbjax.rt.loop import VehicleLoop, load_vehicle_config
+from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
+from wbjax.rt.sil_bus import HELLO_ID, TICK_NEW_RUN, TICK_QUIT, SimPeer, tick_frame
+from wbjax.scenarios import CLEARANCE_SUCCESS, paper_scenario
 
 __all__ = [
     "JaxReference",
@@ -132,7 +146,6 @@ def jax_reference(
     (in a JAX x64 scope: the caller's mode is left as it was); ``steer_rate`` (rad/s at the road
     wheels): the steering actuator's rate limit in both loops (``RolloutConfig.steer_rate``,
     ``ControllerConfig.steer_rate`` and the simulator's plant)."""
-    from wbjax.precision import x64_scope
 
     with x64_scope(True):
         return _jax_reference(scenario, runs, seed, method, eps, steer_rate)
@@ -141,17 +154,12 @@ def jax_reference(
 def _jax_reference(
     scenario: int, runs: int, seed: int, method: str, eps: float, steer_rate: float | None
 ) -> JaxReference:
-    import jax
-    import jax.numpy as jnp
-
-    from wbjax import rollout as R
-    from wbjax.scenarios import paper_scenario
 
     cfg = R.RolloutConfig(record=True, steer_rate=steer_rate)
     sc = paper_scenario(scenario, dtype=jnp.float64)
     m = R.method(method, eps=eps, dtype=jnp.float64)
     keys = R.run_keys(seed, runs)
-    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER)
+    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER_PARAMS)
     steps = jnp.arange(cfg.timing.n_steps)
     noise = jax.vmap(
         lambda key: jax.vmap(lambda k: R.step_noise(key, k, cfg.samples, jnp.float64))(steps)
@@ -204,8 +212,6 @@ class World:
 
     def inputs(self, k: int, state, steering: float):
         """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``."""
-        from wbjax.rt.controller import StepInputs
-        from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
 
         sc, ref, r = self.sc, self.ref, self.r
         t = k * sc.dt
@@ -236,8 +242,6 @@ class World:
 
 def controller_config(ref: JaxReference, seed: int = 0):
     """The vehicle controller's settings for the reference's scenario and method."""
-    from wbjax.rt.cbf import BarrierParams
-    from wbjax.rt.controller import ControllerConfig
 
     sc = ref.scenario
     return ControllerConfig(
@@ -269,7 +273,6 @@ def _toml_value(v) -> str:
 
 def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller) -> None:
     """A ``vehicle.toml`` that ``wbjax vehicle --config`` (and the SIL's vehicle side) reads."""
-    from wbjax.rt.controller import config_to_dict
 
     lines = ["# written by `wbjax sil`: the vehicle loop's configuration of this run", ""]
     for name, table in (("can", can_table), ("loop", loop_table)):
@@ -293,7 +296,6 @@ class _InProcess:
     """The loop in this process on ``virtual``; the simulator calls its cycles."""
 
     def __init__(self, cfg, log_dir: Path | None) -> None:
-        import can
 
         self.cfg, self.log_dir = cfg, log_dir
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
@@ -302,8 +304,6 @@ class _InProcess:
         self.period = 1.0 / cfg.loop.rate_hz
 
     def start_run(self, r: int, normals=None) -> None:
-        from wbjax.rt.controller import Controller
-        from wbjax.rt.loop import VehicleLoop
 
         if self.loop is not None:
             self.loop.close()
@@ -334,9 +334,6 @@ class _Process:
     """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
 
     def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
-        import can
-
-        from wbjax.rt.sil_bus import HELLO_ID
 
         kw = dict(cfg.can.options)
         self.sim_bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
@@ -363,7 +360,6 @@ class _Process:
         self.run, self.new_run = r, True
 
     def exchange(self, k: int, frames, command_ids) -> list:
-        from wbjax.rt.sil_bus import TICK_NEW_RUN, tick_frame
 
         for f in frames:
             self.sim_bus.send(f)
@@ -386,7 +382,6 @@ class _Process:
         return out
 
     def close(self) -> None:
-        from wbjax.rt.sil_bus import TICK_QUIT, tick_frame
 
         try:
             if self.proc.poll() is None:
@@ -417,8 +412,6 @@ class SilRow(NamedTuple):
 
 
 def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow:
-    from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
-    from wbjax.scenarios import CLEARANCE_SUCCESS
 
     sc = ref.scenario
     world = World(ref, r)
@@ -475,11 +468,6 @@ def run_sil(
     progress: bool = True,
 ) -> list[SilRow]:
     """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish."""
-    from tqdm import tqdm
-
-    from wbjax.rt.can import load_mapping
-    from wbjax.rt.loop import load_vehicle_config
-    from wbjax.rt.sil_bus import SimPeer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

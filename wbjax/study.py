@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from wbjax import metrics, outputs, rollout, scenarios
+from wbjax.figures import trajectories
 
 __all__ = [
     "evaluate",
@@ -57,7 +58,7 @@ def evaluate(
     n_runs: int,
     seed: int = 0,
     config: rollout.RolloutConfig = rollout.DEFAULT_ROLLOUT,
-    controller: rollout.Controller = rollout.DEFAULT_CONTROLLER,
+    controller: rollout.ControllerParams = rollout.DEFAULT_CONTROLLER_PARAMS,
     chunk_size: int = 2048,
     first_run: int = 0,
     on_chunk: Callable[[int], None] | None = None,
@@ -111,7 +112,7 @@ def record_runs(
     *,
     seed: int = 0,
     config: rollout.RolloutConfig = rollout.DEFAULT_ROLLOUT,
-    controller: rollout.Controller = rollout.DEFAULT_CONTROLLER,
+    controller: rollout.ControllerParams = rollout.DEFAULT_CONTROLLER_PARAMS,
 ) -> tuple[rollout.RunMetrics, rollout.Trajectory]:
     """Full trajectories of the given run indices (same keys, hence the same runs as evaluate)."""
     config = config._replace(record=True)
@@ -228,7 +229,7 @@ def reproduce(
     (out / "cells").mkdir(exist_ok=True)
     if record["seconds_per_cell"]:
         log(f"resume: {len(record['seconds_per_cell'])} cells already written in {out}")
-    controller = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=spec.nominal_fallback)
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=spec.nominal_fallback)
     frames = []
     for k in spec.scenarios:
         scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
@@ -271,8 +272,6 @@ def reproduce(
     outputs.atomic_write(out / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False))
     outputs.kill_point("runs")
     if spec.trajectories:
-        from wbjax import plots  # matplotlib only when figures are asked for
-
         for k in spec.scenarios:
             scen = scenarios.paper_scenario(k, detect_range=spec.detect_range)
             path = out / f"trajectories_scenario{k}.png"
@@ -281,9 +280,9 @@ def reproduce(
                 name: record_runs(
                     scen, rollout.method(name), runs, seed=spec.seed, controller=controller
                 )
-                for name in plots.COMPARED
+                for name in trajectories.COMPARED
             }
-            plots.trajectories(scen, k, recorded, path)
+            trajectories.trajectories(scen, k, recorded, path)
             record["figures"].append(path.name)
             outputs.kill_point("figure")
     record.update(

@@ -42,11 +42,22 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+import pandas as pd
+from jax.flatten_util import ravel_pytree
 
-from wbjax import config_types, outputs
+from wbjax import config_types, metrics, outputs, rollout, scenarios
+from wbjax.figures.tune import plot_tuning
+from wbjax.metrics import Z95
+from wbjax.mpc import cross_track_error
+from wbjax.precision import x64_scope
+from wbjax.rollout import simulate
+from wbjax.scenarios import CLEARANCE_SUCCESS
 
 __all__ = [
     "EPS_RANGE",
@@ -87,7 +98,7 @@ SMOOTH_M = 0.1
 PAPER_EPS = 0.05
 PAPER_GAINS = (1.0, 1.0)
 
-Array = Any  # jax.Array; JAX is imported inside the functions (``wbjax --help`` stays fast)
+Array = jax.Array
 
 
 class Knobs(NamedTuple):
@@ -132,7 +143,6 @@ DEFAULT_LOSS = LossWeights()
 
 def to_raw(knobs: Knobs, dtype=None) -> Raw:
     """The inverse of :func:`from_raw` (logits centred: ``log w - mean(log w)``)."""
-    import jax.numpy as jnp
 
     lo, hi = EPS_RANGE
     logw = jnp.log(jnp.asarray(knobs.weights, dtype))
@@ -147,7 +157,6 @@ def to_raw(knobs: Knobs, dtype=None) -> Raw:
 
 def from_raw(raw: Raw) -> Knobs:
     """``weights = softmax(logits)``, ``eps = lo + (hi - lo) sigmoid(z)``, ``gains = softplus``."""
-    import jax
 
     lo, hi = EPS_RANGE
     return Knobs(
@@ -165,11 +174,6 @@ def apply_knobs(scenario, method, knobs: Knobs):
 
 def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
     """The objective's terms (6,) of one recorded run (``rollout.Trajectory``); J is their sum."""
-    import jax
-    import jax.numpy as jnp
-
-    from wbjax.mpc import cross_track_error
-    from wbjax.scenarios import CLEARANCE_SUCCESS
 
     def hinge(x):
         return SMOOTH_M * jax.nn.softplus(x / SMOOTH_M)
@@ -193,9 +197,6 @@ def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
 
 def _figures(raw, scenario, method, keys, controller, loss, *, config):
     """Per-run terms (B, 6) and ``rollout.RunMetrics`` (B,) of the runs with ``keys``."""
-    import jax
-
-    from wbjax.rollout import simulate
 
     sc, me = apply_knobs(scenario, method, from_raw(raw))
 
@@ -212,7 +213,6 @@ def run_figures(config) -> Callable:
 
     ``config``: the ``rollout.RolloutConfig`` (``record`` is forced on; cached per config).
     """
-    import jax
 
     return jax.jit(functools.partial(_figures, config=config._replace(record=True)))
 
@@ -224,9 +224,6 @@ def objective_and_grad(config) -> Callable:
     ``J`` is the batch mean of the per-run objective, ``terms`` its parts, ``dJ`` (a
     :class:`Raw`) its gradient in all six coordinates by forward mode (see the module docstring).
     """
-    import jax
-    import jax.numpy as jnp
-    from jax.flatten_util import ravel_pytree
 
     config = config._replace(record=True)
 
@@ -340,7 +337,6 @@ class TuneSpec:
 
 def _optimizer(spec: TuneSpec):
     """optax's ``spec.optimizer`` on the tuned groups, ``set_to_zero`` on the frozen ones."""
-    import optax
 
     base = {"adam": optax.adam, "sgd": optax.sgd}[spec.optimizer](spec.learning_rate)
     label = lambda group: "train" if group in spec.tune else "freeze"  # noqa: E731
@@ -350,9 +346,6 @@ def _optimizer(spec: TuneSpec):
 
 def setup(spec: TuneSpec):
     """``(scenario, method, config)`` of the spec, in its dtype."""
-    import jax.numpy as jnp
-
-    from wbjax import rollout, scenarios
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
@@ -391,12 +384,8 @@ def held_out(
     95% interval (normal approximation over the successful runs), the objective's mean with its
     95% interval and its terms, and ``metrics.summarize``'s other figures.
     """
-    import jax
-    import pandas as pd
 
-    from wbjax import metrics, rollout
-
-    controller = rollout.DEFAULT_CONTROLLER if controller is None else controller
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS if controller is None else controller
     fn = run_figures(config)
     chunk = min(spec.chunk_size, spec.held_out)
     terms, runs = [], []
@@ -428,7 +417,6 @@ def held_out(
 
 def _paired(after: dict, before: dict) -> dict:
     """After minus before on the same held-out runs: mean differences with 95% intervals."""
-    from wbjax.metrics import Z95
 
     out = {}
     for name in ("objective", "min_distance"):
@@ -490,7 +478,6 @@ def tune(
     Raises:
         ConfigError: ``out`` holds files and not ``force``.
     """
-    from wbjax.precision import x64_scope
 
     check_out(spec, out, force=force)
     with x64_scope(True if spec.dtype == "float64" else None):
@@ -498,15 +485,11 @@ def tune(
 
 
 def _tune(spec, out, *, loss, log, argv, force) -> dict:
-    import jax
-    import optax
-
-    from wbjax import rollout
 
     path = out / "tune.json"
     scenario, method, config = setup(spec)
     dtype = scenario.obstacle.dtype
-    controller = rollout.DEFAULT_CONTROLLER
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS
     raw = to_raw(spec.initial, dtype)
     paper = to_raw(
         Knobs(np.asarray(rollout.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
@@ -594,86 +577,13 @@ def _tune(spec, out, *, loss, log, argv, force) -> dict:
     record["held_out"]["after_minus_paper"] = _paired(per_run["after"], per_run["paper"])
     record["complete"] = True
     save()
-    plot(record, out / "tune.png")
+    plot_tuning(record, out / "tune.png")
     return record
 
 
 def _duration(seconds: float) -> str:
     seconds = max(0, int(round(seconds)))
     return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
-
-
-def plot(record: dict, path: Path) -> None:
-    """``path``: the training objective, the weights, and eps and the gains against the step,
-    with the held-out objectives (mean and 95% interval) before (step 0) and after (step S)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    hist = record["history"]
-    steps = np.arange(len(hist))
-    S = len(hist)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax = axes[0]
-    ax.plot(steps, record["objective"], color="tab:blue", lw=1.2, label="training batch")
-    held = record["held_out"]
-    paper = held.get("paper")
-    if paper:
-        ax.axhline(
-            paper["objective"],
-            color="0.4",
-            ls="--",
-            lw=1.0,
-            label=f"held-out, paper's weights ({paper['runs']} runs)",
-        )
-        ax.axhspan(paper["objective_ci_low"], paper["objective_ci_high"], color="0.4", alpha=0.15)
-    for name, x, color in (("before", 0, "tab:red"), ("after", S, "tab:green")):
-        h = held.get(name)
-        if h:
-            err = [
-                [h["objective"] - h["objective_ci_low"]],
-                [h["objective_ci_high"] - h["objective"]],
-            ]
-            ax.errorbar(
-                [x],
-                [h["objective"]],
-                yerr=err,
-                fmt="o",
-                color=color,
-                capsize=3,
-                label=f"held-out {name} ({h['runs']} runs, 95% CI)",
-            )
-    ax.set_xlabel("step")
-    ax.set_ylabel("objective J")
-    ax.set_title("objective")
-    ax.legend(fontsize=8)
-    ax = axes[1]
-    knobs = [h["knobs"] for h in hist] + ([record["final"]] if record["final"] else [])
-    xs = np.arange(len(knobs))
-    for s in ("lidar", "camera", "v2x"):
-        ax.plot(xs, [k["weights"][s] for k in knobs], label=s)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("step")
-    ax.set_title("sensor weights")
-    ax.legend(fontsize=8)
-    ax = axes[2]
-    ax.plot(xs, [k["eps"] for k in knobs], color="tab:purple", label="eps")
-    ax.set_ylabel("eps", color="tab:purple")
-    ax.set_xlabel("step")
-    ax2 = ax.twinx()
-    for g, ls in (("alpha1", "-"), ("alpha2", "--")):
-        ax2.plot(xs, [k["gains"][g] for k in knobs], color="tab:brown", ls=ls, label=g)
-    ax2.set_ylabel("class-K gains (1/s)", color="tab:brown")
-    lines = ax.get_lines() + ax2.get_lines()
-    ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8)
-    ax.set_title("risk level and barrier gains")
-    spec = record["spec"]
-    tuned = ",".join(spec["tune"])
-    fig.suptitle(f"wbjax tune: scenario {spec['scenario']}, {spec['method']}, tuning {tuned}")
-    fig.tight_layout()
-    outputs.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- the command

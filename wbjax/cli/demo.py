@@ -65,17 +65,18 @@ def run(args: argparse.Namespace) -> int:
 
     from wbjax import demo
     from wbjax.config_types import ConfigError
+    from wbjax.figures.fusion_demo import plot_fusion_demo
 
     try:
         demo.check_out(args.out, force=args.force)
     except ConfigError as e:
         print(f"wbjax demo: error: --out: {e}", file=sys.stderr)
         return 2
-    run = demo.simulate(
+    run = demo.draw_and_fuse(
         scenario=args.scenario, seed=args.seed, steps=args.steps, weights=args.weights
     )
     table = demo.summarize(run)
-    paths = demo.write_fusion_demo(run, table, args.out, force=args.force)
+    paths = demo.write_fusion_demo(run, table, args.out, draw=plot_fusion_demo, force=args.force)
     w = ",".join(f"{x:g}" for x in args.weights)
     print(
         f"fusion demo: scenario {args.scenario}, seed {args.seed}, {args.steps} steps, "

@@ -75,16 +75,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     import sys
 
-    from wbjax import sweep
     from wbjax.config_types import ConfigError
+    from wbjax.sweep_config import check_out, load_config
+
+    out = args.out if args.out is not None else Path("out/sweep") / args.config.stem
+    try:  # (no JAX yet: a bad file or directory costs nothing)
+        spec = load_config(args.config)
+        if args.runs is not None:
+            spec = dataclasses.replace(spec, runs=args.runs)
+        check_out(spec, out, resume=args.resume, force=args.force)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from wbjax import sweep
 
     try:
         sweep.run_and_report(
-            args.config,
-            out=args.out,
-            runs=args.runs,
+            spec,
+            out,
+            source=args.config,
             resume=args.resume,
             force=args.force,
             scheduler=args.scheduler,

@@ -44,17 +44,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from wbjax.methods import REFERENCE_FILTERS, REFERENCE_METHODS
-from wbjax.mpc import MPCWeights, Reference
+from wbjax.mpc import Reference
 from wbjax.reference.cvar_qp import solve_ipopt
 from wbjax.reference.mpc import solve_mpc_ipopt
 from wbjax.rollout import (
-    DEFAULT_CONTROLLER,
+    DEFAULT_CONTROLLER_PARAMS,
     DEFAULT_ROLLOUT,
     FILTERS,
     FUSIONS,
     METHODS,
     PAPER_WEIGHTS,
-    Controller,
+    ControllerParams,
     Method,
     RolloutConfig,
     RunMetrics,
@@ -65,6 +65,7 @@ from wbjax.rollout import (
 from wbjax.rt import fusion as rt_fusion
 from wbjax.rt.cbf import BarrierParams, barrier_row, barrier_rows
 from wbjax.rt.dynamics import BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.rt.mpc import MPCWeights
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario
 
 __all__ = [
@@ -217,7 +218,7 @@ def simulate_reference(
     method: Method | str,
     key: jax.Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
-    controller: Controller = DEFAULT_CONTROLLER,
+    controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
     *,
     noise: StepNoise | None = None,
     mpc_tol: float = 1e-12,
@@ -232,7 +233,7 @@ def simulate_reference(
         config: ``rollout.RolloutConfig`` (timing, MPC horizon, samples, vehicle); its
             ``mpc_warm_iterations``, ``qp`` and ``fusion_iters`` are JAX-solver settings and unused
             here (the reference solves to convergence).
-        controller: ``rollout.Controller`` (MPC weights, tracker settings).
+        controller: ``rollout.ControllerParams`` (MPC weights, tracker settings).
         noise: the run's stacked ``StepNoise`` (numpy); default :func:`run_noise` of ``key``.
         mpc_tol, qp_tol: IPOPT tolerances of the MPC and the filter NLPs.
 

@@ -17,8 +17,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from wbjax.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights, Reference
+from wbjax.mpc import Reference
 from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams
+from wbjax.rt.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights
 
 __all__ = ["solve_mpc_ipopt"]
 

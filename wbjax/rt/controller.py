@@ -74,6 +74,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from wbjax.methods import VEHICLE_METHODS
 from wbjax.rt import cbf, fusion
 from wbjax.rt import messages as msgs
 from wbjax.rt.cvar_qp import CvarCuts, QPSolution, solve
@@ -83,7 +84,6 @@ from wbjax.rt.mpc import MPC, MPCConfig, MPCProgress, MPCWeights, predict, strai
 
 __all__ = [
     "DEFAULT_CONFIG",
-    "METHODS",
     "ControllerConfig",
     "ControllerState",
     "Controller",
@@ -95,7 +95,6 @@ __all__ = [
     "track_update",
 ]
 
-METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
 _EYE2 = ((1.0, 0.0), (0.0, 1.0))  # the covariance slot of an absent sensor (masked out)
 
 
@@ -103,7 +102,7 @@ class ControllerConfig(NamedTuple):
     """Everything that fixes the controller's behaviour (logged in the header of a run).
 
     Attributes:
-      method: one of :data:`METHODS`.
+      method: one of ``wbjax.methods.VEHICLE_METHODS`` (the paper's three filters).
       eps: CVaR risk level in (0, 1).
       n_av, n_obs: I and J samples (N = I J rows).
       weights: fusion weights of (lidar, camera, v2x), positive.
@@ -224,7 +223,7 @@ def config_from_dict(table: dict[str, Any], where: str = "controller") -> Contro
     """Build and check a :class:`ControllerConfig`; errors name the offending key."""
     c = _from_table(ControllerConfig, table, where)
     checks = [
-        ("method", c.method in METHODS, f"one of {METHODS}"),
+        ("method", c.method in VEHICLE_METHODS, f"one of {VEHICLE_METHODS}"),
         ("eps", 0.0 < c.eps < 1.0, "in (0, 1)"),
         ("n_av", c.n_av >= 1, ">= 1"),
         ("n_obs", c.n_obs >= 1, ">= 1"),

@@ -53,13 +53,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from wbjax.rt.dynamics import DEFAULT_PARAMS, SUBSTEPS, BicycleParams
+from wbjax.rt.dynamics import DEFAULT_PARAMS, SUBSTEPS, BicycleParams, rk4_floats
 
 __all__ = [
     "DEFAULT_CONFIG",
@@ -80,14 +79,20 @@ __all__ = [
 
 
 class MPCConfig(NamedTuple):
-    """Static MPC settings, the fields and defaults of ``wbjax.mpc.MPCConfig``.
+    """Static MPC settings of both paths (hashable; the batch path passes it as a static
+    argument; ``wbjax.mpc`` imports this one definition).
 
     Attributes:
-      horizon: H steps of the MPC's own grid (10 steps of 0.1 s: 1 s ahead).
-      dt: the MPC's step, s (each input held over dt). The controller replans every dt and
-        applies the plan's current entry in between (the filter runs at the control rate).
-      iterations: iteration cap here (the solver stops on its tolerance, usually far earlier).
-      substeps: RK4 sub-steps per MPC step.
+      horizon: H steps of the MPC's own grid. 10 steps of 0.1 s look 1 s (8 m at 8 m/s) ahead:
+        DESIGN.md asks for 1-2 s; 1 s is enough to settle a 3 m offset in closed loop with the
+        default weights, and a short horizon keeps the solve cheap.
+      dt: the MPC's step, s (zero-order hold of each input over dt). The closed loop replans
+        every ``dt`` (10 Hz) and applies the plan's current entry in between (the safety filter
+        runs at the control rate, 20 Hz).
+      iterations: the batch path's fixed iLQR iteration count for a cold start (15: from U = 0
+        the test states reach IPOPT's solution to ~1e-7 in 10-15; warm starts pass fewer); the
+        vehicle path's iteration cap (its solver stops on its tolerance, usually far earlier).
+      substeps: RK4 sub-steps per MPC step (2: h = 0.05 s, the plant's integration step).
     """
 
     horizon: int = 10
@@ -97,11 +102,16 @@ class MPCConfig(NamedTuple):
 
 
 DEFAULT_CONFIG = MPCConfig()
-"""H = 10 steps of 0.1 s (1 s), at most 15 iterations, 2 RK4 sub-steps."""
+"""H = 10 steps of 0.1 s (1 s), 15 iterations, 2 RK4 sub-steps."""
 
 
 class MPCWeights(NamedTuple):
-    """Cost weights (non-negative), as ``wbjax.mpc.MPCWeights``; see the module docstring."""
+    """Cost weights of both paths (non-negative; see the module docstring). The batch path
+    traces them (sweep or tune them without recompiling): its leaves may be arrays.
+
+    Units: q_y per m^2, q_psi per rad^2, q_v per (m/s)^2, r_a and s_a per (m/s^2)^2, r_delta and
+    s_delta per rad^2; terminal is dimensionless.
+    """
 
     q_y: float = 1.0
     q_psi: float = 1.0
@@ -160,34 +170,6 @@ def shift_warm_start(U: ArrayLike) -> np.ndarray:
 # ----------------------------------------------------------------------------- rollout
 
 
-def _step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
-    """One ``bicycle_step`` in scalar floats (input already in the box)."""
-    x, y, psi, v = s
-    stops = False
-    tau = dt
-    if a < 0.0:
-        t_s = -v / a
-        if t_s < dt:
-            stops, tau = True, max(t_s, 0.0)
-    h = tau / substeps
-    w = math.tan(d) * inv_l
-    for _ in range(substeps):
-        c1, s1 = math.cos(psi), math.sin(psi)
-        v2 = v + 0.5 * h * a
-        p2 = psi + 0.5 * h * v * w
-        c2, s2 = math.cos(p2), math.sin(p2)
-        p3 = psi + 0.5 * h * v2 * w
-        c3, s3 = math.cos(p3), math.sin(p3)
-        v4 = v + h * a
-        p4 = psi + h * v2 * w
-        c4, s4 = math.cos(p4), math.sin(p4)
-        x += h / 6.0 * (v * c1 + 2.0 * v2 * c2 + 2.0 * v2 * c3 + v4 * c4)
-        y += h / 6.0 * (v * s1 + 2.0 * v2 * s2 + 2.0 * v2 * s3 + v4 * s4)
-        psi += h / 6.0 * w * (v + 4.0 * v2 + v4)
-        v = v4
-    return (x, y, psi, 0.0 if stops else v)
-
-
 def predict(
     state: ArrayLike,
     u: ArrayLike,
@@ -196,11 +178,11 @@ def predict(
     substeps: int = SUBSTEPS,
 ) -> tuple[float, float, float, float]:
     """The state ``(x, y, psi, v)`` after ``dt`` s under the held input ``u`` (clipped to the
-    box): ``rt.dynamics.bicycle_step`` in floats (the rollout's step; equal to rounding)."""
+    box): ``rt.dynamics.bicycle_step``, the rollout's step."""
     a = min(max(float(u[0]), params.a_min), params.a_max)
     d = min(max(float(u[1]), params.delta_min), params.delta_max)
     s = tuple(float(x) for x in state)
-    return _step(s, a, d, float(dt), 1.0 / params.wheelbase, substeps)
+    return rk4_floats(s, a, d, float(dt), 1.0 / params.wheelbase, substeps)
 
 
 def rollout(
@@ -211,7 +193,7 @@ def rollout(
     inv_l = 1.0 / params.wheelbase
     out = [s]
     for a, d in np.asarray(U, dtype=float).tolist():
-        s = _step(s, a, d, dt, inv_l, substeps)
+        s = rk4_floats(s, a, d, dt, inv_l, substeps)
         out.append(s)
     return np.array(out)
 

@@ -1,4 +1,4 @@
-"""Figures of a study (matplotlib, Agg backend; imported only when figures are written)."""
+"""The trajectory figures of ``wbjax reproduce``, drawn from recorded runs (matplotlib, Agg)."""
 
 from __future__ import annotations
 
