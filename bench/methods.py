@@ -1,4 +1,4 @@
-"""Cost of each method of ``rollout.METHODS`` in the closed loop: seconds per 1,000 runs.
+"""Cost of each method of ``methods.METHODS`` in the closed loop: seconds per 1,000 runs.
 
 One process, one compilation (every method is traced data of the same compiled loop), then for
 each repeat every method in turn on the same runs of one scenario (interleaved, so that a change
@@ -42,10 +42,10 @@ def main() -> int:
 
     import jax
 
-    from wbjax import rollout, scenarios, study
+    from wbjax import methods, rollout, scenarios, study
 
     scen = scenarios.paper_scenario(args.scenario)
-    names = list(rollout.METHODS)
+    names = list(methods.METHODS)
     n_steps = rollout.DEFAULT_ROLLOUT.timing.n_steps
     load0 = os.getloadavg()
     t0 = time.perf_counter()
@@ -66,7 +66,7 @@ def main() -> int:
         best, med = min(times[name]), statistics.median(times[name])
         rows.append({
             "method": name,
-            "fusion_filter": list(rollout.METHODS[name]),
+            "fusion_filter": list(methods.METHODS[name]),
             "seconds": times[name],
             "min_s": best,
             "median_s": med,

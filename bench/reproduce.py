@@ -30,9 +30,9 @@ HERE = Path(__file__).resolve().parent
 def child(runs: int, chunk_size: int) -> dict:
     import jax
 
-    from wbjax import rollout, scenarios, study
+    from wbjax import methods, rollout, scenarios, study
 
-    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in rollout.PAPER_METHODS]
+    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in methods.PAPER_METHODS]
     chunk = min(chunk_size, runs)
     chunk_times: list[float] = []
     last = [time.perf_counter()]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from wbjax import fusion, mpc, rollout, scenarios, sensors
+from wbjax import fusion, methods, mpc, rollout, scenarios, sensors
 from wbjax.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
 
 CFG = rollout.RolloutConfig(record=True)
@@ -30,7 +30,7 @@ def scen2():
 @pytest.fixture(scope="module")
 def runs(scen2):
     keys = rollout.run_keys(0, N)
-    return keys, {name: _run(scen2, name, keys) for name in rollout.METHODS}
+    return keys, {name: _run(scen2, name, keys) for name in methods.METHODS}
 
 
 def _assert_tree_equal(a, b):
@@ -112,7 +112,7 @@ def test_none_never_filters_and_collides(runs):
 
 
 def test_filters_keep_the_clearance(runs):
-    for name in rollout.PAPER_METHODS:
+    for name in methods.PAPER_METHODS:
         m, tr = runs[1][name]
         assert np.all(m.success), name
         assert np.all(m.infeasible_steps == 0), name
@@ -228,7 +228,7 @@ def test_dropout_fixed_weights_hold_and_adaptive_renormalises():
         )(steps)
     )(keys)
     delivered = np.asarray(uniforms) >= drop  # (N, T, 3)
-    w = np.asarray(rollout.PAPER_WEIGHTS)
+    w = np.asarray(methods.PAPER_WEIGHTS)
     fused = {}
     for name in ("WB-CVaR-CBF", "WB-CVaR-CBF-adaptive"):
         assert bool(rollout.method(name).hold) == (name == "WB-CVaR-CBF")

@@ -16,6 +16,7 @@ search switch at isolated parameter values), and a kink within h of the point wo
 """
 
 import contextlib
+import dataclasses
 import io
 import json
 
@@ -26,6 +27,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from wbjax import cli, rollout, scenarios, tune
+from wbjax.config_types import ConfigError
 
 N_STEPS = 30
 RUNS = 4
@@ -149,6 +151,50 @@ def test_tune_writes_json_as_it_goes(tmp_path, problem, gradient):
     h0, h1 = record["history"][0]["knobs"], record["final"]
     assert h1["gains"] == h0["gains"] == {"alpha1": 1.0, "alpha2": 1.0}  # frozen group
     assert h1["eps"] != h0["eps"] and h1["weights"] != h0["weights"]
+
+
+def _results(record: dict):
+    """A record without its wall-clock times and command line."""
+    if isinstance(record, dict):
+        return {k: _results(v) for k, v in record.items() if k not in ("seconds", "command")}
+    if isinstance(record, list):
+        return [_results(v) for v in record]
+    return record
+
+
+def test_a_cut_tuning_resumes_to_the_same_record(tmp_path, problem, gradient):
+    """Stopped right after step 1 was saved (as a kill there would), ``resume`` finishes it
+    with the record of an uninterrupted tuning, bit for bit; the checkpoint goes at the end."""
+    spec = tune.TuneSpec(
+        init=POOR, tune=("weights", "eps"), steps=2, runs_per_step=RUNS, held_out=RUNS,
+        n_steps=N_STEPS, dtype="float64",
+    )  # fmt: skip
+    straight = tune.tune(spec, tmp_path / "a", log=lambda s: None)
+
+    class Cut(Exception):
+        pass
+
+    def log(line):
+        if line.startswith("step   1/"):
+            raise Cut
+
+    with pytest.raises(Cut):
+        tune.tune(spec, tmp_path / "b", log=log)
+    partial = json.loads((tmp_path / "b" / "tune.json").read_text())
+    assert partial["complete"] is False and len(partial["history"]) == 1
+    assert (tmp_path / "b" / tune.CHECKPOINT).exists()
+    with pytest.raises(ConfigError, match="pass --resume"):
+        tune.check_out(spec, tmp_path / "b")
+    lines = []
+    resumed = tune.tune(spec, tmp_path / "b", resume=True, log=lines.append)
+    assert lines[0] == f"resume: 1 of 2 steps already done in {tmp_path / 'b'}"
+    assert not any(line.startswith("held-out before") for line in lines)  # kept, not re-run
+    assert _results(resumed) == _results(straight)
+    assert _results(json.loads((tmp_path / "b" / "tune.json").read_text())) == _results(straight)
+    assert not (tmp_path / "b" / tune.CHECKPOINT).exists()
+    other = dataclasses.replace(spec, seed=1)
+    with pytest.raises(ConfigError, match="different tuning"):
+        tune.check_out(other, tmp_path / "b", resume=True)
 
 
 def test_cli_tune_writes_json_and_png(tmp_path, problem, gradient):

@@ -210,7 +210,7 @@ def crossval(
 
     Args:
         scenario: the paper's scenario, 1, 2 or 3.
-        method: a ``rollout.METHODS`` name.
+        method: a ``methods.METHODS`` name.
         runs: runs ``0 .. runs - 1`` of ``run_keys(seed)``.
         seed: the base seed.
         warm_iterations: the JAX path's ``mpc_warm_iterations`` settings to compare (one batch
@@ -234,7 +234,6 @@ def crossval(
 
 
 def _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress):
-
     sc, m, config = _setup(scenario, method, "float64", n_steps)
     keys = rollout.run_keys(seed, runs)
     batches = {}

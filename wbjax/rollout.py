@@ -57,7 +57,7 @@ from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
 from wbjax.gauss_cbf import barrier_moments, solve_gaussian_cvar
-from wbjax.methods import ADAPTIVE_METHODS, FILTERS, FUSIONS, METHODS, PAPER_METHODS, PAPER_WEIGHTS
+from wbjax.methods import ADAPTIVE_METHODS, FILTERS, FUSIONS, METHODS, PAPER_WEIGHTS
 from wbjax.mpc import (
     MPCSolution,
     cross_track_error,
@@ -72,12 +72,6 @@ from wbjax.sensors import Noise, readings_from_noise
 Array = jax.Array
 
 __all__ = [
-    "FUSIONS",
-    "FILTERS",
-    "METHODS",
-    "PAPER_METHODS",
-    "ADAPTIVE_METHODS",
-    "PAPER_WEIGHTS",
     "Method",
     "method",
     "RolloutConfig",

@@ -154,7 +154,6 @@ def jax_reference(
 def _jax_reference(
     scenario: int, runs: int, seed: int, method: str, eps: float, steer_rate: float | None
 ) -> JaxReference:
-
     cfg = R.RolloutConfig(record=True, steer_rate=steer_rate)
     sc = paper_scenario(scenario, dtype=jnp.float64)
     m = R.method(method, eps=eps, dtype=jnp.float64)
@@ -296,7 +295,6 @@ class _InProcess:
     """The loop in this process on ``virtual``; the simulator calls its cycles."""
 
     def __init__(self, cfg, log_dir: Path | None) -> None:
-
         self.cfg, self.log_dir = cfg, log_dir
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.car_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
@@ -304,7 +302,6 @@ class _InProcess:
         self.period = 1.0 / cfg.loop.rate_hz
 
     def start_run(self, r: int, normals=None) -> None:
-
         if self.loop is not None:
             self.loop.close()
         log = None if self.log_dir is None else self.log_dir / f"run_{r:04d}.jsonl"
@@ -334,7 +331,6 @@ class _Process:
     """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
 
     def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
-
         kw = dict(cfg.can.options)
         self.sim_bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
         self.timeout = timeout
@@ -360,7 +356,6 @@ class _Process:
         self.run, self.new_run = r, True
 
     def exchange(self, k: int, frames, command_ids) -> list:
-
         for f in frames:
             self.sim_bus.send(f)
         self.sim_bus.send(tick_frame(k, self.run, TICK_NEW_RUN if self.new_run else 0))
@@ -382,7 +377,6 @@ class _Process:
         return out
 
     def close(self) -> None:
-
         try:
             if self.proc.poll() is None:
                 self.sim_bus.send(tick_frame(0, self.run, TICK_QUIT))
@@ -412,7 +406,6 @@ class SilRow(NamedTuple):
 
 
 def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow:
-
     sc = ref.scenario
     world = World(ref, r)
     link.start_run(r, world.normals if jax_samples else None)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from wbjax import metrics, outputs, rollout, scenarios
+from wbjax import methods, metrics, outputs, rollout, scenarios
 from wbjax.figures import trajectories
 
 __all__ = [
@@ -40,7 +40,7 @@ __all__ = [
     "REPRODUCE_METHODS",
 ]
 
-REPRODUCE_METHODS = ("none", *rollout.PAPER_METHODS)
+REPRODUCE_METHODS = ("none", *methods.PAPER_METHODS)
 
 
 def _device_sharding():
@@ -130,7 +130,7 @@ class StudySpec:
         runs: runs per (scenario, method) cell.
         seed: study seed.
         scenarios: paper scenario numbers.
-        methods: method names (:data:`rollout.METHODS`).
+        methods: method names (:data:`methods.METHODS`).
         detect_range: late detection range in metres (inf: the paper's setting).
         nominal_fallback: keep u_nom when the filter is infeasible (instead of least violation).
         chunk_size: runs per compiled call.
@@ -152,9 +152,9 @@ class StudySpec:
         bad = [k for k in self.scenarios if k not in scenarios.PAPER_SCENARIOS]
         if bad or not self.scenarios:
             raise ValueError(f"scenarios must be a non-empty subset of (1, 2, 3), got {bad}")
-        unknown = [m for m in self.methods if m not in rollout.METHODS]
+        unknown = [m for m in self.methods if m not in methods.METHODS]
         if unknown or not self.methods:
-            raise ValueError(f"unknown methods {unknown}; choose from {list(rollout.METHODS)}")
+            raise ValueError(f"unknown methods {unknown}; choose from {list(methods.METHODS)}")
         if not self.detect_range > 0:
             raise ValueError(f"detect_range must be > 0 m, got {self.detect_range}")
         if self.chunk_size < 1 or self.trajectories < 0:

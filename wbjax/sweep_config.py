@@ -236,8 +236,12 @@ def parse_config(data: dict) -> SweepSpec:
     if len(set(meth)) < len(meth):
         raise ConfigError(f"[sweep] methods: repeated names in {meth}")
     seed = sw.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**31:
-        raise ConfigError(f"[sweep] seed: expected an integer in [0, 2^31), got {seed!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ConfigError(f"[sweep] seed: expected an integer in [0, 2^32), got {seed!r}")
+    try:
+        seed = config_types.seed(seed)
+    except ConfigError as e:
+        raise ConfigError(f"[sweep] seed: {e}") from None
     grid_in = data.get("grid", {})
     if not isinstance(grid_in, dict):
         raise ConfigError("[grid] must be a table")

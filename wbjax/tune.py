@@ -51,7 +51,7 @@ import optax
 import pandas as pd
 from jax.flatten_util import ravel_pytree
 
-from wbjax import config_types, metrics, outputs, rollout, scenarios
+from wbjax import config_types, methods, metrics, outputs, rollout, scenarios
 from wbjax.figures.tune import plot_tuning
 from wbjax.metrics import Z95
 from wbjax.mpc import cross_track_error
@@ -446,16 +446,29 @@ def _write_json(path: Path, record: dict) -> None:
     outputs.atomic_write_json(path, record)  # a crash never leaves a half-written tune.json
 
 
-def check_out(spec: TuneSpec, out: str | Path, *, force: bool = False) -> None:
-    """Whether :func:`tune` may write into ``out``: empty or missing, or ``force``.
+CHECKPOINT = "tune_state.npz"
+"""The resume state of an unfinished tuning in its ``out``: the record so far, the raw knobs, the
+optimiser state and the held-out per-run figures (deleted when the tuning completes)."""
+
+
+def _spec_record(spec: TuneSpec) -> dict:
+    """The JSON form of ``spec`` in ``tune.json`` (tuples as lists: what reading it gives)."""
+    return json.loads(
+        json.dumps({**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)})
+    )
+
+
+def check_out(
+    spec: TuneSpec, out: str | Path, *, resume: bool = False, force: bool = False
+) -> dict | None:
+    """Whether :func:`tune` may write into ``out``: empty or missing, this tuning with
+    ``resume``, or anything with ``force``; returns the manifest to resume, or None.
 
     Raises:
-        ConfigError: ``out`` holds files (another tuning, or this one: there is no resume).
+        ConfigError: ``out`` holds another tuning (or this one, without ``resume``/``force``).
     """
-    record = {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)}
-    record = json.loads(json.dumps(record))  # (tuples as lists: what reading tune.json gives)
-    outputs.claim(out, "tune.json", record, force=force, what="tuning", config_key="spec",
-                  resumable=False)  # fmt: skip
+    return outputs.claim(out, "tune.json", _spec_record(spec), resume=resume, force=force,
+                         what="tuning", config_key="spec")  # fmt: skip
 
 
 def tune(
@@ -465,58 +478,114 @@ def tune(
     loss: LossWeights = DEFAULT_LOSS,
     log: Callable[[str], None] = print,
     argv: Sequence[str] | None = None,
+    resume: bool = False,
     force: bool = False,
 ) -> dict:
     """Tunes the spec's groups by ``spec.steps`` optimiser steps; writes ``out/tune.json``
     (first, then rewritten atomically after every step and evaluation, ``complete`` at the end)
-    and ``out/tune.png``; returns the record. ``out`` must be empty or missing, unless
-    ``force`` (its old contents are swapped out in one step when the tuning starts).
+    and ``out/tune.png``; returns the record.
+
+    ``out`` must be empty or missing, or hold this tuning with ``resume`` (it continues from
+    the last finished step or evaluation, :data:`CHECKPOINT`: the same record bit for bit as an
+    uninterrupted tuning, timings aside), or anything with ``force`` (its old contents are
+    swapped out in one step when the tuning starts).
 
     Order: held-out evaluation of the initial knobs and of the paper's (0.4, 0.4, 0.2, eps 0.05,
     gains 1), the training steps, the held-out evaluation of the final knobs.
 
     Raises:
-        ConfigError: ``out`` holds files and not ``force``.
+        ConfigError: ``out`` holds another tuning, or this one without ``resume`` or ``force``.
     """
-
-    check_out(spec, out, force=force)
+    old = check_out(spec, out, resume=resume, force=force)
     with x64_scope(True if spec.dtype == "float64" else None):
-        return _tune(spec, Path(out), loss=loss, log=log, argv=argv, force=force)
+        return _tune(spec, Path(out), loss=loss, log=log, argv=argv, force=force, old=old)
 
 
-def _tune(spec, out, *, loss, log, argv, force) -> dict:
+def _save_checkpoint(out: Path, record: dict, raw: Raw, state, per_run: dict) -> None:
+    arrays = {"record": np.array(json.dumps(record))}
+    for name, tree in (("raw", raw), ("state", state)):
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+            arrays[f"{name}{i}"] = np.asarray(leaf)
+    for name, figures in per_run.items():
+        for key, values in figures.items():
+            arrays[f"per_run/{name}/{key}"] = np.asarray(values)
 
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as f:
+            np.savez(f, **arrays)
+
+    outputs.atomic_write(out / CHECKPOINT, write)
+
+
+def _load_checkpoint(out: Path, raw: Raw, state):
+    """(record, raw, state, per_run) of :data:`CHECKPOINT`, the pytrees in the shapes given."""
+    with np.load(out / CHECKPOINT) as data:
+        files = {k: data[k] for k in data.files}
+    record = json.loads(str(files["record"]))
+
+    def tree(name, like):
+        leaves, treedef = jax.tree_util.tree_flatten(like)
+        loaded = [jnp.asarray(files[f"{name}{i}"], dtype=jnp.asarray(leaf).dtype)
+                  for i, leaf in enumerate(leaves)]  # fmt: skip
+        return jax.tree_util.tree_unflatten(treedef, loaded)
+
+    per_run: dict = {}
+    for key, values in files.items():
+        if key.startswith("per_run/"):
+            _, name, field = key.split("/")
+            per_run.setdefault(name, {})[field] = values
+    return record, tree("raw", raw), tree("state", state), per_run
+
+
+def _tune(spec, out, *, loss, log, argv, force, old) -> dict:
     path = out / "tune.json"
     scenario, method, config = setup(spec)
     dtype = scenario.obstacle.dtype
     controller = rollout.DEFAULT_CONTROLLER_PARAMS
     raw = to_raw(spec.initial, dtype)
     paper = to_raw(
-        Knobs(np.asarray(rollout.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
+        Knobs(np.asarray(methods.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
     )
+    step_fn = objective_and_grad(config)
+    opt = _optimizer(spec)
+    state = opt.init(raw)
     t_start = time.perf_counter()
-    record = {
-        "command": list(argv) if argv is not None else None,
-        "spec": {**dataclasses.asdict(spec), "detect_range": str(spec.detect_range)},
-        "loss_weights": loss._asdict(),
-        "initial": knobs_record(from_raw(raw)),
-        "final": None,
-        "objective": [],
-        "history": [],
-        "held_out": {"runs": spec.held_out, "run_indices": [0, spec.held_out]},
-        "training_runs": f"{TRAIN_OFFSET} + step * {spec.runs_per_step} + r",
-        "complete": False,
-        "versions": {"jax": jax.__version__, "optax": optax.__version__},
-    }
+    per_run: dict = {}
+    if old is not None and old.get("complete"):
+        log(f"resume: {out} holds this tuning, complete")
+        if not (out / "tune.png").exists():
+            plot_tuning(old, out / "tune.png")
+        return old
+    if old is not None and (out / CHECKPOINT).exists():
+        record, raw, state, per_run = _load_checkpoint(out, raw, state)
+        t_start -= record.get("seconds", 0.0)
+        log(f"resume: {len(record['history'])} of {spec.steps} steps already done in {out}")
+    else:
+        record = {
+            "command": list(argv) if argv is not None else None,
+            "spec": _spec_record(spec),
+            "loss_weights": loss._asdict(),
+            "initial": knobs_record(from_raw(raw)),
+            "final": None,
+            "objective": [],
+            "history": [],
+            "held_out": {"runs": spec.held_out, "run_indices": [0, spec.held_out]},
+            "training_runs": f"{TRAIN_OFFSET} + step * {spec.runs_per_step} + r",
+            "complete": False,
+            "versions": {"jax": jax.__version__, "optax": optax.__version__},
+            "seconds": 0.0,
+        }
+        outputs.start(out, "tune.json", record, force=force)
 
     def save():
         record["seconds"] = time.perf_counter() - t_start
+        _save_checkpoint(out, record, raw, state, per_run)  # first: the resume state
         _write_json(path, record)
+        outputs.kill_point("tune-save")
 
-    record["seconds"] = 0.0
-    outputs.start(out, "tune.json", record, force=force)
-    per_run = {}
     for name, r in (("before", raw), ("paper", paper)):
+        if name in per_run:
+            continue
         t0 = time.perf_counter()
         log(f"held-out {name}: {spec.held_out} runs ({_knobs_line(from_raw(r))}) ...")
         record["held_out"][name], per_run[name] = held_out(
@@ -527,11 +596,8 @@ def _tune(spec, out, *, loss, log, argv, force) -> dict:
         save()
     eval_seconds = record["held_out"]["paper"]["seconds"]  # compiled by then
 
-    step_fn = objective_and_grad(config)
-    opt = _optimizer(spec)
-    state = opt.init(raw)
     R = spec.runs_per_step
-    for s in range(spec.steps):
+    for s in range(len(record["history"]), spec.steps):
         t0 = time.perf_counter()
         keys = rollout.run_keys(spec.seed, R, TRAIN_OFFSET + s * R)
         J, terms, m, grad = jax.device_get(step_fn(raw, scenario, method, keys, controller, loss))
@@ -575,9 +641,11 @@ def _tune(spec, out, *, loss, log, argv, force) -> dict:
     log(_held_line("after", record["held_out"]["after"]))
     record["held_out"]["after_minus_before"] = _paired(per_run["after"], per_run["before"])
     record["held_out"]["after_minus_paper"] = _paired(per_run["after"], per_run["paper"])
-    record["complete"] = True
-    save()
     plot_tuning(record, out / "tune.png")
+    record["complete"] = True
+    record["seconds"] = time.perf_counter() - t_start
+    _write_json(path, record)
+    (out / CHECKPOINT).unlink(missing_ok=True)
     return record
 
 
@@ -590,7 +658,12 @@ def _duration(seconds: float) -> str:
 
 
 def run_and_report(
-    spec: TuneSpec, out: str | Path, *, argv: Sequence[str] | None = None, force: bool = False
+    spec: TuneSpec,
+    out: str | Path,
+    *,
+    argv: Sequence[str] | None = None,
+    resume: bool = False,
+    force: bool = False,
 ) -> dict:
     """``wbjax tune``: :func:`tune` with its progress printed, then where it wrote."""
     out = Path(out)
@@ -601,7 +674,9 @@ def run_and_report(
         "and its gradient first (a few minutes on 2 cores)",
         flush=True,
     )
-    record = tune(spec, out, log=lambda line: print(line, flush=True), argv=argv, force=force)
+    record = tune(
+        spec, out, log=lambda line: print(line, flush=True), argv=argv, resume=resume, force=force
+    )
     print(f"wrote {out / 'tune.json'}")
     print(f"wrote {out / 'tune.png'}")
     return record

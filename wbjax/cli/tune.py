@@ -23,7 +23,8 @@ DESCRIPTION = (
     "DIR/tune.json (keys initial, final, objective (one value per step), history, held_out "
     "with before, after and paper, each with success_rate, sr_ci_low, sr_ci_high, mdp_m; "
     "rewritten after every step) and DIR/tune.png, and prints progress as it runs. A DIR "
-    "holding files is refused unless --force."
+    "holding a tuning is refused unless --resume (the same flags: it continues from the last "
+    "finished step) or --force."
 )
 
 # The library's constants and TuneSpec defaults, repeated so that parsing imports no JAX
@@ -223,11 +224,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=flags.out_dir, default=Path("out/tune"), metavar="DIR",
                    help="output directory, created if missing; default: %(default)s")  # fmt: skip
-    p.add_argument(
+    again = p.add_mutually_exclusive_group()
+    again.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the tuning in DIR (the same flags) from its last finished step; "
+        "default: off (a DIR holding a tuning is refused)",
+    )
+    again.add_argument(
         "--force",
         action="store_true",
         help="replace whatever DIR holds (swapped out in one step when tuning starts); "
-        "default: off (a DIR holding files is refused)",
+        "default: off",
     )
 
 
@@ -256,9 +264,9 @@ def run(args: argparse.Namespace) -> int:
         chunk_size=args.chunk_size,
     )
     try:
-        tune.check_out(spec, args.out, force=args.force)
+        tune.check_out(spec, args.out, resume=args.resume, force=args.force)
     except ConfigError as e:
         print(f"wbjax tune: error: --out: {e}", file=sys.stderr)
         return 2
-    tune.run_and_report(spec, args.out, argv=sys.argv, force=args.force)
+    tune.run_and_report(spec, args.out, argv=sys.argv, resume=args.resume, force=args.force)
     return 0

@@ -43,17 +43,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wbjax.methods import REFERENCE_FILTERS, REFERENCE_METHODS
+from wbjax.methods import (
+    FILTERS,
+    FUSIONS,
+    METHODS,
+    PAPER_WEIGHTS,
+    REFERENCE_FILTERS,
+    REFERENCE_METHODS,
+)
 from wbjax.mpc import Reference
 from wbjax.reference.cvar_qp import solve_ipopt
 from wbjax.reference.mpc import solve_mpc_ipopt
 from wbjax.rollout import (
     DEFAULT_CONTROLLER_PARAMS,
     DEFAULT_ROLLOUT,
-    FILTERS,
-    FUSIONS,
-    METHODS,
-    PAPER_WEIGHTS,
     ControllerParams,
     Method,
     RolloutConfig,
