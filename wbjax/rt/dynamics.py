@@ -6,7 +6,6 @@ sub-steps, integration stopped at ``t_s = -v / a`` when braking would reverse th
 v = 0 exactly). Obstacles move at constant velocity.
 """
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -62,48 +61,11 @@ def clip_input(u: ArrayLike, params: BicycleParams) -> np.ndarray:
     return np.clip(np.asarray(u, dtype=float), u_min, u_max)
 
 
-def rk4_floats(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
-    """One control period of the bicycle in scalar floats: the vehicle path's one integrator.
-
-    Classical RK4 on ``substeps`` sub-steps of ``h = tau / substeps`` with the input
-    ``(a, d)`` (already in the box) held: ``tau = dt``, or ``t_s = -v / a`` when braking would
-    reverse the car within the period (then ``v = 0`` at its end). The stages use that the
-    speed is affine in time and the yaw rate is ``v tan(d) / L`` (``inv_l = 1 / L``): stage
-    speeds ``v, v + h a / 2, v + h a / 2, v + h a`` and headings ``psi + c h v_prev w``.
-    ``bicycle_step`` (the plant of the SIL and of the IPOPT reference), ``rt.mpc``'s rollout
-    and its ``predict`` all step with it.
-
-    Args:
-        s: the state ``(x, y, psi, v)`` (m, m, rad, m/s).
-        a, d: acceleration (m/s^2) and steering angle (rad), inside the actuator box.
-        dt: the period (s).
-        inv_l: 1 / wheelbase (1/m).
-        substeps: RK4 sub-steps.
-    """
-    x, y, psi, v = s
-    stops = False
-    tau = dt
-    if a < 0.0:
-        t_s = -v / a
-        if t_s < dt:
-            stops, tau = True, max(t_s, 0.0)
-    h = tau / substeps
-    w = math.tan(d) * inv_l
-    for _ in range(substeps):
-        c1, s1 = math.cos(psi), math.sin(psi)
-        v2 = v + 0.5 * h * a
-        p2 = psi + 0.5 * h * v * w
-        c2, s2 = math.cos(p2), math.sin(p2)
-        p3 = psi + 0.5 * h * v2 * w
-        c3, s3 = math.cos(p3), math.sin(p3)
-        v4 = v + h * a
-        p4 = psi + h * v2 * w
-        c4, s4 = math.cos(p4), math.sin(p4)
-        x += h / 6.0 * (v * c1 + 2.0 * v2 * c2 + 2.0 * v2 * c3 + v4 * c4)
-        y += h / 6.0 * (v * s1 + 2.0 * v2 * s2 + 2.0 * v2 * s3 + v4 * s4)
-        psi += h / 6.0 * w * (v + 4.0 * v2 + v4)
-        v = v4
-    return (x, y, psi, 0.0 if stops else v)
+def bicycle_derivative(state: ArrayLike, u: ArrayLike, params: BicycleParams) -> np.ndarray:
+    """``(v cos psi, v sin psi, v tan(delta) / L, a)`` for the (4,) state and (2,) input."""
+    _, _, psi, v = state
+    a, delta = u
+    return np.array([v * np.cos(psi), v * np.sin(psi), v * np.tan(delta) / params.wheelbase, a])
 
 
 def bicycle_step(
@@ -113,11 +75,23 @@ def bicycle_step(
     params: BicycleParams = DEFAULT_PARAMS,
     substeps: int = SUBSTEPS,
 ) -> VehicleState:
-    """One control period: clip, zero-order hold, RK4, stop at ``t_s = -v / a`` (no reversing);
-    :func:`rk4_floats` on the clipped input."""
-    a, d = (float(c) for c in clip_input(u, params))
-    s = tuple(float(c) for c in state)
-    return VehicleState(*rk4_floats(s, a, d, float(dt), 1.0 / params.wheelbase, substeps))
+    """One control period: clip, zero-order hold, RK4, stop at ``t_s = -v / a`` (no reversing)."""
+    u = clip_input(u, params)
+    a = u[0]
+    t_s = -state.v / a if a < 0 else np.inf
+    stops = t_s < dt
+    tau = max(t_s, 0.0) if stops else dt
+    h = tau / substeps
+    s = np.asarray(state, dtype=float)
+    for _ in range(substeps):
+        k1 = bicycle_derivative(s, u, params)
+        k2 = bicycle_derivative(s + h / 2 * k1, u, params)
+        k3 = bicycle_derivative(s + h / 2 * k2, u, params)
+        k4 = bicycle_derivative(s + h * k3, u, params)
+        s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    if stops:
+        s[3] = 0.0
+    return VehicleState(*(float(c) for c in s))
 
 
 def obstacle_position(track: ObstacleTrack, t: ArrayLike) -> np.ndarray:
