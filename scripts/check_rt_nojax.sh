@@ -64,5 +64,12 @@ assert len(cycles) >= 20 and len(computed) >= 10, (len(cycles), len(computed))
 rc = wbjax.vehicle_cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
 assert rc == 0, "replay did not reproduce the commands"
 assert "jax" not in sys.modules
-print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact")
+# without the ros2 extra (issue 18): --mcap is a clear error (exit 2), nothing written
+import os
+assert importlib.util.find_spec("rosbags") is None, "rosbags is installed in the no-JAX venv"
+rc = wbjax.vehicle_cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "0.1",
+                             "--mcap", "vehicle.mcap"])
+assert rc == 2 and not os.path.exists("vehicle.mcap"), rc
+print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact"
+      ", --mcap without wbjax[ros2] refused")
 PY

@@ -441,6 +441,31 @@ register("vehicle", _vehicle_arguments, _run_vehicle, help=_VH, description=_VD)
 register("replay", _replay_arguments, _run_replay, help=_RH, description=_RD)
 
 
+# ----------------------------------------------------------------------------- ROS 2
+
+
+def _bag_arguments(p: argparse.ArgumentParser) -> None:
+    from wbjax import ros2_cli
+
+    ros2_cli.add_bag_arguments(p)
+
+
+def _run_bag(args: argparse.Namespace) -> int:
+    from wbjax import ros2_cli
+
+    return ros2_cli.run_bag(args)
+
+
+def _ros2_texts() -> tuple[str, str]:
+    from wbjax import ros2_cli as r
+
+    return r.BAG_HELP, r.BAG_DESCRIPTION
+
+
+_BH, _BD = _ros2_texts()
+register("bag", _bag_arguments, _run_bag, help=_BH, description=_BD)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 

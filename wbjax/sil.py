@@ -28,7 +28,8 @@ not the same computation: the verdicts are compared (and the commands, as a clos
 ``--jax-samples`` gives the vehicle the JAX run's sample normals instead.
 
 Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json`` and, with
-``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able).
+``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able);
+with ``--mcap MDIR``, each run's cycles as ROS 2 messages in ``MDIR/run_RRRR.mcap``.
 """
 
 from __future__ import annotations
@@ -284,10 +285,10 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
 class _InProcess:
     """The loop in this process on ``virtual``; the simulator calls its cycles."""
 
-    def __init__(self, cfg, log_dir: Path | None) -> None:
+    def __init__(self, cfg, log_dir: Path | None, mcap_dir: Path | None = None) -> None:
         import can
 
-        self.cfg, self.log_dir = cfg, log_dir
+        self.cfg, self.log_dir, self.mcap_dir, self.mcap = cfg, log_dir, mcap_dir, None
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.car_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.loop = None
@@ -299,10 +300,21 @@ class _InProcess:
 
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         log = None if self.log_dir is None else self.log_dir / f"run_{r:04d}.jsonl"
+        if self.mcap_dir is not None:
+            from wbjax.rt.sil_bus import sil_mcap
+
+            self.mcap = sil_mcap(self.mcap_dir, r, self.cfg.loop.rate_hz)
         ctl = Controller(self.cfg.controller, normals=normals)
         self.loop = VehicleLoop(
-            self.cfg, bus=self.car_bus, controller=ctl, log_path=log, simulated=True
+            self.cfg,
+            bus=self.car_bus,
+            controller=ctl,
+            log_path=log,
+            simulated=True,
+            on_cycle=None if self.mcap is None else self.mcap.on_cycle,
         )
 
     def exchange(self, k: int, frames, command_ids) -> list:
@@ -318,6 +330,8 @@ class _InProcess:
     def close(self) -> None:
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.sim_bus.shutdown()
         self.car_bus.shutdown()
 
@@ -325,7 +339,14 @@ class _InProcess:
 class _Process:
     """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
 
-    def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
+    def __init__(
+        self,
+        cfg,
+        cfg_path: Path,
+        log_dir: Path | None,
+        timeout: float = 30.0,
+        mcap_dir: Path | None = None,
+    ) -> None:
         import can
 
         from wbjax.rt.sil_bus import HELLO_ID
@@ -336,6 +357,8 @@ class _Process:
         cmd = [sys.executable, "-m", "wbjax.rt.sil_bus", str(cfg_path)]
         if log_dir is not None:
             cmd += ["--log-dir", str(log_dir)]
+        if mcap_dir is not None:
+            cmd += ["--mcap-dir", str(mcap_dir)]
         self.proc = subprocess.Popen(cmd)
         self.run, self.new_run = 0, True
         deadline = time.monotonic() + 120.0
@@ -462,8 +485,12 @@ def run_sil(
     logs: bool = False,
     jax_samples: bool = False,
     progress: bool = True,
+    mcap_dir: Path | None = None,
 ) -> list[SilRow]:
-    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish."""
+    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish.
+
+    With ``mcap_dir`` (needs ``wbjax[ros2]``), each run's cycles also go to
+    ``mcap_dir/run_RRRR.mcap`` (``wbjax.rt.ros2.mcap_log``; stamps = simulated time)."""
     from tqdm import tqdm
 
     from wbjax.rt.can import load_mapping
@@ -475,6 +502,12 @@ def run_sil(
     log_dir = out_dir / "logs" if logs else None
     if log_dir is not None:
         log_dir.mkdir(exist_ok=True)
+    if mcap_dir is not None:
+        from wbjax.rt.ros2 import require
+
+        require("rosbags", "mcap")
+        mcap_dir = Path(mcap_dir)
+        mcap_dir.mkdir(parents=True, exist_ok=True)
     if transport == "inprocess":
         interface, channel, options = "virtual", channel or f"sil-{uuid.uuid4().hex}", {}
     elif transport == "process":
@@ -501,7 +534,9 @@ def run_sil(
     cfg = load_vehicle_config(cfg_path)
     peer = SimPeer(load_mapping("wbjax"))
     link = (
-        _InProcess(cfg, log_dir) if transport == "inprocess" else _Process(cfg, cfg_path, log_dir)
+        _InProcess(cfg, log_dir, mcap_dir)
+        if transport == "inprocess"
+        else _Process(cfg, cfg_path, log_dir, mcap_dir=mcap_dir)
     )
     rows = []
     try:
@@ -613,6 +648,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keep the vehicle loop's log of each run in DIR/logs; default: off",
     )
     parser.add_argument(
+        "--mcap",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also each run's cycles as ROS 2 messages in DIR/run_RRRR.mcap (commands on "
+        "/wbjax/cmd; needs pip install 'wbjax[ros2]'); default: off",
+    )
+    parser.add_argument(
         "--jax-samples",
         action="store_true",
         help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
@@ -632,6 +675,14 @@ def run(args: argparse.Namespace) -> int:
     if args.jax_samples and args.transport != "inprocess":
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
         return 2
+    if getattr(args, "mcap", None) is not None:
+        from wbjax.rt.ros2 import MissingExtra, require
+
+        try:
+            require("rosbags", "mcap")
+        except MissingExtra as e:
+            print(f"wbjax sil: --mcap: {e}", file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     print(f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method} ...")
     ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps)
@@ -647,6 +698,7 @@ def run(args: argparse.Namespace) -> int:
             logs=args.logs,
             jax_samples=args.jax_samples,
             progress=not args.no_progress,
+            mcap_dir=getattr(args, "mcap", None),
         )
     except (RuntimeError, ValueError, OSError) as e:
         print(f"wbjax sil: {e}", file=sys.stderr)

@@ -45,6 +45,25 @@ def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="JSON Lines log of every cycle (default: [loop] log)",
     )
+    parser.add_argument(
+        "--mcap",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also every cycle as ROS 2 messages in an MCAP file (commands on /wbjax/cmd; "
+        "needs pip install 'wbjax[ros2]') (default: none)",
+    )
+
+
+def _mcap_log(path: Path, rate_hz: float):
+    """The MCAP log of a ``wbjax vehicle`` run: stamps in Unix time (the loop's monotonic
+    clock plus the offset between the two clocks at the start)."""
+    import time
+
+    from wbjax.rt.ros2.mcap_log import McapLog
+
+    origin = time.time_ns() - round(time.monotonic() * 1e9)
+    return McapLog(path, origin_ns=origin, rate_hz=rate_hz)
 
 
 def run_vehicle(args: argparse.Namespace) -> int:
@@ -58,9 +77,30 @@ def run_vehicle(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print("wbjax vehicle: --duration must be > 0", file=sys.stderr)
         return 2
-    with VehicleLoop(cfg, log_path=args.log) as loop:
-        res = loop.run(duration=args.duration)
+    mcap = None
+    if getattr(args, "mcap", None) is not None:
+        from wbjax.rt.ros2 import MissingExtra, require
+
+        try:
+            require("rosbags", "mcap")
+        except MissingExtra as e:
+            print(f"wbjax vehicle: --mcap: {e}", file=sys.stderr)
+            return 2
+        mcap = _mcap_log(args.mcap, cfg.loop.rate_hz)
+    try:
+        hook = None if mcap is None else mcap.on_cycle
+        with VehicleLoop(cfg, log_path=args.log, on_cycle=hook) as loop:
+            res = loop.run(duration=args.duration)
+    finally:
+        if mcap is not None:
+            mcap.close()
     print(json.dumps(res._asdict()))
+    if loop.on_cycle_errors:
+        print(
+            f"wbjax vehicle: --mcap: {loop.on_cycle_errors} cycles not written "
+            f"({loop.on_cycle_error})",
+            file=sys.stderr,
+        )
     if not res.ok:
         print(f"wbjax vehicle: stopped commanding: {res.reason}", file=sys.stderr)
         return 3

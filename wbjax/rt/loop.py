@@ -53,6 +53,7 @@ __all__ = [
     "DEFAULT_VEHICLE_TOML",
     "ConfigError",
     "CanConfig",
+    "CycleInfo",
     "CycleGC",
     "LoopConfig",
     "VehicleConfig",
@@ -214,6 +215,19 @@ class CycleGC:
             gc.enable()
 
 
+class CycleInfo(NamedTuple):
+    """What a cycle did, for an ``on_cycle`` hook of :class:`VehicleLoop` (e.g. an MCAP log):
+    cycle number, time (the loop's clock), the inputs, the controller's record (None when it
+    raised), the command sent and the controller (its ``state`` after the step)."""
+
+    k: int
+    time: float
+    inputs: StepInputs
+    record: Any
+    sent: Command
+    controller: Controller
+
+
 class LoopResult(NamedTuple):
     """What a run did: cycles run, deadline overruns, watchdog brakes, missed ticks, the
     adapter's and the controller's rejection counts, and why it stopped (``"duration"``,
@@ -243,6 +257,9 @@ class VehicleLoop:
         simulated time, so the watchdog ages the command on the given clock alone and a run
         does not depend on the host's speed (the log still records wall-clock timings and the
         overrun flag).
+      on_cycle: called with a :class:`CycleInfo` after each cycle's send and log line (an MCAP
+        log, ``wbjax.rt.ros2.mcap_log.McapLog.on_cycle``); an exception in it is counted in
+        :attr:`on_cycle_errors` (the first kept in :attr:`on_cycle_error`), never raised.
     """
 
     def __init__(
@@ -255,8 +272,11 @@ class VehicleLoop:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         simulated: bool = False,
+        on_cycle: Callable[[CycleInfo], None] | None = None,
     ) -> None:
         self.config = config
+        self.on_cycle = on_cycle
+        self.on_cycle_errors, self.on_cycle_error = 0, None
         self.simulated = bool(simulated)
         self.period = 1.0 / config.loop.rate_hz
         self.timeout = config.loop.command_timeout_s
@@ -390,6 +410,12 @@ class VehicleLoop:
                     "timings_ms": self.last_timings,
                 }
             )
+        if self.on_cycle is not None:
+            try:
+                self.on_cycle(CycleInfo(self.k, t0, inputs, record, sent, self.controller))
+            except Exception as e:  # a log sink must not stop the loop
+                self.on_cycle_errors += 1
+                self.on_cycle_error = self.on_cycle_error or f"{type(e).__name__}: {e}"
         self.k += 1
         return None if fault else sent
 

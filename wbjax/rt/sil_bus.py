@@ -46,6 +46,7 @@ __all__ = [
     "tick_frame",
     "parse_tick",
     "serve",
+    "sil_mcap",
 ]
 
 TICK_ID = 0x7F0
@@ -223,12 +224,18 @@ class TickBus(can.BusABC):
         self._bus.shutdown()
 
 
-def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: float = 60.0) -> int:
+def serve(
+    config_path: str | Path,
+    log_dir: str | Path | None = None,
+    idle_s: float = 60.0,
+    mcap_dir: str | Path | None = None,
+) -> int:
     """The vehicle side of a separate-process SIL: run ``VehicleLoop`` cycles on ticks.
 
     Opens the bus of ``[can]`` in the config, then for each tick: a fresh loop and controller on
-    :data:`TICK_NEW_RUN` (logged to ``log_dir/run_RRRR.jsonl`` when given), one cycle at
-    ``step / rate_hz``. Exits 0 on :data:`TICK_QUIT`, 1 after ``idle_s`` without a tick.
+    :data:`TICK_NEW_RUN` (logged to ``log_dir/run_RRRR.jsonl`` when given, and as MCAP to
+    ``mcap_dir/run_RRRR.mcap``, which needs ``wbjax[ros2]``), one cycle at ``step / rate_hz``.
+    Exits 0 on :data:`TICK_QUIT`, 1 after ``idle_s`` without a tick.
     """
     from wbjax.rt.loop import VehicleLoop, load_vehicle_config
 
@@ -238,7 +245,7 @@ def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: fl
         kw["bitrate"] = cfg.can.bitrate
     raw = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
     bus = TickBus(raw)
-    loop = None
+    loop = mcap = None
     period = 1.0 / cfg.loop.rate_hz
     # a hello frame: the simulator starts sending once it has seen one (the bus is joined)
     bus.send(can.Message(arbitration_id=HELLO_ID, data=b"wbjax", is_extended_id=False))
@@ -253,13 +260,26 @@ def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: fl
             if flags & TICK_NEW_RUN or loop is None:
                 if loop is not None:
                     loop.close()
+                if mcap is not None:
+                    mcap.close()
                 log = None if log_dir is None else Path(log_dir) / f"run_{run:04d}.jsonl"
-                loop = VehicleLoop(cfg, bus=bus, log_path=log, simulated=True)
+                mcap = None if mcap_dir is None else sil_mcap(mcap_dir, run, cfg.loop.rate_hz)
+                loop = VehicleLoop(cfg, bus=bus, log_path=log, simulated=True,
+                                   on_cycle=None if mcap is None else mcap.on_cycle)
             loop.cycle(now=step * period)
     finally:
         if loop is not None:
             loop.close()
+        if mcap is not None:
+            mcap.close()
         bus.shutdown()
+
+
+def sil_mcap(mcap_dir: str | Path, run: int, rate_hz: float):
+    """The MCAP log of SIL run ``run``: ``mcap_dir/run_RRRR.mcap``, stamps = simulated time."""
+    from wbjax.rt.ros2.mcap_log import McapLog
+
+    return McapLog(Path(mcap_dir) / f"run_{run:04d}.mcap", origin_ns=0, rate_hz=rate_hz)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,8 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("config", type=Path, help="vehicle.toml (its [can] names the bus)")
     p.add_argument("--log-dir", type=Path, default=None, help="one JSON Lines log per run here")
     p.add_argument("--idle", type=float, default=60.0, help="exit after this long without a tick")
+    p.add_argument("--mcap-dir", type=Path, default=None, help="one MCAP log per run here")
     args = p.parse_args(argv)
-    return serve(args.config, args.log_dir, args.idle)
+    return serve(args.config, args.log_dir, args.idle, args.mcap_dir)
 
 
 if __name__ == "__main__":

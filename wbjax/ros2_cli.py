@@ -1,0 +1,212 @@
+"""``wbjax bag run|export`` and ``wbjax ros2-node``: the ROS 2 command line (no JAX import).
+
+Registered by ``wbjax.cli``; the functions parse and call ``wbjax.rt.ros2``. They need the
+``ros2`` extra (``pip install 'wbjax[ros2]'``); without it they exit 2 saying so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = [
+    "BAG_HELP",
+    "BAG_DESCRIPTION",
+    "add_bag_arguments",
+    "run_bag",
+]
+
+BAG_HELP = "run the vehicle controller over a rosbag2 (MCAP or sqlite3), or export a log as one"
+BAG_DESCRIPTION = (
+    "`wbjax bag run BAG --topics TOPICS.toml --out OUT.mcap`: run the vehicle controller over a "
+    "recorded rosbag2 (NavSatFix or PoseWithCovarianceStamped GNSS, Odometry, "
+    "PoseWithCovarianceStamped or Detection3DArray detections, mapped by a topic TOML; header "
+    "stamps) and write its commands (ackermann_msgs/msg/AckermannDriveStamped) and diagnostics "
+    "as an MCAP file. `wbjax bag export LOG --out DIR`: the inputs of a `wbjax vehicle --log` / "
+    "`wbjax sil --logs` log as a rosbag2 of standard messages, with the topic TOML that reads "
+    "it back. Needs the ros2 extra (pip install 'wbjax[ros2]'). Exit status 0 on success, 2 on "
+    "bad input (the message names the file, key or topic)."
+)
+
+
+def _fail(cmd: str, msg: str) -> int:
+    print(f"wbjax {cmd}: {msg}", file=sys.stderr)
+    return 2
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"expected LAT,LON[,ALT] in degrees and m, got {text!r}")
+    if not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
+        raise argparse.ArgumentTypeError(f"latitude/longitude out of range: {text!r}")
+    return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
+
+
+def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(
+        dest="bag_command",
+        metavar="run|export",
+        required=True,
+        help="run: the controller over a bag; export: a log as a bag (required: no default)",
+    )
+    r = sub.add_parser(
+        "run",
+        help="the controller over a rosbag2; commands and diagnostics to an MCAP file",
+        description=BAG_DESCRIPTION,
+    )
+    r.add_argument(
+        "bag",
+        type=Path,
+        metavar="BAG",
+        help="rosbag2 directory, .mcap or .db3 (required: no default)",
+    )
+    r.add_argument(
+        "--topics",
+        type=Path,
+        required=True,
+        metavar="TOML",
+        help="the topic mapping (see wbjax/rt/ros2/data/topics.toml; required: no default)",
+    )
+    r.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="OUT.mcap",
+        help="the output MCAP file (required: no default)",
+    )
+    r.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="vehicle.toml",
+        help="the controller's settings ([controller], [loop] rate_hz) "
+        "(default: the shipped wbjax/rt/data/vehicle.toml)",
+    )
+    r.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also a JSON Lines log of every tick, `wbjax replay`-able (default: none)",
+    )
+    e = sub.add_parser(
+        "export",
+        help="a vehicle / SIL log's inputs as a rosbag2 of standard messages",
+        description=BAG_DESCRIPTION,
+    )
+    e.add_argument(
+        "log",
+        type=Path,
+        metavar="LOG",
+        help="a wbjax vehicle / sil log, .jsonl (required: no default)",
+    )
+    e.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="the rosbag2 directory to create (required: no default; must not exist)",
+    )
+    e.add_argument(
+        "--storage",
+        choices=("mcap", "sqlite3"),
+        default="mcap",
+        help="rosbag2 storage (default: mcap)",
+    )
+    e.add_argument(
+        "--gnss",
+        choices=("pose", "navsatfix"),
+        default="pose",
+        help="the fix as PoseWithCovarianceStamped on /gnss/pose (default), or NavSatFix on "
+        "/gnss/fix around --origin",
+    )
+    e.add_argument(
+        "--origin",
+        type=_origin,
+        default=None,
+        metavar="LAT,LON[,ALT]",
+        help="ENU origin of --gnss navsatfix, degrees and m (default: none; needed there)",
+    )
+    e.add_argument(
+        "--start-ns",
+        type=int,
+        default=0,
+        metavar="NS",
+        help="stamp of the log's time 0, ns (default: 0)",
+    )
+    e.add_argument(
+        "--topics-out",
+        type=Path,
+        default=None,
+        metavar="TOML",
+        help="write the topic mapping of the bag here (default: DIR.topics.toml)",
+    )
+
+
+def _run_bag_run(args: argparse.Namespace) -> int:
+    from wbjax.rt.loop import DEFAULT_VEHICLE_TOML, ConfigError, load_vehicle_config
+    from wbjax.rt.ros2.bag import BagError
+    from wbjax.rt.ros2.bag import run_bag as run
+    from wbjax.rt.ros2.topics import TopicConfigError, load_topic_map
+
+    cfg_path = args.config or DEFAULT_VEHICLE_TOML
+    try:
+        cfg = load_vehicle_config(cfg_path)
+    except ConfigError as e:
+        return _fail("bag run", f"--config {cfg_path}: {e}")
+    try:
+        tmap = load_topic_map(args.topics)
+    except TopicConfigError as e:
+        return _fail("bag run", f"--topics {args.topics}: {e}")
+    if args.out.suffix != ".mcap":
+        return _fail("bag run", f"--out {args.out}: expected a .mcap file name")
+    try:
+        res = run(args.bag, tmap, cfg.controller, args.out, rate_hz=cfg.loop.rate_hz, log=args.log)
+    except BagError as e:
+        return _fail("bag run", str(e))
+    print(json.dumps(res._asdict()))
+    return 0
+
+
+def _run_bag_export(args: argparse.Namespace) -> int:
+    from wbjax.rt.ros2.bag import export_log
+    from wbjax.rt.ros2.geo import LocalFrame
+
+    if args.out.exists():
+        return _fail("bag export", f"--out {args.out}: already exists")
+    if args.gnss == "navsatfix" and args.origin is None:
+        return _fail("bag export", "--gnss navsatfix needs --origin LAT,LON[,ALT]")
+    origin = None if args.origin is None else LocalFrame(*args.origin)
+    topics_out = args.topics_out or args.out.with_name(args.out.name + ".topics.toml")
+    try:
+        res = export_log(
+            args.log,
+            args.out,
+            storage=args.storage,
+            gnss=args.gnss,
+            origin=origin,
+            start_ns=args.start_ns,
+            topics_toml=topics_out,
+        )
+    except (OSError, ValueError, KeyError) as e:
+        return _fail("bag export", f"{args.log}: {e}")
+    print(json.dumps({**res._asdict(), "topics": str(topics_out)}))
+    return 0
+
+
+def run_bag(args: argparse.Namespace) -> int:
+    """``wbjax bag run|export``; returns the exit status."""
+    from wbjax.rt.ros2 import MissingExtra, require
+
+    try:
+        require("rosbags", "mcap")
+    except MissingExtra as e:
+        return _fail("bag", str(e))
+    return _run_bag_run(args) if args.bag_command == "run" else _run_bag_export(args)
