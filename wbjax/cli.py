@@ -456,14 +456,28 @@ def _run_bag(args: argparse.Namespace) -> int:
     return ros2_cli.run_bag(args)
 
 
-def _ros2_texts() -> tuple[str, str]:
+def _ros2_texts(node: bool = False) -> tuple[str, str]:
     from wbjax import ros2_cli as r
 
-    return r.BAG_HELP, r.BAG_DESCRIPTION
+    return (r.NODE_HELP, r.NODE_DESCRIPTION) if node else (r.BAG_HELP, r.BAG_DESCRIPTION)
+
+
+def _node_arguments(p: argparse.ArgumentParser) -> None:
+    from wbjax import ros2_cli
+
+    ros2_cli.add_node_arguments(p)
+
+
+def _run_node(args: argparse.Namespace) -> int:
+    from wbjax import ros2_cli
+
+    return ros2_cli.run_node(args)
 
 
 _BH, _BD = _ros2_texts()
 register("bag", _bag_arguments, _run_bag, help=_BH, description=_BD)
+_NH, _ND = _ros2_texts(node=True)
+register("ros2-node", _node_arguments, _run_node, help=_NH, description=_ND)
 
 
 # ----------------------------------------------------------------------------- entry point

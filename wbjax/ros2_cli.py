@@ -14,8 +14,12 @@ from pathlib import Path
 __all__ = [
     "BAG_HELP",
     "BAG_DESCRIPTION",
+    "NODE_HELP",
+    "NODE_DESCRIPTION",
     "add_bag_arguments",
+    "add_node_arguments",
     "run_bag",
+    "run_node",
 ]
 
 BAG_HELP = "run the vehicle controller over a rosbag2 (MCAP or sqlite3), or export a log as one"
@@ -210,3 +214,73 @@ def run_bag(args: argparse.Namespace) -> int:
     except MissingExtra as e:
         return _fail("bag", str(e))
     return _run_bag_run(args) if args.bag_command == "run" else _run_bag_export(args)
+
+
+NODE_HELP = "the vehicle controller as a ROS 2 node over Cyclone DDS (no rclpy)"
+NODE_DESCRIPTION = (
+    "Join a ROS 2 domain through Cyclone DDS with ROS 2's conventions (topics rt/..., types "
+    "<pkg>::msg::dds_::<Type>_, the messages' CDR), subscribe to the sensor topics of the "
+    "config's [[input]] tables, run the controller at [node] rate_hz and publish the command "
+    "(ackermann_msgs/msg/AckermannDriveStamped) and diagnostics. See "
+    "wbjax/rt/ros2/data/node.toml. Needs the ros2 extra (pip install 'wbjax[ros2]'). Exit "
+    "status 0 on a normal stop (duration, SIGINT, SIGTERM), 2 on a bad config."
+)
+
+
+def add_node_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        metavar="node.toml",
+        help="the node's config (required: no default)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: [node] duration_s, else SIGINT / SIGTERM)",
+    )
+    parser.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="JSON Lines log of every tick, `wbjax replay`-able (default: [node] log)",
+    )
+    parser.add_argument(
+        "--mcap",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="every tick as ROS 2 MCAP (default: [node] mcap)",
+    )
+
+
+def run_node(args: argparse.Namespace) -> int:
+    """``wbjax ros2-node``; returns the exit status."""
+    from wbjax.rt.ros2 import MissingExtra, require
+
+    try:
+        require("rosbags", "cyclonedds")
+    except MissingExtra as e:
+        return _fail("ros2-node", str(e))
+    from wbjax.rt.ros2.node import Node, load_node_config
+    from wbjax.rt.ros2.topics import TopicConfigError
+
+    try:
+        cfg = load_node_config(args.config)
+    except TopicConfigError as e:
+        return _fail("ros2-node", f"--config {args.config}: {e}")
+    if args.duration is not None and not args.duration > 0:
+        return _fail("ros2-node", "--duration must be > 0")
+    if args.mcap is not None or cfg.node.mcap is not None:
+        try:
+            require("mcap")
+        except MissingExtra as e:
+            return _fail("ros2-node", str(e))
+    with Node(cfg, log_path=args.log, mcap_path=args.mcap) as node:
+        res = node.run(duration=args.duration)
+    print(json.dumps(res._asdict()))
+    return 0

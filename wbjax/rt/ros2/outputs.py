@@ -234,8 +234,10 @@ def cycle_messages(
     command_topic: str = "/wbjax/cmd",
     command_frame: str = "base_link",
     local_frame: str = "map",
+    visualisation: bool = True,
 ) -> list[tuple[str, str, Any]]:
-    """``[(topic, typename, message)]`` of one cycle (see the module docstring)."""
+    """``[(topic, typename, message)]`` of one cycle (see the module docstring); without
+    ``visualisation`` only the command and the diagnostics."""
     frame = local_frame or "map"
     s, rec, ns = c.state, c.record, c.ns
     speed = None if s.feedback is None else s.feedback.speed
@@ -243,6 +245,8 @@ def cycle_messages(
         (command_topic, ACKERMANN, command_message(f, ns, command_frame, c.sent, speed, c.rate_hz))
     ]
     out.append((f"{prefix}/diagnostics", DIAGNOSTICS, _diagnostics(f, c)))
+    if not visualisation:
+        return out
     for d in c.inputs.detections:
         out.append(
             (
