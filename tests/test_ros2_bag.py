@@ -218,6 +218,27 @@ def test_sil_mcap_log_has_the_schemas_and_the_logged_values(sil_out):
     )
 
 
+def test_sil_process_transport_writes_the_same_mcap(sil_out, tmp_path):
+    """``--transport process``: the vehicle process writes the MCAP (``sil_bus --mcap-dir``),
+    the same commands as the in-process run's."""
+    pytest.importorskip("msgpack")
+    from wbjax import sil
+
+    ref = sil.jax_reference(2, 3, seed=0)
+    sil.run_sil(
+        ref._replace(runs=ref.runs[:1]),
+        tmp_path,
+        transport="process",
+        progress=False,
+        mcap_dir=tmp_path / "mcap",
+    )
+    a = read_ros2_messages(tmp_path / "mcap" / "run_0000.mcap", topics=["/wbjax/cmd"])
+    b = read_ros2_messages(sil_out / "mcap" / "run_0000.mcap", topics=["/wbjax/cmd"])
+    assert len(a) == len(b) == 120
+    assert [m.ros_msg.drive.acceleration for m in a] == [m.ros_msg.drive.acceleration for m in b]
+    assert [m.log_time_ns for m in a] == [m.log_time_ns for m in b]
+
+
 def test_vehicle_cli_writes_an_mcap_log(tmp_path, capsys):
     """``wbjax vehicle --mcap`` on the virtual bus, sensors as frames (as the no-JAX check)."""
     import can

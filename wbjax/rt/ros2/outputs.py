@@ -29,7 +29,7 @@ diagnostics (``repr``, which round-trips): keys ``accel``, ``steer``, ``u_nom_ac
 ``status``, ``present``, ``qp_status``, ``qp_iters``, ``cvar``, ``mpc_iters``, ``step_ms``,
 ``rejected``. Level: OK for ``ok``, WARN for ``infeasible``, ERROR for a stop or the watchdog.
 The plan: the plan's inputs from now on, rolled out from the current fix, heading and speed
-with the controller's bicycle model (``rt.dynamics.bicycle_step``) at the MPC's ``dt``.
+with the MPC's own bicycle rollout (``rt.mpc.rollout``) at its ``dt``.
 
 Messages are built through a :class:`Factory`, so the same code gives rosbags messages (bags,
 MCAP) or Cyclone DDS samples (the node).
@@ -45,8 +45,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from wbjax.rt.controller import ControllerConfig, ControllerState, StepInputs, StepRecord
-from wbjax.rt.dynamics import VehicleState, bicycle_step
 from wbjax.rt.messages import Command
+from wbjax.rt.mpc import rollout
 
 __all__ = ["Cycle", "Factory", "rosbags_factory", "cycle_messages", "command_message"]
 
@@ -196,26 +196,18 @@ def _plan_path(f: Factory, c: Cycle, frame: str, gps, heading: float, speed: flo
         return None
     t = c.record.time
     i0 = min(int((t - s.plan_time) / cfg.mpc.dt + 1e-9), len(s.plan) - 1)
-    x = VehicleState(float(gps[0]), float(gps[1]), float(heading), float(speed))
-    poses, ns = [], c.ns
+    x0 = (float(gps[0]), float(gps[1]), float(heading), float(speed))
+    X = rollout(x0, s.plan[i0:], cfg.mpc.dt, cfg.vehicle, cfg.mpc.substeps)
     dt_ns = round(cfg.mpc.dt * 1e9)
-    poses.append(
+    poses = [
         f.new(
             "geometry_msgs/msg/PoseStamped",
-            header=_header(f, ns, frame),
-            pose=_pose(f, x.x, x.y, x.psi),
+            header=_header(f, c.ns + j * dt_ns, frame),
+            pose=_pose(f, x[0], x[1], x[2]),
         )
-    )
-    for j, u in enumerate(s.plan[i0:]):
-        x = bicycle_step(x, u, cfg.mpc.dt, cfg.vehicle, cfg.mpc.substeps)
-        poses.append(
-            f.new(
-                "geometry_msgs/msg/PoseStamped",
-                header=_header(f, ns + (j + 1) * dt_ns, frame),
-                pose=_pose(f, x.x, x.y, x.psi),
-            )
-        )
-    return f.new(PATH, header=_header(f, ns, frame), poses=poses)
+        for j, x in enumerate(X.tolist())
+    ]
+    return f.new(PATH, header=_header(f, c.ns, frame), poses=poses)
 
 
 def _pose_array(f: Factory, ns: int, frame: str, pts) -> Any:
