@@ -406,8 +406,9 @@ class Inputs:
         # Detection3DArray
         out = []
         for det in msg.detections:
-            sensor = spec.ids.get(det.id) if spec.ids else spec.sensor
-            if sensor is None or (spec.id is not None and det.id != spec.id):
+            did = getattr(det, "id", "")  # (vision_msgs before 4.x has no id)
+            sensor = spec.ids.get(did) if spec.ids else spec.sensor
+            if sensor is None or (spec.id is not None and did != spec.id):
                 self._skip(topic, "unmapped_id")
                 continue
             if not _frame_ok(self.tmap, det.header.frame_id or msg.header.frame_id):
@@ -415,7 +416,7 @@ class Inputs:
                 continue
             d_ns = ns_of_header(det.header) or ns
             if det.results:
-                best = max(det.results, key=lambda r: r.hypothesis.score)
+                best = max(det.results, key=lambda r: getattr(r.hypothesis, "score", 0.0))
                 p, cov = best.pose.pose.position, self._cov(spec, best.pose.covariance)
             else:
                 p, cov = det.bbox.center.position, self._cov(spec, [0.0] * 36)
