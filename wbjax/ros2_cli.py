@@ -100,6 +100,9 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="also a JSON Lines log of every tick, `wbjax replay`-able (default: none)",
     )
+    r.add_argument(
+        "--no-progress", action="store_true", help="no progress bar on stderr (default: shown)"
+    )
     e = sub.add_parser(
         "export",
         help="a vehicle / SIL log's inputs as a rosbag2 of standard messages",
@@ -171,10 +174,35 @@ def _run_bag_run(args: argparse.Namespace) -> int:
         return _fail("bag run", f"--topics {args.topics}: {e}")
     if args.out.suffix != ".mcap":
         return _fail("bag run", f"--out {args.out}: expected a .mcap file name")
+    bar = None
+    if not args.no_progress:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(desc="bag run", unit="tick", file=sys.stderr)
+        except ImportError:  # (tqdm comes with wbjax; a bare vehicle install may lack it)
+            bar = None
+
+    def progress(k: int, n: int) -> None:
+        if bar is not None:
+            bar.total = n
+            bar.update(k - bar.n)
+
     try:
-        res = run(args.bag, tmap, cfg.controller, args.out, rate_hz=cfg.loop.rate_hz, log=args.log)
+        res = run(
+            args.bag,
+            tmap,
+            cfg.controller,
+            args.out,
+            rate_hz=cfg.loop.rate_hz,
+            log=args.log,
+            progress=progress,
+        )
     except BagError as e:
         return _fail("bag run", str(e))
+    finally:
+        if bar is not None:
+            bar.close()
     print(json.dumps(res._asdict()))
     return 0
 
