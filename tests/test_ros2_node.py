@@ -267,6 +267,7 @@ def _node_toml(domain: int, duration: float, log: Path) -> str:
         'interfaces = ["lo"]',
         'peers = ["127.0.0.1"]',
         "multicast = false",
+        "depth = 50",  # (keep last 50: a loaded machine's stall does not drop samples)
         "",
         "[node]",
         "rate_hz = 20.0",
