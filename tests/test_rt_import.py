@@ -15,14 +15,17 @@ RT_DIR = pathlib.Path(wbjax.rt.__file__).parent
 REPO = RT_DIR.parent.parent
 
 _CHILD = """
-import importlib, json, pkgutil, sys
+import importlib, importlib.util, json, pkgutil, sys
 for name in ("jax", "jaxlib"):
     sys.modules[name] = None  # any later `import jax` (or jax.numpy) raises ImportError
 import wbjax.rt
 names = ["wbjax.rt"] + [
     m.name for m in pkgutil.walk_packages(wbjax.rt.__path__, "wbjax.rt.")
 ]
+optional = any(importlib.util.find_spec(m) is None for m in ("rosbags", "mcap", "cyclonedds"))
 for name in names:
+    if optional and name.startswith("wbjax.rt.ros2."):
+        continue  # the ros2 extra is not installed: those modules are optional (issue 18)
     importlib.import_module(name)
 print(json.dumps(names))
 """
