@@ -240,17 +240,20 @@ def test_sil_process_transport_writes_the_same_mcap(sil_out, tmp_path):
 
 
 def test_vehicle_cli_writes_an_mcap_log(tmp_path, capsys):
-    """``wbjax vehicle --mcap`` on the virtual bus, sensors as frames (as the no-JAX check)."""
+    """``wbjax vehicle --mcap`` on the virtual bus, the sensors as frames of the ``wbjax``
+    mapping (encoded by the SIL's peer, counters and checksums included)."""
     import can
 
     from wbjax.rt.can import load_mapping
+    from wbjax.rt.messages import Detection, GnssFix, VehicleFeedback
+    from wbjax.rt.sil_bus import SimPeer
 
     channel = f"mcap-{uuid.uuid4().hex}"
     conf = tmp_path / "vehicle.toml"
     conf.write_text(
         DEFAULT_VEHICLE_TOML.read_text().replace('channel = "wbjax"', f'channel = "{channel}"')
     )
-    db = load_mapping("wbjax").db
+    peer = SimPeer(load_mapping("wbjax"))
     stop = threading.Event()
 
     def feeder():
@@ -258,37 +261,14 @@ def test_vehicle_cli_writes_an_mcap_log(tmp_path, capsys):
         t0, x = time.monotonic(), 0.0
         while not stop.is_set():
             t = time.monotonic() - t0
-            for i in range(3):
-                bus.send(
-                    can.Message(
-                        arbitration_id=0x300,
-                        is_extended_id=False,
-                        data=db.encode_message(
-                            "WBJAX_DETECTION",
-                            {
-                                "SENSOR": i,
-                                "POS_X": 24.0,
-                                "POS_Y": 13.5 - 4.5 * t,
-                                "STD": (0.1, 0.2, 1.0)[i],
-                            },
-                        ),
-                    )
-                )
-            bus.send(
-                can.Message(
-                    arbitration_id=0x301,
-                    is_extended_id=False,
-                    data=db.encode_message("WBJAX_GNSS", {"POS_X": x, "POS_Y": 0.0, "STD": 0.5}),
-                )
+            dets = tuple(
+                Detection.isotropic(s, t, (24.0, 13.5 - 4.5 * t), std)
+                for s, std in (("lidar", 0.1), ("camera", 0.2), ("v2x", 1.0))
             )
-            raw = bytearray(
-                db.encode_message(
-                    "WBJAX_FEEDBACK",
-                    {"SPEED": 8.0, "STEER_ANGLE": 0.0, "HEADING": 0.0, "COUNTER": 0, "CHECKSUM": 0},
-                )
-            )
-            raw[7] = sum(raw[:7]) % 256
-            bus.send(can.Message(arbitration_id=0x200, is_extended_id=False, data=bytes(raw)))
+            for f in peer.report_frames(
+                dets, GnssFix(t, (x, 0.0), 0.5), VehicleFeedback(t, 8.0, 0.0, 0.0)
+            ):
+                bus.send(f)
             x += 0.4
             time.sleep(0.05)
         bus.shutdown()
