@@ -81,5 +81,12 @@ assert not bad, f"frames with a good counter and checksum were rejected: {bad}"
 rc = wbjax.cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
 assert rc == 0, "replay did not reproduce the commands"
 assert "jax" not in sys.modules
-print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact")
+# without the ros2 extra (issue 18): --mcap is a clear error (exit 2), nothing written
+import os
+assert importlib.util.find_spec("rosbags") is None, "rosbags is installed in the no-JAX venv"
+rc = wbjax.cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "0.1",
+                     "--mcap", "vehicle.mcap"])
+assert rc == 2 and not os.path.exists("vehicle.mcap"), rc
+print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact"
+      ", --mcap without wbjax[ros2] refused")
 PY

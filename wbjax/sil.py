@@ -28,7 +28,8 @@ not the same computation: the verdicts are compared (and the commands, as a clos
 ``--jax-samples`` gives the vehicle the JAX run's sample normals instead.
 
 Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json`` and, with
-``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able).
+``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able);
+with ``--mcap MDIR``, each run's cycles as ROS 2 messages in ``MDIR/run_RRRR.mcap``.
 """
 
 from __future__ import annotations
@@ -294,8 +295,8 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
 class _InProcess:
     """The loop in this process on ``virtual``; the simulator calls its cycles."""
 
-    def __init__(self, cfg, log_dir: Path | None) -> None:
-        self.cfg, self.log_dir = cfg, log_dir
+    def __init__(self, cfg, log_dir: Path | None, mcap_dir: Path | None = None) -> None:
+        self.cfg, self.log_dir, self.mcap_dir, self.mcap = cfg, log_dir, mcap_dir, None
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.car_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.loop = None
@@ -304,10 +305,21 @@ class _InProcess:
     def start_run(self, r: int, normals=None) -> None:
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         log = None if self.log_dir is None else self.log_dir / f"run_{r:04d}.jsonl"
+        if self.mcap_dir is not None:
+            from wbjax.rt.sil_bus import sil_mcap
+
+            self.mcap = sil_mcap(self.mcap_dir, r, self.cfg.loop.rate_hz)
         ctl = Controller(self.cfg.controller, normals=normals)
         self.loop = VehicleLoop(
-            self.cfg, bus=self.car_bus, controller=ctl, log_path=log, simulated=True
+            self.cfg,
+            bus=self.car_bus,
+            controller=ctl,
+            log_path=log,
+            simulated=True,
+            on_cycle=None if self.mcap is None else self.mcap.on_cycle,
         )
 
     def exchange(self, k: int, frames, command_ids) -> list:
@@ -323,6 +335,8 @@ class _InProcess:
     def close(self) -> None:
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.sim_bus.shutdown()
         self.car_bus.shutdown()
 
@@ -330,13 +344,22 @@ class _InProcess:
 class _Process:
     """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
 
-    def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
+    def __init__(
+        self,
+        cfg,
+        cfg_path: Path,
+        log_dir: Path | None,
+        timeout: float = 30.0,
+        mcap_dir: Path | None = None,
+    ) -> None:
         kw = dict(cfg.can.options)
         self.sim_bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
         self.timeout = timeout
         cmd = [sys.executable, "-m", "wbjax.rt.sil_bus", str(cfg_path)]
         if log_dir is not None:
             cmd += ["--log-dir", str(log_dir)]
+        if mcap_dir is not None:
+            cmd += ["--mcap-dir", str(mcap_dir)]
         self.proc = subprocess.Popen(cmd)
         self.run, self.new_run = 0, True
         deadline = time.monotonic() + 120.0
@@ -459,14 +482,24 @@ def run_sil(
     logs: bool = False,
     jax_samples: bool = False,
     progress: bool = True,
+    mcap_dir: Path | None = None,
 ) -> list[SilRow]:
-    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish."""
+    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish.
+
+    With ``mcap_dir`` (needs ``wbjax[ros2]``), each run's cycles also go to
+    ``mcap_dir/run_RRRR.mcap`` (``wbjax.rt.ros2.mcap_log``; stamps = simulated time)."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / "logs" if logs else None
     if log_dir is not None:
         log_dir.mkdir(exist_ok=True)
+    if mcap_dir is not None:
+        from wbjax.rt.ros2 import require
+
+        require("rosbags", "mcap")
+        mcap_dir = Path(mcap_dir)
+        mcap_dir.mkdir(parents=True, exist_ok=True)
     if transport == "inprocess":
         interface, channel, options = "virtual", channel or f"sil-{uuid.uuid4().hex}", {}
     elif transport == "process":
@@ -493,7 +526,9 @@ def run_sil(
     cfg = load_vehicle_config(cfg_path)
     peer = SimPeer(load_mapping("wbjax"))
     link = (
-        _InProcess(cfg, log_dir) if transport == "inprocess" else _Process(cfg, cfg_path, log_dir)
+        _InProcess(cfg, log_dir, mcap_dir)
+        if transport == "inprocess"
+        else _Process(cfg, cfg_path, log_dir, mcap_dir=mcap_dir)
     )
     rows = []
     table = io.StringIO()  # sil.csv, rewritten atomically after every run
@@ -573,20 +608,23 @@ def run_and_report(
     logs: bool = False,
     jax_samples: bool = False,
     steer_rate: float | None = None,
+    mcap: str | Path | None = None,
     progress: bool = True,
     force: bool = False,
 ) -> int:
     """``wbjax sil``: ``out/sil_summary.json`` first (the configuration, ``complete: false``),
     the JAX reference, :func:`run_sil`, then ``out/sil_summary.json`` with the figures
     (``complete: true``) and a line of agreement printed; returns the exit status (0, or 1
-    when a run could not complete). ``out`` must be empty or missing unless ``force``.
+    when a run could not complete). ``out`` must be empty or missing unless ``force``. With
+    ``mcap`` (a directory; needs ``wbjax[ros2]``) each run's cycles also go there as MCAP.
 
     Raises:
         ConfigError: ``out`` holds files and not ``force``.
     """
     config = dict(scenario=scenario, runs=runs, seed=seed, method=method, eps=eps,
                   transport=transport, interface=interface, channel=channel, port=port,
-                  logs=logs, jax_samples=jax_samples, steer_rate=steer_rate)  # fmt: skip
+                  logs=logs, jax_samples=jax_samples, steer_rate=steer_rate,
+                  mcap=None if mcap is None else str(mcap))  # fmt: skip
     check_out(out, config, force=force)
     outputs.start(out, "sil_summary.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
@@ -604,6 +642,7 @@ def run_and_report(
             logs=logs,
             jax_samples=jax_samples,
             progress=progress,
+            mcap_dir=mcap,
         )
     except (RuntimeError, ValueError, OSError) as e:
         print(f"wbjax sil: {e}", file=sys.stderr)

@@ -27,11 +27,13 @@ from typing import NamedTuple
 
 from wbjax import __version__
 from wbjax.cli import (
+    bag,
     crossval,
     demo,
     presets,
     replay,
     reproduce,
+    ros2_node,
     scenario,
     sil,
     sweep,
@@ -68,6 +70,8 @@ COMMAND_MODULES = (
     scenario,
     vehicle,
     replay,
+    bag,
+    ros2_node,
 )
 """The sub-command modules of this package, in the order ``wbjax --help`` lists them."""
 

@@ -89,6 +89,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keep the vehicle loop's log of each run in DIR/logs; default: off",
     )
     parser.add_argument(
+        "--mcap",
+        type=flags.out_dir,
+        default=None,
+        metavar="DIR",
+        help="also each run's cycles as ROS 2 messages in DIR/run_RRRR.mcap (commands on "
+        "/wbjax/cmd; needs pip install 'wbjax[ros2]'); default: off",
+    )
+    parser.add_argument(
         "--jax-samples",
         action="store_true",
         help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
@@ -117,6 +125,14 @@ def run(args: argparse.Namespace) -> int:
     if args.jax_samples and args.transport != "inprocess":
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
         return 2
+    if args.mcap is not None:
+        from wbjax.rt.ros2 import MissingExtra, require
+
+        try:
+            require("rosbags", "mcap")
+        except MissingExtra as e:
+            print(f"wbjax sil: --mcap: {e}", file=sys.stderr)
+            return 2
     from wbjax import sil
     from wbjax.config_types import ConfigError
 
@@ -135,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
             logs=args.logs,
             jax_samples=args.jax_samples,
             steer_rate=args.steer_rate,
+            mcap=args.mcap,
             progress=not args.no_progress,
             force=args.force,
         )
