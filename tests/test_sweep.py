@@ -267,7 +267,7 @@ _KILLED = """
 import sys
 import jax
 jax.config.update("jax_enable_x64", True)
-from wbjax import sweep
+from wbjax import sweep, sweep_config
 sweep.run_sweep(sweep_config.load_config(sys.argv[1]), sys.argv[2], plots=False)
 """
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from numbers import Integral, Real
 from pathlib import Path
 from typing import Any
 
@@ -74,11 +75,13 @@ class ConfigError(ValueError):
 
 
 def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+    """An integer (Python's or numpy's), not a bool."""
+    return isinstance(x, Integral) and not isinstance(x, bool)
 
 
 def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
+    """A real number (Python's or numpy's), not a bool."""
+    return isinstance(x, Real) and not isinstance(x, bool)
 
 
 def integer(x: Any, *, lo: int | None = None, hi: int | None = None) -> int:
