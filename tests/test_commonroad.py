@@ -490,16 +490,26 @@ def test_the_scenario_file_reads_back_exactly(files):
     _, _, sc, _ = files[BIKE.name]
     doc = tomllib.loads(to_toml(sc, "wbjax scenario import x.xml --out y.toml"))
     assert doc["name"] == sc.name and doc["dt"] == sc.dt and doc["steps"] == sc.steps
-    assert doc["sensing"] == "scenario2"
+    assert (
+        doc["sensing"] == "scenario2" and "route along lanelets 203 -> 1397" in doc["description"]
+    )
+    assert set(doc) == {"name", "description", "dt", "steps", "sensing", "ego", "road", "obstacle"}
     assert doc["ego"]["start"] == list(sc.start)
     np.testing.assert_array_equal(np.array(doc["road"]["centerline"]), sc.centerline)
     assert doc["road"]["speed"] == sc.speed
     assert len(doc["obstacle"]) == len(sc.obstacles)
+    n_never = 0
     for got, ob in zip(doc["obstacle"], sc.obstacles, strict=True):
-        assert got["radius"] == ob.radius and got["type"] == ob.type and got["name"] == ob.name
+        assert got["radius"] == ob.radius and got["name"] == ob.name
+        assert set(got) == {"name", "radius", "waypoints", "visible"}  # issue 15's keys
         np.testing.assert_array_equal(np.array(got["waypoints"]), ob.waypoints)
-        assert got["visible"] == ob.visible
+        if ob.visible:
+            assert got["visible"] == ob.visible
+        else:  # never visible: a window after the run (issue 15's format needs one)
+            assert not occlusion.mask_from_windows(got["visible"], sc.steps, sc.dt).any()
+            n_never += 1
         assert np.all(np.diff(ob.waypoints[:, 0]) > 0) and ob.waypoints[0, 0] >= 0
+    assert n_never > 0  # car 36 is hidden for the whole run
 
 
 def test_commonroad_is_imported_only_by_the_reader():
@@ -532,12 +542,14 @@ def test_cli_import_writes_a_scenario_file(tmp_path, capsys):
     from wbjax.cli import main
 
     out = tmp_path / "sub" / "ped.toml"
+    fig = tmp_path / "ped.png"
     rc = main(["scenario", "import", str(PED), "--retime", "auto", "--time-to-collision", "4",
-               "--out", str(out)])  # fmt: skip
+               "--out", str(out), "--plot", str(fig)])  # fmt: skip
     assert rc == 0
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 10_000
     doc = tomllib.loads(out.read_text())
     assert doc["steps"] == 184 and len(doc["obstacle"]) == 1
-    assert "--retime auto --time-to-collision 4 --out" in out.read_text().splitlines()[1]
+    assert "--retime auto --time-to-collision 4 --plot" in out.read_text().splitlines()[1]
     printed = capsys.readouterr().out
     assert "route: lanelets 5 -> 7 -> 19" in printed and "retimed obstacle 35" in printed
     # a retimed pedestrian stays in the scene: visible over the whole run (no other road user)

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = [
+    "points_inside",
     "segment_blocked_by_polygon",
     "segment_blocked_by_disc",
     "visibility",
@@ -35,7 +36,7 @@ def _orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     )
 
 
-def _inside(point: np.ndarray, poly: np.ndarray) -> np.ndarray:
+def points_inside(point: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Strictly-inside test (crossing number) of ``point`` (..., 2) in ``poly`` (..., V, 2).
 
     Points on the boundary may go either way; the segment test treats boundary contact through
@@ -68,7 +69,7 @@ def segment_blocked_by_polygon(a: ArrayLike, b: ArrayLike, poly: ArrayLike) -> n
     o1, o2 = _orient(A, B, c), _orient(A, B, d)
     o3, o4 = _orient(c, d, A), _orient(c, d, B)
     crosses = (o1 * o2 < 0) & (o3 * o4 < 0)
-    return np.any(crosses, axis=-1) | _inside(a, poly) | _inside(b, poly)
+    return np.any(crosses, axis=-1) | points_inside(a, poly) | points_inside(b, poly)
 
 
 def segment_blocked_by_disc(

@@ -107,6 +107,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the sensing preset written into the file (default: scenario2)",
     )  # fmt: skip
     q.add_argument(
+        "--plot", type=_out_file, default=None, metavar="FIG.png",
+        help="also draw the scenario over its lanelets: the route, the nominal ego, each "
+        "obstacle's track, solid where visible and dotted where hidden (default: no figure)",
+    )  # fmt: skip
+    q.add_argument(
         "--route", type=_route, default=None, metavar="ID,ID,...",
         help="use these lanelets (in order, each a successor of the one before) as the route "
         "instead of the search (default: the search)",
@@ -129,6 +134,7 @@ def _command(args: argparse.Namespace) -> str:
         ("--discs", None if args.discs == "auto" else args.discs),
         ("--sensing", None if args.sensing == "scenario2" else args.sensing),
         ("--route", None if args.route is None else ",".join(map(str, args.route))),
+        ("--plot", args.plot),
     ]
     for flag, value in flags:
         if value is not None:
@@ -150,7 +156,8 @@ def run(args: argparse.Namespace) -> int:
         route=args.route,
     )
     try:
-        sc = si.import_commonroad(args.file, opts)
+        src = si.read(args.file)
+        sc = si.build(src, opts)
     except si.MissingExtraError as exc:
         return _error(str(exc))
     except si.ScenarioImportError as exc:
@@ -171,4 +178,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"    {kind} {oid}: visible {100 * frac:.0f}% of the steps")
     for note in sc.notes:
         print(f"  note: {note}")
+    if args.plot is not None:
+        from wbjax.scenario_import.plot import import_figure
+
+        try:
+            print(f"  figure: {import_figure(src, sc, args.plot)}")
+        except OSError as exc:
+            return _error(f"cannot write --plot {args.plot}: {exc}")
     return 0

@@ -105,7 +105,7 @@ def _lanelet_polygon(ll: Lanelet) -> np.ndarray:
 
 
 def _points_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    return occlusion._inside(points, np.broadcast_to(poly, (len(points), *poly.shape)))
+    return occlusion.points_inside(points, np.broadcast_to(poly, (len(points), *poly.shape)))
 
 
 def _start_lanelets(src: SourceScenario) -> list[int]:
