@@ -93,7 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the sensing preset written into the file (default: scenario2)",
     )  # fmt: skip
     q.add_argument(
-        "--plot", type=_out_file, default=None, metavar="FIG.png",
+        "--plot", type=flags.out_file, default=None, metavar="FIG.png",
         help="also draw the scenario over its lanelets: the route, the nominal ego, each "
         "obstacle's track, solid where visible and dotted where hidden (default: no figure)",
     )  # fmt: skip
