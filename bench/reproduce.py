@@ -59,9 +59,9 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     import jax
 
     import wbjax
-    from wbjax import rollout, scenarios, study
+    from wbjax import methods, rollout, scenarios, study
 
-    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in rollout.PAPER_METHODS]
+    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in methods.PAPER_METHODS]
     chunk = min(chunk_size, runs)
     chunk_times: list[float] = []
     last = [time.perf_counter()]

@@ -20,7 +20,7 @@ import importlib.util, json, subprocess, sys, threading, time
 
 assert importlib.util.find_spec("jax") is None, "jax is installed in the no-JAX venv"
 import can
-import wbjax.rt, wbjax.rt.loop, wbjax.rt.sil_bus, wbjax.vehicle_cli  # noqa: F401
+import wbjax.rt, wbjax.rt.loop, wbjax.rt.sil_bus, wbjax.cli  # noqa: F401
 from wbjax.rt.can import load_mapping
 from wbjax.rt.loop import DEFAULT_VEHICLE_TOML
 assert "jax" not in sys.modules
@@ -66,7 +66,7 @@ def feeder():  # the crossing VRU and the car, as frames on the bus
 th = threading.Thread(target=feeder)
 th.start()
 try:
-    rc = wbjax.vehicle_cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "2",
+    rc = wbjax.cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "2",
                                  "--log", "vehicle.jsonl"])
 finally:
     stop.set()
@@ -78,8 +78,15 @@ assert len(cycles) >= 20 and len(computed) >= 10, (len(cycles), len(computed))
 footer = [json.loads(l) for l in open("vehicle.jsonl") if '"type": "footer"' in l][0]
 bad = {k: v for k, v in footer["can_counts"].items() if k.startswith("bad_")}
 assert not bad, f"frames with a good counter and checksum were rejected: {bad}"
-rc = wbjax.vehicle_cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
+rc = wbjax.cli.main(["replay", "vehicle.jsonl", "--out", "replay"])
 assert rc == 0, "replay did not reproduce the commands"
 assert "jax" not in sys.modules
-print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact")
+# without the ros2 extra (issue 18): --mcap is a clear error (exit 2), nothing written
+import os
+assert importlib.util.find_spec("rosbags") is None, "rosbags is installed in the no-JAX venv"
+rc = wbjax.cli.main(["vehicle", "--config", "vehicle.toml", "--duration", "0.1",
+                     "--mcap", "vehicle.mcap"])
+assert rc == 2 and not os.path.exists("vehicle.mcap"), rc
+print(f"no-JAX check ok: {len(cycles)} cycles ({len(computed)} through the filter), replay exact"
+      ", --mcap without wbjax[ros2] refused")
 PY

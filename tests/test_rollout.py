@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from wbjax import fusion, mpc, rollout, scenarios, sensors
+from wbjax import fusion, methods, mpc, rollout, scenarios, sensors
 from wbjax.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
 
 CFG = rollout.RolloutConfig(record=True)
@@ -18,7 +18,7 @@ BATCH = rollout.batch_simulator(CFG)
 N = 6
 
 
-def _run(scenario, name, keys, controller=rollout.DEFAULT_CONTROLLER):
+def _run(scenario, name, keys, controller=rollout.DEFAULT_CONTROLLER_PARAMS):
     return jax.device_get(BATCH(scenario, rollout.method(name), keys, controller))
 
 
@@ -30,7 +30,7 @@ def scen2():
 @pytest.fixture(scope="module")
 def runs(scen2):
     keys = rollout.run_keys(0, N)
-    return keys, {name: _run(scen2, name, keys) for name in rollout.METHODS}
+    return keys, {name: _run(scen2, name, keys) for name in methods.METHODS}
 
 
 def _assert_tree_equal(a, b):
@@ -112,7 +112,7 @@ def test_none_never_filters_and_collides(runs):
 
 
 def test_filters_keep_the_clearance(runs):
-    for name in rollout.PAPER_METHODS:
+    for name in methods.PAPER_METHODS:
         m, tr = runs[1][name]
         assert np.all(m.success), name
         assert np.all(m.infeasible_steps == 0), name
@@ -133,7 +133,7 @@ def test_late_detection_gates_the_filter():
         tr.filtered, np.logical_or.accumulate(in_range, axis=1) & in_range
     )
     assert np.any(~tr.feasible)  # 9 m at 8 m/s is too late for the 5.8 m margin
-    naive = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=True)
+    naive = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=True)
     m2, tr2 = _run(scen, "WB-CVaR-CBF", keys, naive)
     first = np.argmax(~tr2.feasible, axis=1)
     for r in range(N):
@@ -228,7 +228,7 @@ def test_dropout_fixed_weights_hold_and_adaptive_renormalises():
         )(steps)
     )(keys)
     delivered = np.asarray(uniforms) >= drop  # (N, T, 3)
-    w = np.asarray(rollout.PAPER_WEIGHTS)
+    w = np.asarray(methods.PAPER_WEIGHTS)
     fused = {}
     for name in ("WB-CVaR-CBF", "WB-CVaR-CBF-adaptive"):
         assert bool(rollout.method(name).hold) == (name == "WB-CVaR-CBF")

@@ -230,7 +230,9 @@ N_REC = 6  # test_rollout's recorded batch shape: its compilation is shared
 
 def _record(scen, name, keys):
     return jax.device_get(
-        rollout.batch_simulator(REC)(scen, rollout.method(name), keys, rollout.DEFAULT_CONTROLLER)
+        rollout.batch_simulator(REC)(
+            scen, rollout.method(name), keys, rollout.DEFAULT_CONTROLLER_PARAMS
+        )
     )
 
 

@@ -8,9 +8,9 @@ device count, to the last bit, for a given ``chunk_size``). Run r always has the
 ``fold_in(PRNGKey(seed), r)``: the same for every method and scenario (common random numbers).
 
 ``reproduce`` is the paper's study (``wbjax reproduce``): the three scenarios times the paper's
-three methods plus ``none``, each cell's per-run figures appended to ``DIR/cells/`` as soon as the
-cell is done, and ``summary.csv`` rewritten after every cell, so an interrupted study keeps what
-it computed.
+three methods plus ``none``, each cell's per-run figures written to ``DIR/cells/`` as soon as the
+cell is done, and ``summary.csv`` rewritten after every cell, every file atomically and
+``study.json`` first, so an interrupted study keeps what it computed and ``resume`` finishes it.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from wbjax import metrics, rollout, scenarios, sensors
+from wbjax import methods, metrics, outputs, rollout, scenarios, sensors
+from wbjax.figures import trajectories
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
 
 __all__ = [
@@ -35,12 +36,13 @@ __all__ = [
     "record_runs",
     "StudySpec",
     "reproduce",
+    "check_out",
+    "spec_record",
     "REPRODUCE_METHODS",
-    "ResumeError",
     "study_scenario",
 ]
 
-REPRODUCE_METHODS = ("none", *rollout.PAPER_METHODS)
+REPRODUCE_METHODS = ("none", *methods.PAPER_METHODS)
 
 
 def _device_sharding():
@@ -58,7 +60,7 @@ def evaluate(
     n_runs: int,
     seed: int = 0,
     config: rollout.RolloutConfig = rollout.DEFAULT_ROLLOUT,
-    controller: rollout.Controller = rollout.DEFAULT_CONTROLLER,
+    controller: rollout.ControllerParams = rollout.DEFAULT_CONTROLLER_PARAMS,
     chunk_size: int = 2048,
     first_run: int = 0,
     on_chunk: Callable[[int], None] | None = None,
@@ -112,7 +114,7 @@ def record_runs(
     *,
     seed: int = 0,
     config: rollout.RolloutConfig = rollout.DEFAULT_ROLLOUT,
-    controller: rollout.Controller = rollout.DEFAULT_CONTROLLER,
+    controller: rollout.ControllerParams = rollout.DEFAULT_CONTROLLER_PARAMS,
 ) -> tuple[rollout.RunMetrics, rollout.Trajectory]:
     """Full trajectories of the given run indices (same keys, hence the same runs as evaluate)."""
     config = config._replace(record=True)
@@ -130,7 +132,7 @@ class StudySpec:
         runs: runs per (scenario, method) cell.
         seed: study seed.
         scenarios: paper scenario numbers.
-        methods: method names (:data:`rollout.METHODS`).
+        methods: method names (:data:`methods.METHODS`).
         detect_range: late detection range in metres (inf: the paper's setting).
         nominal_fallback: keep u_nom when the filter is infeasible (instead of least violation).
         chunk_size: runs per compiled call.
@@ -155,9 +157,9 @@ class StudySpec:
         bad = [k for k in self.scenarios if k not in scenarios.PAPER_SCENARIOS]
         if bad or not self.scenarios:
             raise ValueError(f"scenarios must be a non-empty subset of (1, 2, 3), got {bad}")
-        unknown = [m for m in self.methods if m not in rollout.METHODS]
+        unknown = [m for m in self.methods if m not in methods.METHODS]
         if unknown or not self.methods:
-            raise ValueError(f"unknown methods {unknown}; choose from {list(rollout.METHODS)}")
+            raise ValueError(f"unknown methods {unknown}; choose from {list(methods.METHODS)}")
         if not self.detect_range > 0:
             raise ValueError(f"detect_range must be > 0 m, got {self.detect_range}")
         if self.chunk_size < 1 or self.trajectories < 0:
@@ -180,86 +182,86 @@ def _cell_path(out: Path, k: int, name: str) -> Path:
     return out / "cells" / f"scenario{k}_{name}.parquet"
 
 
-class ResumeError(ValueError):
-    """``reproduce(resume=True)`` found cells of another study in the output directory."""
+MANIFEST = "study.json"
+"""The study's manifest: its spec, the cells finished (with their seconds), ``complete``."""
 
 
-def _spec_json(spec: StudySpec) -> dict:
-    """The parts of the spec that decide a cell's numbers (not chunk size or figures)."""
-    return {
-        "runs": spec.runs,
-        "seed": spec.seed,
-        "detect_range": str(spec.detect_range),
-        "nominal_fallback": spec.nominal_fallback,
-        "sensing": spec.sensing.to_json(),
-    }
-
-
-def _check_or_write_spec(out: Path, spec: StudySpec, resume: bool) -> None:
-    path = out / "cells" / "spec.json"
-    want = _spec_json(spec)
-    if resume and path.is_file():
-        have = json.loads(path.read_text())
-        if have != want:
-            raise ResumeError(
-                f"{path} was written by another study ({have}); this one is {want}: "
-                "use another --out or drop --resume"
-            )
-        return
-    path.write_text(json.dumps(want, indent=2))
-
-
-def _read_cell(path: Path, spec: StudySpec, k: int, name: str) -> pd.DataFrame:
-    runs = pd.read_parquet(path)
-    ok = (
-        len(runs) == spec.runs
-        and {"scenario", "method", "success"} <= set(runs.columns)
-        and (runs["scenario"] == k).all()
-        and (runs["method"] == name).all()
-    )
-    if not ok:
-        raise ResumeError(
-            f"{path} is not scenario {k} / {name} with {spec.runs} runs: delete it or use "
-            "another --out"
+def spec_record(spec: StudySpec) -> dict:
+    """The JSON form of ``spec`` that ``study.json`` holds (``detect_range`` as a string,
+    tuples as lists: what reading the manifest back gives)."""
+    return json.loads(
+        json.dumps(
+            {
+                **dataclasses.asdict(spec),
+                "detect_range": str(spec.detect_range),
+                "sensing": spec.sensing.to_json(),
+            }
         )
-    return runs
+    )
+
+
+def check_out(spec: StudySpec, out: str | Path, *, resume: bool = False, force: bool = False):
+    """Whether ``reproduce(spec, out, resume=, force=)`` may write into ``out`` (see
+    ``wbjax.outputs.claim``); returns the manifest of the study to resume, or None.
+
+    Raises:
+        ConfigError: ``out`` holds another study (or this one, without ``resume``/``force``).
+    """
+    return outputs.claim(
+        out, MANIFEST, spec_record(spec), resume=resume, force=force, config_key="spec"
+    )
 
 
 def reproduce(
     spec: StudySpec,
     out: Path,
     *,
+    resume: bool = False,
+    force: bool = False,
     progress: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
-    resume: bool = False,
 ) -> pd.DataFrame:
-    """Runs the study, writing ``out/cells/*.parquet`` as cells finish, then ``runs.parquet``,
-    ``summary.csv``, ``study.json`` (spec, timings, versions) and the trajectory figures.
+    """Runs the study into ``out``: ``study.json`` first (the spec, ``complete: false``), then
+    ``cells/*.parquet`` as cells finish (``summary.csv`` of the cells so far rewritten after
+    each, ``study.json`` listing them), then ``runs.parquet``, ``summary.csv``, the trajectory
+    figures and ``study.json`` again (``complete: true``, timings, versions).
 
-    With ``resume`` the cells already in ``out/cells/`` are read instead of run (a cell is a pure
-    function of the spec: run r's key is ``fold_in(PRNGKey(seed), r)`` whatever else runs, so a
-    resumed study equals an uninterrupted one bit for bit). ``out/cells/spec.json``, written before
-    the first cell, must then equal the spec's (:class:`ResumeError` otherwise); a cell of another
-    run count or without the per-run columns is refused too.
+    Every file is written atomically (``wbjax.outputs``). ``out`` must be empty or missing,
+    or hold this study with ``resume`` (its finished cells are kept, the others run), or
+    anything with ``force`` (swapped out in one step before the study starts). A study killed
+    at any point leaves the old results (if it had not started) or a partial one that
+    ``resume`` completes, bit for bit as a straight run.
 
     Returns:
         The summary DataFrame (one row per cell, :data:`metrics.SUMMARY_COLUMNS`).
+
+    Raises:
+        ConfigError: ``out`` holds another study, or this one without ``resume`` or ``force``.
     """
     out = Path(out)
-    (out / "cells").mkdir(parents=True, exist_ok=True)
-    _check_or_write_spec(out, spec, resume)
-    controller = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=spec.nominal_fallback)
-    frames, timings = [], {}
+    old = check_out(spec, out, resume=resume, force=force)
+    record = {
+        "spec": spec_record(spec),
+        "complete": False,
+        "seconds_per_cell": dict(old.get("seconds_per_cell", {})) if old else {},
+        "figures": [],
+    }
+    outputs.kill_point("claimed")
+    outputs.start(out, MANIFEST, record, force=force)
+    outputs.kill_point("manifest")
+    (out / "cells").mkdir(exist_ok=True)
+    if record["seconds_per_cell"]:
+        log(f"resume: {len(record['seconds_per_cell'])} cells already written in {out}")
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=spec.nominal_fallback)
+    frames = []
     for k in spec.scenarios:
         scen = study_scenario(k, spec)
         for name in spec.methods:
-            path = _cell_path(out, k, name)
-            if resume and path.is_file():
-                runs = _read_cell(path, spec, k, name)
-                log(f"resume: read {path} ({len(runs)} runs)")
+            key, path = f"scenario{k}/{name}", _cell_path(out, k, name)
+            if key in record["seconds_per_cell"] and path.exists():
+                frames.append(pd.read_parquet(path))
                 if progress is not None:
                     progress(spec.runs)
-                frames.append(runs)
                 continue
             t0 = time.perf_counter()
             runs = evaluate(
@@ -271,39 +273,45 @@ def reproduce(
                 chunk_size=spec.chunk_size,
                 on_chunk=progress,
             )
-            timings[f"scenario{k}/{name}"] = time.perf_counter() - t0
             runs.insert(0, "method", name)
             runs.insert(0, "scenario", k)
-            tmp = path.with_suffix(".parquet.tmp")
-            runs.to_parquet(tmp, index=False)
-            tmp.replace(path)  # a killed study leaves no half-written cell
+            outputs.atomic_write(path, lambda tmp, runs=runs: runs.to_parquet(tmp, index=False))
             frames.append(runs)
-            metrics.summarize(pd.concat(frames, ignore_index=True)).to_csv(
-                out / "summary.csv", index=False
+            reason = metrics.degenerate(runs)
+            if reason:
+                record.setdefault("degenerate", {})[key] = reason
+                log(f"warning: {key} is degenerate: {reason}")
+            outputs.kill_point("cell-file")
+            record["seconds_per_cell"][key] = time.perf_counter() - t0
+            outputs.atomic_write_json(out / MANIFEST, record)
+            summary = metrics.summarize(pd.concat(frames, ignore_index=True))
+            outputs.atomic_write(
+                out / "summary.csv", lambda tmp, s=summary: s.to_csv(tmp, index=False)
             )
+            outputs.kill_point("cell")
     all_runs = pd.concat(frames, ignore_index=True)
-    all_runs.to_parquet(out / "runs.parquet", index=False)
+    outputs.atomic_write(out / "runs.parquet", lambda tmp: all_runs.to_parquet(tmp, index=False))
     summary = metrics.summarize(all_runs)
-    summary.to_csv(out / "summary.csv", index=False)
-    figures = []
+    outputs.atomic_write(out / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False))
+    outputs.kill_point("runs")
     if spec.trajectories:
-        from wbjax import plots  # matplotlib only when figures are asked for
-
         for k in spec.scenarios:
             scen = study_scenario(k, spec)
             path = out / f"trajectories_scenario{k}.png"
-            plots.trajectories(scen, k, spec, controller, path)
-            figures.append(path.name)
-    meta = {
-        "spec": {
-            **dataclasses.asdict(spec),
-            "detect_range": str(spec.detect_range),
-            "sensing": spec.sensing.to_json(),
-        },
-        "seconds_per_cell": timings,
-        "figures": figures,
-        "jax": jax.__version__,
-        "devices": [str(d) for d in jax.local_devices()],
-    }
-    (out / "study.json").write_text(json.dumps(meta, indent=2))
+            runs = range(spec.trajectories)
+            recorded = {
+                name: record_runs(
+                    scen, rollout.method(name), runs, seed=spec.seed, controller=controller
+                )
+                for name in trajectories.COMPARED
+            }
+            trajectories.trajectories(scen, k, recorded, path)
+            record["figures"].append(path.name)
+            outputs.kill_point("figure")
+    record.update(
+        complete=True,
+        jax=jax.__version__,
+        devices=[str(d) for d in jax.local_devices()],
+    )
+    outputs.atomic_write_json(out / MANIFEST, record)
     return summary

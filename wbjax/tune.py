@@ -39,15 +39,26 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+import pandas as pd
+from jax.flatten_util import ravel_pytree
 
+from wbjax import config_types, methods, metrics, outputs, rollout, scenarios, sensors
+from wbjax.figures.tune import plot_tuning
+from wbjax.metrics import Z95
+from wbjax.mpc import cross_track_error
+from wbjax.precision import x64_scope
+from wbjax.rollout import simulate
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
+from wbjax.scenarios import CLEARANCE_SUCCESS
 
 __all__ = [
     "EPS_RANGE",
@@ -67,10 +78,7 @@ __all__ = [
     "setup",
     "held_out",
     "tune",
-    "HELP",
-    "DESCRIPTION",
-    "add_arguments",
-    "run",
+    "run_and_report",
 ]
 
 EPS_RANGE = (0.01, 0.5)
@@ -91,7 +99,7 @@ SMOOTH_M = 0.1
 PAPER_EPS = 0.05
 PAPER_GAINS = (1.0, 1.0)
 
-Array = Any  # jax.Array; JAX is imported inside the functions (``wbjax --help`` stays fast)
+Array = jax.Array
 
 
 class Knobs(NamedTuple):
@@ -136,7 +144,6 @@ DEFAULT_LOSS = LossWeights()
 
 def to_raw(knobs: Knobs, dtype=None) -> Raw:
     """The inverse of :func:`from_raw` (logits centred: ``log w - mean(log w)``)."""
-    import jax.numpy as jnp
 
     lo, hi = EPS_RANGE
     logw = jnp.log(jnp.asarray(knobs.weights, dtype))
@@ -151,7 +158,6 @@ def to_raw(knobs: Knobs, dtype=None) -> Raw:
 
 def from_raw(raw: Raw) -> Knobs:
     """``weights = softmax(logits)``, ``eps = lo + (hi - lo) sigmoid(z)``, ``gains = softplus``."""
-    import jax
 
     lo, hi = EPS_RANGE
     return Knobs(
@@ -169,11 +175,6 @@ def apply_knobs(scenario, method, knobs: Knobs):
 
 def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
     """The objective's terms (6,) of one recorded run (``rollout.Trajectory``); J is their sum."""
-    import jax
-    import jax.numpy as jnp
-
-    from wbjax.mpc import cross_track_error
-    from wbjax.scenarios import CLEARANCE_SUCCESS
 
     def hinge(x):
         return SMOOTH_M * jax.nn.softplus(x / SMOOTH_M)
@@ -197,9 +198,6 @@ def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
 
 def _figures(raw, scenario, method, keys, controller, loss, *, config):
     """Per-run terms (B, 6) and ``rollout.RunMetrics`` (B,) of the runs with ``keys``."""
-    import jax
-
-    from wbjax.rollout import simulate
 
     sc, me = apply_knobs(scenario, method, from_raw(raw))
 
@@ -216,7 +214,6 @@ def run_figures(config) -> Callable:
 
     ``config``: the ``rollout.RolloutConfig`` (``record`` is forced on; cached per config).
     """
-    import jax
 
     return jax.jit(functools.partial(_figures, config=config._replace(record=True)))
 
@@ -228,9 +225,6 @@ def objective_and_grad(config) -> Callable:
     ``J`` is the batch mean of the per-run objective, ``terms`` its parts, ``dJ`` (a
     :class:`Raw`) its gradient in all six coordinates by forward mode (see the module docstring).
     """
-    import jax
-    import jax.numpy as jnp
-    from jax.flatten_util import ravel_pytree
 
     config = config._replace(record=True)
 
@@ -307,12 +301,15 @@ class TuneSpec:
     sensing: SensingSpec = DEFAULT_SENSING
 
     def __post_init__(self):
-        w = np.asarray(self.init, float)
-        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        try:
+            init = config_types.sensor_weights(list(np.ravel(self.init)), normalize=True)
+            if np.shape(self.init) != (3,):
+                raise config_types.ConfigError("not 3 numbers")
+        except config_types.ConfigError as e:
             raise ValueError(
-                f"init must be 3 positive numbers (lidar, camera, v2x), got {self.init}"
-            )
-        object.__setattr__(self, "init", tuple(float(x) for x in w / w.sum()))
+                f"init must be 3 positive numbers (lidar, camera, v2x), got {self.init}: {e}"
+            ) from None
+        object.__setattr__(self, "init", init)
         lo, hi = EPS_RANGE
         if not lo < self.eps < hi:
             raise ValueError(f"eps must lie in ({lo}, {hi}), got {self.eps}")
@@ -350,7 +347,6 @@ class TuneSpec:
 
 def _optimizer(spec: TuneSpec):
     """optax's ``spec.optimizer`` on the tuned groups, ``set_to_zero`` on the frozen ones."""
-    import optax
 
     base = {"adam": optax.adam, "sgd": optax.sgd}[spec.optimizer](spec.learning_rate)
     label = lambda group: "train" if group in spec.tune else "freeze"  # noqa: E731
@@ -360,9 +356,6 @@ def _optimizer(spec: TuneSpec):
 
 def setup(spec: TuneSpec):
     """``(scenario, method, config)`` of the spec, in its dtype."""
-    import jax.numpy as jnp
-
-    from wbjax import rollout, scenarios, sensors
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
@@ -405,12 +398,8 @@ def held_out(
     95% interval (normal approximation over the successful runs), the objective's mean with its
     95% interval and its terms, and ``metrics.summarize``'s other figures.
     """
-    import jax
-    import pandas as pd
 
-    from wbjax import metrics, rollout
-
-    controller = rollout.DEFAULT_CONTROLLER if controller is None else controller
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS if controller is None else controller
     fn = run_figures(config)
     chunk = min(spec.chunk_size, spec.held_out)
     terms, runs = [], []
@@ -442,7 +431,6 @@ def held_out(
 
 def _paired(after: dict, before: dict) -> dict:
     """After minus before on the same held-out runs: mean differences with 95% intervals."""
-    from wbjax.metrics import Z95
 
     out = {}
     for name in ("objective", "min_distance"):
@@ -469,9 +457,38 @@ def _held_line(name: str, s: dict) -> str:
 
 
 def _write_json(path: Path, record: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    tmp.replace(path)  # atomic: a crash never leaves a half-written tune.json
+    outputs.atomic_write_json(path, record)  # a crash never leaves a half-written tune.json
+
+
+CHECKPOINT = "tune_state.npz"
+"""The resume state of an unfinished tuning in its ``out``: the record so far, the raw knobs, the
+optimiser state and the held-out per-run figures (deleted when the tuning completes)."""
+
+
+def _spec_record(spec: TuneSpec) -> dict:
+    """The JSON form of ``spec`` in ``tune.json`` (tuples as lists: what reading it gives)."""
+    return json.loads(
+        json.dumps(
+            {
+                **dataclasses.asdict(spec),
+                "detect_range": str(spec.detect_range),
+                "sensing": spec.sensing.to_json(),
+            }
+        )
+    )
+
+
+def check_out(
+    spec: TuneSpec, out: str | Path, *, resume: bool = False, force: bool = False
+) -> dict | None:
+    """Whether :func:`tune` may write into ``out``: empty or missing, this tuning with
+    ``resume``, or anything with ``force``; returns the manifest to resume, or None.
+
+    Raises:
+        ConfigError: ``out`` holds another tuning (or this one, without ``resume``/``force``).
+    """
+    return outputs.claim(out, "tune.json", _spec_record(spec), resume=resume, force=force,
+                         what="tuning", config_key="spec")  # fmt: skip
 
 
 def tune(
@@ -481,54 +498,114 @@ def tune(
     loss: LossWeights = DEFAULT_LOSS,
     log: Callable[[str], None] = print,
     argv: Sequence[str] | None = None,
+    resume: bool = False,
+    force: bool = False,
 ) -> dict:
     """Tunes the spec's groups by ``spec.steps`` optimiser steps; writes ``out/tune.json``
-    (rewritten after every step and evaluation) and ``out/tune.png``; returns the record.
+    (first, then rewritten atomically after every step and evaluation, ``complete`` at the end)
+    and ``out/tune.png``; returns the record.
+
+    ``out`` must be empty or missing, or hold this tuning with ``resume`` (it continues from
+    the last finished step or evaluation, :data:`CHECKPOINT`: the same record bit for bit as an
+    uninterrupted tuning, timings aside), or anything with ``force`` (its old contents are
+    swapped out in one step when the tuning starts).
 
     Order: held-out evaluation of the initial knobs and of the paper's (0.4, 0.4, 0.2, eps 0.05,
     gains 1), the training steps, the held-out evaluation of the final knobs.
+
+    Raises:
+        ConfigError: ``out`` holds another tuning, or this one without ``resume`` or ``force``.
     """
-    import jax
-    import optax
+    old = check_out(spec, out, resume=resume, force=force)
+    with x64_scope(True if spec.dtype == "float64" else None):
+        return _tune(spec, Path(out), loss=loss, log=log, argv=argv, force=force, old=old)
 
-    from wbjax import rollout
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+def _save_checkpoint(out: Path, record: dict, raw: Raw, state, per_run: dict) -> None:
+    arrays = {"record": np.array(json.dumps(record))}
+    for name, tree in (("raw", raw), ("state", state)):
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+            arrays[f"{name}{i}"] = np.asarray(leaf)
+    for name, figures in per_run.items():
+        for key, values in figures.items():
+            arrays[f"per_run/{name}/{key}"] = np.asarray(values)
+
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as f:
+            np.savez(f, **arrays)
+
+    outputs.atomic_write(out / CHECKPOINT, write)
+
+
+def _load_checkpoint(out: Path, raw: Raw, state):
+    """(record, raw, state, per_run) of :data:`CHECKPOINT`, the pytrees in the shapes given."""
+    with np.load(out / CHECKPOINT) as data:
+        files = {k: data[k] for k in data.files}
+    record = json.loads(str(files["record"]))
+
+    def tree(name, like):
+        leaves, treedef = jax.tree_util.tree_flatten(like)
+        loaded = [jnp.asarray(files[f"{name}{i}"], dtype=jnp.asarray(leaf).dtype)
+                  for i, leaf in enumerate(leaves)]  # fmt: skip
+        return jax.tree_util.tree_unflatten(treedef, loaded)
+
+    per_run: dict = {}
+    for key, values in files.items():
+        if key.startswith("per_run/"):
+            _, name, field = key.split("/")
+            per_run.setdefault(name, {})[field] = values
+    return record, tree("raw", raw), tree("state", state), per_run
+
+
+def _tune(spec, out, *, loss, log, argv, force, old) -> dict:
     path = out / "tune.json"
     scenario, method, config = setup(spec)
     dtype = scenario.obstacle.dtype
-    controller = rollout.DEFAULT_CONTROLLER
+    controller = rollout.DEFAULT_CONTROLLER_PARAMS
     raw = to_raw(spec.initial, dtype)
     paper = to_raw(
-        Knobs(np.asarray(rollout.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
+        Knobs(np.asarray(methods.PAPER_WEIGHTS), PAPER_EPS, np.asarray(PAPER_GAINS)), dtype
     )
+    step_fn = objective_and_grad(config)
+    opt = _optimizer(spec)
+    state = opt.init(raw)
     t_start = time.perf_counter()
-    record = {
-        "command": list(argv) if argv is not None else None,
-        "spec": {
-            **dataclasses.asdict(spec),
-            "detect_range": str(spec.detect_range),
-            "sensing": spec.sensing.to_json(),
-        },
-        "loss_weights": loss._asdict(),
-        "initial": knobs_record(from_raw(raw)),
-        "final": None,
-        "objective": [],
-        "history": [],
-        "held_out": {"runs": spec.held_out, "run_indices": [0, spec.held_out]},
-        "training_runs": f"{TRAIN_OFFSET} + step * {spec.runs_per_step} + r",
-        "complete": False,
-        "versions": {"jax": jax.__version__, "optax": optax.__version__},
-    }
+    per_run: dict = {}
+    if old is not None and old.get("complete"):
+        log(f"resume: {out} holds this tuning, complete")
+        if not (out / "tune.png").exists():
+            plot_tuning(old, out / "tune.png")
+        return old
+    if old is not None and (out / CHECKPOINT).exists():
+        record, raw, state, per_run = _load_checkpoint(out, raw, state)
+        t_start -= record.get("seconds", 0.0)
+        log(f"resume: {len(record['history'])} of {spec.steps} steps already done in {out}")
+    else:
+        record = {
+            "command": list(argv) if argv is not None else None,
+            "spec": _spec_record(spec),
+            "loss_weights": loss._asdict(),
+            "initial": knobs_record(from_raw(raw)),
+            "final": None,
+            "objective": [],
+            "history": [],
+            "held_out": {"runs": spec.held_out, "run_indices": [0, spec.held_out]},
+            "training_runs": f"{TRAIN_OFFSET} + step * {spec.runs_per_step} + r",
+            "complete": False,
+            "versions": {"jax": jax.__version__, "optax": optax.__version__},
+            "seconds": 0.0,
+        }
+        outputs.start(out, "tune.json", record, force=force)
 
     def save():
         record["seconds"] = time.perf_counter() - t_start
+        _save_checkpoint(out, record, raw, state, per_run)  # first: the resume state
         _write_json(path, record)
+        outputs.kill_point("tune-save")
 
-    save()
-    per_run = {}
     for name, r in (("before", raw), ("paper", paper)):
+        if name in per_run:
+            continue
         t0 = time.perf_counter()
         log(f"held-out {name}: {spec.held_out} runs ({_knobs_line(from_raw(r))}) ...")
         record["held_out"][name], per_run[name] = held_out(
@@ -539,11 +616,8 @@ def tune(
         save()
     eval_seconds = record["held_out"]["paper"]["seconds"]  # compiled by then
 
-    step_fn = objective_and_grad(config)
-    opt = _optimizer(spec)
-    state = opt.init(raw)
     R = spec.runs_per_step
-    for s in range(spec.steps):
+    for s in range(len(record["history"]), spec.steps):
         t0 = time.perf_counter()
         keys = rollout.run_keys(spec.seed, R, TRAIN_OFFSET + s * R)
         J, terms, m, grad = jax.device_get(step_fn(raw, scenario, method, keys, controller, loss))
@@ -587,9 +661,11 @@ def tune(
     log(_held_line("after", record["held_out"]["after"]))
     record["held_out"]["after_minus_before"] = _paired(per_run["after"], per_run["before"])
     record["held_out"]["after_minus_paper"] = _paired(per_run["after"], per_run["paper"])
+    plot_tuning(record, out / "tune.png")
     record["complete"] = True
-    save()
-    plot(record, out / "tune.png")
+    record["seconds"] = time.perf_counter() - t_start
+    _write_json(path, record)
+    (out / CHECKPOINT).unlink(missing_ok=True)
     return record
 
 
@@ -598,311 +674,19 @@ def _duration(seconds: float) -> str:
     return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
 
 
-def plot(record: dict, path: Path) -> None:
-    """``path``: the training objective, the weights, and eps and the gains against the step,
-    with the held-out objectives (mean and 95% interval) before (step 0) and after (step S)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    hist = record["history"]
-    steps = np.arange(len(hist))
-    S = len(hist)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    ax = axes[0]
-    ax.plot(steps, record["objective"], color="tab:blue", lw=1.2, label="training batch")
-    held = record["held_out"]
-    paper = held.get("paper")
-    if paper:
-        ax.axhline(
-            paper["objective"],
-            color="0.4",
-            ls="--",
-            lw=1.0,
-            label=f"held-out, paper's weights ({paper['runs']} runs)",
-        )
-        ax.axhspan(paper["objective_ci_low"], paper["objective_ci_high"], color="0.4", alpha=0.15)
-    for name, x, color in (("before", 0, "tab:red"), ("after", S, "tab:green")):
-        h = held.get(name)
-        if h:
-            err = [
-                [h["objective"] - h["objective_ci_low"]],
-                [h["objective_ci_high"] - h["objective"]],
-            ]
-            ax.errorbar(
-                [x],
-                [h["objective"]],
-                yerr=err,
-                fmt="o",
-                color=color,
-                capsize=3,
-                label=f"held-out {name} ({h['runs']} runs, 95% CI)",
-            )
-    ax.set_xlabel("step")
-    ax.set_ylabel("objective J")
-    ax.set_title("objective")
-    ax.legend(fontsize=8)
-    ax = axes[1]
-    knobs = [h["knobs"] for h in hist] + ([record["final"]] if record["final"] else [])
-    xs = np.arange(len(knobs))
-    for s in ("lidar", "camera", "v2x"):
-        ax.plot(xs, [k["weights"][s] for k in knobs], label=s)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("step")
-    ax.set_title("sensor weights")
-    ax.legend(fontsize=8)
-    ax = axes[2]
-    ax.plot(xs, [k["eps"] for k in knobs], color="tab:purple", label="eps")
-    ax.set_ylabel("eps", color="tab:purple")
-    ax.set_xlabel("step")
-    ax2 = ax.twinx()
-    for g, ls in (("alpha1", "-"), ("alpha2", "--")):
-        ax2.plot(xs, [k["gains"][g] for k in knobs], color="tab:brown", ls=ls, label=g)
-    ax2.set_ylabel("class-K gains (1/s)", color="tab:brown")
-    lines = ax.get_lines() + ax2.get_lines()
-    ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8)
-    ax.set_title("risk level and barrier gains")
-    spec = record["spec"]
-    tuned = ",".join(spec["tune"])
-    fig.suptitle(f"wbjax tune: scenario {spec['scenario']}, {spec['method']}, tuning {tuned}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+# ----------------------------------------------------------------------------- the command
 
 
-# ----------------------------------------------------------------------------- command line
-
-HELP = "tune the sensor weights (and eps, the barrier gains) by gradient descent through the loop"
-
-DESCRIPTION = (
-    "Gradient-based tuning through the differentiable closed loop. Minimises a smooth surrogate "
-    "objective (soft penalties on true distances below the 2.8 m clearance and below the 5.8 m "
-    "barrier margin, plus lateral and speed tracking and input terms, so that braking to a stop "
-    "is not optimal) over the sensor weights (softmax on the simplex) and optionally eps "
-    "(sigmoid into (0.01, 0.5)) and the class-K gains (softplus), with optax (Adam by default). "
-    "Each step draws R fresh training runs shared by the value and the forward-mode gradient "
-    "(common random numbers); held-out runs 0..H-1 of the seed, disjoint from every training "
-    "run, are evaluated before, after, and with the paper's hand-set weights. Writes "
-    "DIR/tune.json (keys initial, final, objective (one value per step), history, held_out "
-    "with before, after and paper, each with success_rate, sr_ci_low, sr_ci_high, mdp_m; "
-    "rewritten after every step) and DIR/tune.png, and prints progress as it runs."
-)
-
-
-def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
-    import argparse
-
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        values = ()
-    if len(values) != n or not all(0 < v < math.inf for v in values):
-        raise argparse.ArgumentTypeError(
-            f"expected {n} comma-separated positive numbers ({what}), got {text!r}"
-        )
-    return values
-
-
-def init_weights(text: str) -> tuple[float, float, float]:
-    """Three comma-separated positive numbers (lidar,camera,v2x), normalised to sum 1."""
-    w = _floats(text, 3, "lidar,camera,v2x")
-    return tuple(x / sum(w) for x in w)
-
-
-def gain_pair(text: str) -> tuple[float, float]:
-    """Two comma-separated positive numbers (alpha1,alpha2)."""
-    return _floats(text, 2, "alpha1,alpha2")
-
-
-def group_list(text: str) -> tuple[str, ...]:
-    """Comma-separated groups out of weights,eps,gains, each at most once."""
-    import argparse
-
-    values = tuple(p.strip() for p in text.split(","))
-    bad = [v for v in values if v not in GROUPS]
-    if bad or len(set(values)) != len(values):
-        raise argparse.ArgumentTypeError(
-            f"--tune takes some of {','.join(GROUPS)} once each, got {text!r}"
-            + (f" (unknown: {', '.join(bad)})" if bad else "")
-        )
-    return values
-
-
-def risk_level(text: str) -> float:
-    """A number inside EPS_RANGE."""
-    import argparse
-
-    lo, hi = EPS_RANGE
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number in ({lo}, {hi}), got {text!r}"
-        ) from None
-    if not lo < value < hi:
-        raise argparse.ArgumentTypeError(f"must lie in ({lo}, {hi}), got {text!r}")
-    return value
-
-
-def add_arguments(p) -> None:
-    """The flags of ``wbjax tune`` (help texts end with their defaults)."""
-    from wbjax.cli import out_dir, positive_float, positive_int
-
-    d = TuneSpec()
-    p.add_argument(
-        "--scenario",
-        type=int,
-        choices=(1, 2, 3),
-        default=d.scenario,
-        metavar="K",
-        help="the paper's scenario 1, 2 or 3; default: %(default)s",
-    )
-    p.add_argument(
-        "--method",
-        choices=TUNE_METHODS,
-        default=d.method,
-        help="the filter whose knobs are tuned; default: %(default)s",
-    )
-    p.add_argument(
-        "--init",
-        type=init_weights,
-        default=d.init,
-        metavar="L,C,V",
-        help="starting sensor weights (lidar, camera, v2x), positive, normalised to "
-        "sum 1; default: 0.4,0.4,0.2 (the paper's)",
-    )
-    p.add_argument(
-        "--eps",
-        type=risk_level,
-        default=d.eps,
-        metavar="E",
-        help=f"starting CVaR risk level in {EPS_RANGE}; default: %(default)s",
-    )
-    p.add_argument(
-        "--gains",
-        type=gain_pair,
-        default=d.gains,
-        metavar="A1,A2",
-        help="starting class-K gains alpha1,alpha2 (1/s); default: 1,1",
-    )
-    p.add_argument(
-        "--tune",
-        type=group_list,
-        default=d.tune,
-        metavar="G,..",
-        help="what moves: some of weights,eps,gains; default: weights",
-    )
-    p.add_argument(
-        "--steps",
-        type=positive_int,
-        default=d.steps,
-        metavar="S",
-        help="optimiser steps (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--runs-per-step",
-        type=positive_int,
-        default=d.runs_per_step,
-        metavar="R",
-        help="fresh training runs per step (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--held-out",
-        type=positive_int,
-        default=d.held_out,
-        metavar="H",
-        help="held-out runs 0..H-1 for before/after/paper (>= 1); default: %(default)s",
-    )
-    p.add_argument(
-        "--lr",
-        type=positive_float,
-        default=d.learning_rate,
-        metavar="LR",
-        help="learning rate in the raw coordinates; default: %(default)s",
-    )
-    p.add_argument(
-        "--optimizer",
-        choices=OPTIMIZERS,
-        default=d.optimizer,
-        help="optax optimiser; default: %(default)s",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=d.seed,
-        help="key seed of training and held-out runs; default: %(default)s",
-    )
-    p.add_argument(
-        "--horizon",
-        type=positive_int,
-        default=d.n_steps,
-        metavar="T",
-        help="control steps per run (0.05 s each); default: %(default)s",
-    )
-    p.add_argument(
-        "--detect-range",
-        type=positive_float,
-        default=d.detect_range,
-        metavar="M",
-        help="late detection: the obstacle is seen only within M metres; "
-        "default: inf (the paper's setting)",
-    )
-    p.add_argument(
-        "--dtype",
-        choices=("float32", "float64"),
-        default=d.dtype,
-        help="floating-point type (float64 turns on JAX's x64 mode); default: %(default)s",
-    )
-    p.add_argument(
-        "--chunk-size",
-        type=positive_int,
-        default=d.chunk_size,
-        metavar="B",
-        help="held-out runs per compiled call; default: %(default)s",
-    )
-    p.add_argument("--out", type=out_dir, default=Path("out/tune"), metavar="DIR",
-                   help="output directory, created if missing; default: %(default)s")  # fmt: skip
-    from wbjax.cli import add_sensing_arguments
-
-    add_sensing_arguments(p)
-
-
-def run(args) -> int:
-    """``wbjax tune``: builds the :class:`TuneSpec`, runs :func:`tune`, prints where it wrote."""
-    import jax
-
-    from wbjax.cli import sensing_line, sensing_spec
-    from wbjax.rt.sensors import SensingError
-
-    try:
-        sensing = sensing_spec(args, n_steps=args.horizon)
-    except SensingError as e:
-        print(f"wbjax tune: error: --latencies: {e}", file=sys.stderr)
-        return 2
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    spec = TuneSpec(
-        scenario=args.scenario,
-        method=args.method,
-        init=args.init,
-        eps=args.eps,
-        gains=args.gains,
-        tune=args.tune,
-        steps=args.steps,
-        runs_per_step=args.runs_per_step,
-        held_out=args.held_out,
-        learning_rate=args.lr,
-        optimizer=args.optimizer,
-        seed=args.seed,
-        n_steps=args.horizon,
-        detect_range=args.detect_range,
-        dtype=args.dtype,
-        chunk_size=args.chunk_size,
-        sensing=sensing,
-    )
-    print(f"tune: {sensing_line(sensing)}")
+def run_and_report(
+    spec: TuneSpec,
+    out: str | Path,
+    *,
+    argv: Sequence[str] | None = None,
+    resume: bool = False,
+    force: bool = False,
+) -> dict:
+    """``wbjax tune``: :func:`tune` with its progress printed, then where it wrote."""
+    out = Path(out)
     print(
         f"tune: scenario {spec.scenario}, {spec.method}, tuning {','.join(spec.tune)}; "
         f"{spec.steps} steps x {spec.runs_per_step} runs, {spec.held_out} held-out runs, "
@@ -910,7 +694,9 @@ def run(args) -> int:
         "and its gradient first (a few minutes on 2 cores)",
         flush=True,
     )
-    tune(spec, args.out, log=lambda line: print(line, flush=True), argv=sys.argv)
-    print(f"wrote {args.out / 'tune.json'}")
-    print(f"wrote {args.out / 'tune.png'}")
-    return 0
+    record = tune(
+        spec, out, log=lambda line: print(line, flush=True), argv=argv, resume=resume, force=force
+    )
+    print(f"wrote {out / 'tune.json'}")
+    print(f"wrote {out / 'tune.png'}")
+    return record

@@ -47,18 +47,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wbjax.mpc import MPCWeights, Reference
-from wbjax.reference.cvar_qp import solve_ipopt
-from wbjax.reference.mpc import solve_mpc_ipopt
-from wbjax.rollout import (
+from wbjax.methods import (
     COMPENSATED_METHODS,
-    DEFAULT_CONTROLLER,
-    DEFAULT_ROLLOUT,
     FILTERS,
     FUSIONS,
     METHODS,
     PAPER_WEIGHTS,
-    Controller,
+    REFERENCE_FILTERS,
+    REFERENCE_METHODS,
+)
+from wbjax.mpc import Reference
+from wbjax.reference.cvar_qp import solve_ipopt
+from wbjax.reference.mpc import solve_mpc_ipopt
+from wbjax.rollout import (
+    DEFAULT_CONTROLLER_PARAMS,
+    DEFAULT_ROLLOUT,
+    ControllerParams,
     Method,
     RolloutConfig,
     RunMetrics,
@@ -69,6 +73,7 @@ from wbjax.rollout import (
 from wbjax.rt import fusion as rt_fusion
 from wbjax.rt.cbf import BarrierParams, barrier_row, barrier_rows
 from wbjax.rt.dynamics import BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.rt.mpc import MPCWeights
 from wbjax.rt.sensors import SensorDraws, SensorWorld, max_index
 from wbjax.rt.tracker import compensate, track_prior, track_update
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario
@@ -186,12 +191,6 @@ def _cross_track(state: VehicleState, reference: Reference, j: int) -> float:
     return float(-np.sin(pr) * (state.x - xr) + np.cos(pr) * (state.y - yr))
 
 
-REFERENCE_FILTERS = ("none", "point", "cvar")
-"""The filters the reference stack has NLPs for (not ``gauss``: ``wbjax.gauss_cbf`` has its own
-IPOPT check in the tests)."""
-
-REFERENCE_METHODS = tuple(m for m, (_, f) in METHODS.items() if f in REFERENCE_FILTERS)
-
 
 def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float, bool]:
     """(fusion, filter, weights, eps, compensate) of a ``rollout.Method`` or a method name.
@@ -225,7 +224,7 @@ def simulate_reference(
     method: Method | str,
     key: jax.Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
-    controller: Controller = DEFAULT_CONTROLLER,
+    controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
     *,
     noise: StepNoise | None = None,
     draws: SensorDraws | None = None,
@@ -241,7 +240,7 @@ def simulate_reference(
         config: ``rollout.RolloutConfig`` (timing, MPC horizon, samples, vehicle); its
             ``mpc_warm_iterations``, ``qp`` and ``fusion_iters`` are JAX-solver settings and unused
             here (the reference solves to convergence).
-        controller: ``rollout.Controller`` (MPC weights, tracker settings).
+        controller: ``rollout.ControllerParams`` (MPC weights, tracker settings).
         noise: the run's stacked ``StepNoise`` (numpy); default :func:`run_noise` of ``key``.
         draws: the sensor draws by index when readings use indices beyond the last step (rates
             above the control rate); default: ``noise``'s, else :func:`sensor_draws` of ``key``

@@ -162,6 +162,19 @@ class SensingSpec:
             relative_frame=d["relative_frame"],
         )
 
+    def describe(self) -> str:
+        """One line describing the processes, for the commands' headers and logs."""
+        if self.is_default:
+            return "sensing iid (the paper's model)"
+        j = self.to_json()
+        rates = ",".join(f"{k}={v}" for k, v in j["rates"].items())
+        lats = ",".join(f"{k}={v:g}" for k, v in j["latencies"].items())
+        frame = "relative" if self.relative_frame else "absolute"
+        return (
+            f"sensing: gps_tau {j['gps_tau']} s, rates {rates} Hz, latencies {lats} s, "
+            f"{frame} frame"
+        )
+
     def replace(self, **changes) -> SensingSpec:
         """A copy with ``changes`` (validated)."""
         return dataclasses.replace(self, **changes)
