@@ -59,9 +59,13 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     import jax
 
     import wbjax
-    from wbjax import methods, rollout, scenarios, study
+    from wbjax import rollout, scenarios, study
 
-    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in methods.PAPER_METHODS]
+    try:  # wbjax.methods since issue 19; an older REV names them in rollout
+        from wbjax.methods import PAPER_METHODS
+    except ImportError:
+        PAPER_METHODS = rollout.PAPER_METHODS
+    cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in PAPER_METHODS]
     chunk = min(chunk_size, runs)
     chunk_times: list[float] = []
     last = [time.perf_counter()]
