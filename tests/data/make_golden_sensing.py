@@ -57,20 +57,28 @@ BASE_METHODS = (
 )
 
 
+def _default_controller():
+    """The rollout's default controller settings (renamed ``DEFAULT_CONTROLLER_PARAMS`` in
+    issue 19; the golden outputs were made with the old name at 4a784e6)."""
+    params = getattr(rollout, "DEFAULT_CONTROLLER_PARAMS", None)
+    return params if params is not None else rollout.DEFAULT_CONTROLLER
+
+
 def cells():
     """(name, scenario, method name, controller) of every golden cell."""
+    default = _default_controller()
     out = []
     for k in scenarios.PAPER_SCENARIOS:
         for m in BASE_METHODS:
-            out.append((f"s{k}/{m}", scenarios.paper_scenario(k), m, rollout.DEFAULT_CONTROLLER))
+            out.append((f"s{k}/{m}", scenarios.paper_scenario(k), m, default))
     suite = sensors.make_suite(
         sigma_gps=0.5, lidar=(0.0, 0.1), camera=(0.0, 0.2), v2x=(0.0, 1.0),
         dropout=jnp.asarray([0.0, 0.0, 0.5]), dtype=jnp.float32,
     )  # fmt: skip
     late = scenarios.paper_scenario(2, detect_range=12.0, suite=suite)
-    naive = rollout.DEFAULT_CONTROLLER._replace(nominal_fallback=True)
+    naive = default._replace(nominal_fallback=True)
     for m in ("CBF", "WB-CVaR-CBF", "WB-CVaR-CBF-adaptive", "WB-Gauss-CBF"):
-        out.append((f"late_dropout/{m}", late, m, rollout.DEFAULT_CONTROLLER))
+        out.append((f"late_dropout/{m}", late, m, default))
         out.append((f"late_dropout_naive/{m}", late, m, naive))
     return out
 
