@@ -31,9 +31,8 @@ def _defaults(name: str) -> argparse.Namespace:
 
 def test_tune_flags_default_to_the_tune_spec():
     from wbjax import tune
-    from wbjax.cli import tune as tune_cli
-
     from wbjax.cli import sensing as sensing_flags
+    from wbjax.cli import tune as tune_cli
 
     spec = dataclasses.asdict(tune.TuneSpec())
     spec.pop("sensing")  # the sensing flags' group: their spec is the default one
