@@ -4,7 +4,7 @@ Reads whichever of these exist (the commands that write them are in the README) 
 markdown table per source, so that no figure in the README is typed by hand; ``--copy DIR``
 also copies the small result files and figures there (``docs/figures``)::
 
-    out/reproduce10k_iid/summary.csv, out/reproduce10k_realistic/summary.csv
+    out/reproduce10k_iid/summary.csv, out/reproduce10k_realistic{,_lc}/summary.csv
     out/sweep/latency_tau/results.parquet (+ sr_mdp_vs_latency_v2x.png)
     out/figures/risk_calibration.csv (+ .png)
     out/crossval_realistic/*/crossval.json
@@ -158,11 +158,17 @@ def main(argv: list[str] | None = None) -> int:
     o = args.out_dir
     found = []
     sums = {}
-    for name in ("iid", "realistic"):
-        f = o / f"reproduce10k_{name}" / "summary.csv"
-        if f.is_file():
-            sums[name] = pd.read_csv(f)
-            found.append((f, f"reproduce10k_{name}_summary.csv"))
+    for name, dirs in (("iid", ["iid"]), ("realistic", ["realistic", "realistic_lc"])):
+        for d in dirs:  # the realistic study ran in two parts (README)
+            f = o / f"reproduce10k_{d}" / "summary.csv"
+            if f.is_file():
+                frame = pd.read_csv(f)
+                manifest = f.with_name("study.json")
+                done = manifest.is_file() and json.loads(manifest.read_text()).get("complete")
+                if not done:
+                    print(f"note: {f.parent} is not complete ({len(frame)} cells so far)")
+                sums[name] = pd.concat([sums[name], frame]) if name in sums else frame
+                found.append((f, f"reproduce10k_{d}_summary.csv"))
     if sums:
         print("### studies\n")
         print(study_table(sums.get("iid"), sums.get("realistic")), "\n")
