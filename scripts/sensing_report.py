@@ -163,9 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             f = o / f"reproduce10k_{d}" / "summary.csv"
             if f.is_file():
                 frame = pd.read_csv(f)
-                manifest = f.with_name("study.json")
-                done = manifest.is_file() and json.loads(manifest.read_text()).get("complete")
-                if not done:
+                if not (f.parent / "runs.parquet").is_file():  # written once all cells are in
                     print(f"note: {f.parent} is not complete ({len(frame)} cells so far)")
                 sums[name] = pd.concat([sums[name], frame]) if name in sums else frame
                 found.append((f, f"reproduce10k_{d}_summary.csv"))
