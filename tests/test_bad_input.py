@@ -96,6 +96,21 @@ CASES = [
     ("sil runs 0", ["sil", "--scenario", "2", "--runs", "0", "--out", OUT], ["--runs", ">= 1"]),
     ("vehicle duration 0", ["vehicle", "--config", "{FILE}", "--duration", "0"],
      ["--duration", "> 0"]),
+    # the ROS 2 and CommonRoad commands (issues 18, 16): the same flag types
+    ("bag run out under /proc", ["bag", "run", "{FILE}", "--topics", "{FILE}", "--out",
+     "/proc/wbjax.mcap"], ["--out", "/proc"]),
+    ("bag run log under a file", ["bag", "run", "{FILE}", "--topics", "{FILE}", "--out",
+     "{TMP}/o.mcap", "--log", "{FILE}/v.jsonl"], ["--log", "which is a file"]),
+    ("bag export negative start", ["bag", "export", "{FILE}", "--out", OUT, "--start-ns", "-1"],
+     ["--start-ns", ">= 0"]),
+    ("ros2-node duration 0", ["ros2-node", "--config", "{FILE}", "--duration", "0"],
+     ["--duration", "> 0"]),
+    ("ros2-node log under /proc", ["ros2-node", "--config", "{FILE}", "--log", "/proc/n.jsonl"],
+     ["--log", "/proc"]),
+    ("scenario import out under a file", ["scenario", "import", "{FILE}", "--out",
+     "{FILE}/s.toml"], ["--out", "which is a file"]),
+    ("scenario import ego-speed inf", ["scenario", "import", "{FILE}", "--out", "{TMP}/s.toml",
+     "--ego-speed", "inf"], ["--ego-speed", "finite"]),
     # the Dask scheduler
     ("empty scheduler address", ["sweep", "{SWEEP}", "--scheduler", "", "--out", OUT],
      ["--scheduler", "empty"]),
@@ -168,5 +183,6 @@ def test_the_cases_run_before_jax_is_imported(files, tmp_path):
 
 def test_table_covers_the_commands():
     commands = {c[1][0] for c in CASES}
-    assert {"reproduce", "demo", "tune", "sweep", "crossval", "sil", "vehicle"} <= commands
+    assert {"reproduce", "demo", "tune", "sweep", "crossval", "sil", "vehicle", "replay", "bag",
+            "ros2-node", "scenario"} <= commands  # fmt: skip
     assert json.dumps(CASES)  # (plain data)

@@ -12,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 
+from wbjax.cli import flags
+
 NAME = "bag"
 HELP = "run the vehicle controller over a rosbag2 (MCAP or sqlite3), or export a log as one"
 DESCRIPTION = (
@@ -71,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     r.add_argument(
         "--out",
-        type=Path,
+        type=flags.out_file,
         required=True,
         metavar="OUT.mcap",
         help="the output MCAP file (required: no default)",
@@ -86,7 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     r.add_argument(
         "--log",
-        type=Path,
+        type=flags.out_file,
         default=None,
         metavar="PATH",
         help="also a JSON Lines log of every tick, `wbjax replay`-able (default: none)",
@@ -107,7 +109,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     e.add_argument(
         "--out",
-        type=Path,
+        type=flags.out_dir,
         required=True,
         metavar="DIR",
         help="the rosbag2 directory to create (required: no default; must not exist)",
@@ -134,14 +136,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     e.add_argument(
         "--start-ns",
-        type=int,
+        type=flags.nonnegative_int,
         default=0,
         metavar="NS",
         help="stamp of the log's time 0, ns (default: 0)",
     )
     e.add_argument(
         "--topics-out",
-        type=Path,
+        type=flags.out_file,
         default=None,
         metavar="TOML",
         help="write the topic mapping of the bag here (default: DIR.topics.toml)",

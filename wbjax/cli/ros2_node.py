@@ -12,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 
+from wbjax.cli import flags
+
 NAME = "ros2-node"
 HELP = "the vehicle controller as a ROS 2 node over Cyclone DDS (no rclpy)"
 DESCRIPTION = (
@@ -39,21 +41,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--duration",
-        type=float,
+        type=flags.positive_float,
         default=None,
         metavar="S",
         help="stop after S seconds (default: [node] duration_s, else SIGINT / SIGTERM)",
     )
     parser.add_argument(
         "--log",
-        type=Path,
+        type=flags.out_file,
         default=None,
         metavar="PATH",
         help="JSON Lines log of every tick, `wbjax replay`-able (default: [node] log)",
     )
     parser.add_argument(
         "--mcap",
-        type=Path,
+        type=flags.out_file,
         default=None,
         metavar="PATH",
         help="every tick as ROS 2 MCAP (default: [node] mcap)",
