@@ -31,6 +31,10 @@ def _files(tmp: Path) -> dict[str, Path]:
     f["LATIN1_SWEEP"].write_bytes((SWEEP + "# caf\xe9\n").encode("latin-1"))
     f["SWEEP"] = tmp / "sweep.toml"
     f["SWEEP"].write_text(SWEEP)
+    f["TINY_EPS_SWEEP"] = tmp / "tiny_eps.toml"  # eps = 0 in float32: a 100% of infeasible steps
+    f["TINY_EPS_SWEEP"].write_text(SWEEP + "[grid]\neps = [0.05, 1e-300]\n")
+    f["HUGE_BIAS_SWEEP"] = tmp / "huge_bias.toml"  # inf in float32
+    f["HUGE_BIAS_SWEEP"].write_text(SWEEP + "[grid]\nmu_v2x = [1e300]\n")
     f["LATIN1_VEHICLE"] = tmp / "latin1_vehicle.toml"
     f["LATIN1_VEHICLE"].write_bytes((VEHICLE + "# caf\xe9\n").encode("latin-1"))
     f["NODEV_VEHICLE"] = tmp / "nodev.toml"
@@ -114,6 +118,11 @@ CASES = [
     # the Dask scheduler
     ("empty scheduler address", ["sweep", "{SWEEP}", "--scheduler", "", "--out", OUT],
      ["--scheduler", "empty"]),
+    # sweep grid values the float32 closed loop cannot hold (they reported SR 100%)
+    ("sweep eps 1e-300", ["sweep", "{TINY_EPS_SWEEP}", "--out", OUT],
+     ["tiny_eps.toml", "[grid] eps", "underflows float32"]),
+    ("sweep mu_v2x 1e300", ["sweep", "{HUGE_BIAS_SWEEP}", "--out", OUT],
+     ["huge_bias.toml", "[grid] mu_v2x", "overflows float32"]),
     # config files that are not UTF-8
     ("sweep TOML not UTF-8", ["sweep", "{LATIN1_SWEEP}", "--out", OUT],
      ["latin1.toml", "not UTF-8"]),

@@ -2,7 +2,7 @@
 # Small runs of every sub-command whose outputs must stay bit-identical across refactors (issue 19).
 # Usage: bash tests/data/golden/make.sh OUT_DIR [PYTHON]   (PYTHON default .venv/bin/python)
 # The stored outputs beside this script were made from main's code at the commit in COMMIT.
-# tests/test_golden.py re-runs the cheap ones and compares; scripts/compare_golden.py compares all.
+# tests/test_golden.py re-runs the cheap ones and compares; tests/data/golden/compare.py compares all.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 OUT=$1
