@@ -256,12 +256,31 @@ def test_cli_sigusr1_requests_engagement(cfg, tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(VehicleLoop, "request_engage", lambda self, a=None: calls.append(a))
     conf = tmp_path / "vehicle.toml"  # (the fixture's file, pacmod3_example on a fresh channel)
-    timer = threading.Timer(0.15, os.kill, (os.getpid(), signal.SIGUSR1))
-    timer.start()
+
+    # The signal goes only once the command has installed its handler: a fixed timer could fire
+    # before that on a loaded machine, and SIGUSR1's default action ends this whole pytest run.
+    # Until then (and after the command restores it) a no-op placeholder catches a stray one.
+    def placeholder(*_):
+        return None
+
+    original = signal.signal(signal.SIGUSR1, placeholder)
+    stop = threading.Event()
+
+    def send_once_installed():
+        while not stop.is_set():
+            if signal.getsignal(signal.SIGUSR1) is not placeholder:
+                os.kill(os.getpid(), signal.SIGUSR1)
+                return
+            stop.wait(0.002)
+
+    sender = threading.Thread(target=send_once_installed, daemon=True)
+    sender.start()
     try:
         assert cli_main(["vehicle", "--config", str(conf), "--duration", "0.4"]) == 0
     finally:
-        timer.cancel()
+        stop.set()
+        sender.join(5)
+        signal.signal(signal.SIGUSR1, original)
     assert calls == [None]
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["engage"] == dict.fromkeys(("accel", "brake", "steering"), "engaged")
