@@ -28,7 +28,14 @@ def scen2():
 
 
 @pytest.fixture(scope="module")
-def runs(scen2):
+def compiled_before():
+    """Compilations of CFG's batch simulator before this module's runs: another module (test_sil's
+    reference run) may have compiled the same config for other shapes earlier in the session."""
+    return rollout.n_compiled(CFG)
+
+
+@pytest.fixture(scope="module")
+def runs(scen2, compiled_before):
     keys = rollout.run_keys(0, N)
     return keys, {name: _run(scen2, name, keys) for name in methods.METHODS}
 
@@ -75,12 +82,15 @@ def test_all_methods_see_identical_noise(runs):
             np.testing.assert_allclose(tr.readings[r], np.asarray(obs), atol=1e-5, err_msg=name)
 
 
-def test_one_compilation_for_every_method_and_scenario(runs):
+def test_one_compilation_for_every_method_and_scenario(runs, compiled_before):
     for k in (1, 3):
         scen = scenarios.paper_scenario(k, detect_range=12.0)
         for name in ("CBF", "WB-CVaR-CBF"):
             _run(scen, name, rollout.run_keys(1, N))
-    assert rollout.n_compiled(CFG) == 1
+    # every method of the runs fixture and these scenarios: one compilation between them (none
+    # if an earlier module compiled these shapes already)
+    assert rollout.n_compiled(CFG) - compiled_before <= 1
+    assert rollout.n_compiled(CFG) >= 1
 
 
 def test_metrics_agree_with_the_trajectory(runs, scen2):
