@@ -167,3 +167,27 @@ def test_no_library_function_changes_global_jax_configuration():
             ):
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not offenders, f"global JAX configuration changed at {offenders}"
+
+
+def test_library_modules_import_jax_at_the_top():
+    """No lazy ``import jax`` inside library functions (issue 19: the command line stays light by
+    importing the library late, not the library by importing JAX late). The one exception is
+    ``precision.x64_scope``'s fallback for JAX versions without ``jax.enable_x64``."""
+    offenders = []
+    for path in PKG.rglob("*.py"):
+        if "cli" in path.relative_to(PKG).parts[:1]:
+            continue
+        tree = ast.parse(path.read_text(), str(path))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom):
+                    names = [node.module or ""]
+                if any(n.split(".")[0] in ("jax", "jaxlib") for n in names):
+                    offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    offenders = [o for o in offenders if not o.startswith("wbjax/precision.py:")]
+    assert not offenders, f"JAX imported inside functions at {offenders}"
