@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wbjax.outputs import atomic_write
 from wbjax.scenario_import.model import ImportedScenario, SourceScenario
 
 __all__ = ["import_figure"]
@@ -67,6 +68,7 @@ def import_figure(src: SourceScenario, sc: ImportedScenario, path: str | Path) -
     ax.legend(loc="best", fontsize=7)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    fmt = path.suffix.lstrip(".").lower() or "png"  # (the temporary name has no such suffix)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, bbox_inches="tight", format=fmt))
     plt.close(fig)
     return path

@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 
+from wbjax.outputs import atomic_write_text
 from wbjax.rt import messages as msgs
 from wbjax.rt.controller import Controller, ControllerConfig, StepInputs, config_to_dict
 from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
@@ -434,5 +435,5 @@ def export_log(
     first = min((c["inputs"]["time"] for c in cycles), default=0.0)
     start_tick = int(start_ns) + round(first * 1e9)
     if topics_toml is not None:
-        Path(topics_toml).write_text(export_topics_toml(gnss, rate, start_tick, origin))
+        atomic_write_text(topics_toml, export_topics_toml(gnss, rate, start_tick, origin))
     return ExportResult(str(out), counts, inexact, start_tick, rate)
