@@ -68,10 +68,10 @@ def _mutate(rng: np.random.Generator, f: can.Message) -> can.Message:
     fid, ext = f.arbitration_id, f.is_extended_id
     if kind == 2 and len(data) >= 8:
         kind = 0  # (a classic frame holds 8 bytes: flip bits instead)
-    if kind == 0:
-        for _ in range(rng.integers(1, 4)):
-            i = rng.integers(len(data))
-            data[i] ^= 1 << rng.integers(8)
+    if kind == 0 and data:  # 1-3 distinct bits (the same bit twice would be no change)
+        n_bits = 8 * len(data)
+        for bit in rng.choice(n_bits, size=min(int(rng.integers(1, 4)), n_bits), replace=False):
+            data[bit // 8] ^= 1 << (bit % 8)
     elif kind == 1:
         data = data[: rng.integers(len(data))]
     elif kind == 2:

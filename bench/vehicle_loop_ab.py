@@ -1,7 +1,8 @@
 """Old against new, side by side in one run: ``bench/vehicle_loop.py`` and ``wbjax sil``.
 
-The old code is a commit (default: the merge base with ``main`` of the branch's first commit,
-or ``--base``) checked out in a temporary ``git worktree``; each measurement runs in a fresh
+The old code is a commit (``--base``, default the merge base with ``main``) and the new one
+another (``--new``, default ``HEAD``), each checked out in a temporary ``git worktree`` (so the
+working tree can change while it runs); each measurement runs in a fresh
 subprocess with ``PYTHONPATH`` on the old or on this tree (the same virtual environment), the
 two alternating (old, new, old, new, ...) so that the load of the machine, which others share,
 falls on both alike. Figures: the cycle latency of ``bench/vehicle_loop.py`` (wall and thread
@@ -87,6 +88,7 @@ def _sil(tree: Path, scenario: int, runs: int, out: Path) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", default=None, help="the old commit (default: merge-base with main)")
+    p.add_argument("--new", default="HEAD", help="the new commit (default: HEAD)")
     p.add_argument("--cycles", type=int, default=10_000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--sil-runs", type=int, default=0, help="runs per SIL scenario (0: no SIL)")
@@ -95,16 +97,15 @@ def main() -> None:
     args = p.parse_args()
     base = args.base or _git("merge-base", "HEAD", "main")
     base = _git("rev-parse", "--short", base)
-    new = _git("rev-parse", "--short", "HEAD")
-    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
+    new = _git("rev-parse", "--short", args.new)
     tmp = Path(tempfile.mkdtemp(prefix="wbjax-ab-"))
-    old_tree = tmp / f"old-{base}"
-    _git("worktree", "add", "--detach", str(old_tree), base)
-    trees = {"old": old_tree, "new": ROOT}
+    trees = {"old": tmp / f"old-{base}", "new": tmp / f"new-{new}"}
+    _git("worktree", "add", "--detach", str(trees["old"]), base)
+    _git("worktree", "add", "--detach", str(trees["new"]), new)
     res = {
         "command": " ".join(["bench/vehicle_loop_ab.py", *sys.argv[1:]]),
         "old": base,
-        "new": new + ("+uncommitted" if dirty else ""),
+        "new": new,
         "cpus": os.cpu_count(),
         "loop": {"old": [], "new": []},
         "sil": {},
@@ -149,7 +150,8 @@ def main() -> None:
                         flush=True,
                     )
     finally:
-        _git("worktree", "remove", "--force", str(old_tree))
+        for tree in trees.values():
+            _git("worktree", "remove", "--force", str(tree))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
