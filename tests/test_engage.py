@@ -11,6 +11,7 @@ import json
 import os
 import signal
 import threading
+import time
 import uuid
 
 import can
@@ -256,12 +257,28 @@ def test_cli_sigusr1_requests_engagement(cfg, tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(VehicleLoop, "request_engage", lambda self, a=None: calls.append(a))
     conf = tmp_path / "vehicle.toml"  # (the fixture's file, pacmod3_example on a fresh channel)
-    timer = threading.Timer(0.15, os.kill, (os.getpid(), signal.SIGUSR1))
-    timer.start()
+    # Send the signal once the command has installed its handler (a fixed delay raced the
+    # command's start-up on a loaded machine, and the default action of SIGUSR1 kills).
+    # A no-op handler of the test's own meanwhile: a late signal is harmless.
+    original = signal.signal(signal.SIGUSR1, lambda *_: None)
+    default = signal.getsignal(signal.SIGUSR1)
+    stop = threading.Event()
+
+    def _signal_when_handled() -> None:
+        while not stop.is_set():
+            if signal.getsignal(signal.SIGUSR1) is not default:
+                os.kill(os.getpid(), signal.SIGUSR1)
+                return
+            time.sleep(0.002)
+
+    sender = threading.Thread(target=_signal_when_handled, daemon=True)
+    sender.start()
     try:
         assert cli_main(["vehicle", "--config", str(conf), "--duration", "0.4"]) == 0
     finally:
-        timer.cancel()
+        stop.set()
+        sender.join()
+        signal.signal(signal.SIGUSR1, original)
     assert calls == [None]
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["engage"] == dict.fromkeys(("accel", "brake", "steering"), "engaged")
