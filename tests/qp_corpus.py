@@ -402,3 +402,239 @@ def make_corpus(seed: int = 0, n: int = 2000) -> list[QPInstance]:
     (-6, -0.5)..(3, 0.5) or a scaled copy, u_nom inside or up to 20% of the half-width outside.
     """
     return [inst for inst, _ in _corpus(int(seed), int(n))]
+
+
+# ------------------------------------------------------------------------------------------
+# K constraints (one CVaR constraint per obstacle)
+# ------------------------------------------------------------------------------------------
+#
+# ``min 1/2 ||u - u_nom||^2 s.t. CVaR_eps(A_k u + b_k) >= 0 (k = 1..K), u in box``, the feasible
+# set the intersection of K concave constraint sets. The kinds, with exact references by the same
+# optimality argument as above (KKT: u_nom - u* = -sum_j t_j g_j + sum_f s_f n_f, t, s >= 0, g_j
+# a supergradient of CVaR_j at u*, only the active constraints and faces take part):
+#
+# * ``inactive``: every CVaR_k(u_nom) > 0, u_nom in the box;
+# * ``active``: one constraint active at an interior u*, the others slack there;
+# * ``two_active``: two constraints active at an interior u* (a vertex of the feasible set);
+# * ``box_active``: u* on a box side or corner, one constraint active (or all slack);
+# * ``near_infeasible``: max_box min_k CVaR_k in [1e-3, 1e-2] x scale; u* on the boundary of the
+#   small feasible set, where the smallest CVaR is 0;
+# * ``infeasible``: max_box min_k CVaR_k in [-0.3, -1e-3] x scale; the reference is the LP
+#   maximiser of the smallest CVaR and its value.
+#
+# Translation: shifting every b_k by the same c shifts min_k CVaR_k by c, so m* is set exactly.
+
+K_KINDS = ("inactive", "active", "two_active", "box_active", "near_infeasible", "infeasible")
+K_FEASIBLE_KINDS = K_KINDS[:5]
+
+
+class KInstance(NamedTuple):
+    """K constraints: ``A`` (K, N, 2), ``b`` (K, N), ``u_nom`` (2,), ``eps``, box, kind."""
+
+    A: np.ndarray
+    b: np.ndarray
+    u_nom: np.ndarray
+    eps: float
+    u_min: np.ndarray
+    u_max: np.ndarray
+    kind: str
+
+
+class KInfo(NamedTuple):
+    """What the construction knows: ``scale`` (the largest ``instance_scale`` of the K sets),
+    ``u_ref`` (exact solution for feasible kinds; the LP maximiser for ``infeasible``),
+    ``m_star`` (max over the box of the smallest CVaR, where computed, else NaN), ``n_active``
+    (constraints active at u_ref, by construction)."""
+
+    scale: float
+    u_ref: np.ndarray
+    m_star: float
+    n_active: int
+
+
+def min_cvar(A: np.ndarray, b: np.ndarray, eps: float, u: np.ndarray) -> tuple[float, int]:
+    """``min_k CVaR_k(A_k u + b_k)`` by sorting, and the k attaining it."""
+    values = [cvar_by_sorting(A_k @ u + b_k, eps) for A_k, b_k in zip(A, b, strict=True)]
+    k = int(np.argmin(values))
+    return values[k], k
+
+
+def max_min_cvar_over_box(A, b, eps, u_min, u_max) -> tuple[float, np.ndarray]:
+    """``max_{u in box} min_k CVaR_k(u)`` by the LP (HiGHS); returns ``(value, u)``.
+
+    Variables (u (2), t, gamma (K), s (K N)): ``max t s.t. t <= gamma_k - 1/(N eps) sum_n s_kn,
+    s_kn >= gamma_k - (A_k u + b_k)_n, s >= 0``, box. ``value`` is the sorted smallest CVaR at the
+    LP's (box-clipped) u.
+    """
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    k, n, m = A.shape
+    nv = m + 1 + k + k * n
+    cost = np.zeros(nv)
+    cost[m] = -1.0
+    rows = []
+    # t - gamma_k + 1/(N eps) sum_n s_kn <= 0
+    top = sp.lil_matrix((k, nv))
+    for j in range(k):
+        top[j, m] = 1.0
+        top[j, m + 1 + j] = -1.0
+        top[j, m + 1 + k + j * n : m + 1 + k + (j + 1) * n] = 1.0 / (n * eps)
+    rows.append(top.tocsr())
+    # gamma_k - A_kn u - s_kn <= b_kn
+    gam = sp.kron(sp.identity(k), np.ones((n, 1)))
+    rows.append(
+        sp.hstack(
+            [sp.csr_matrix(-A.reshape(k * n, m)), sp.csr_matrix((k * n, 1)), gam,
+             -sp.identity(k * n)],
+            format="csr",
+        )  # fmt: skip
+    )
+    a_ub = sp.vstack(rows, format="csr")
+    b_ub = np.concatenate([np.zeros(k), b.ravel()])
+    bounds = [(lo, hi) for lo, hi in zip(u_min, u_max, strict=True)]
+    bounds += [(None, None)] * (1 + k) + [(0, None)] * (k * n)
+    res = linprog(
+        cost, A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs-ds",
+        options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    )  # fmt: skip
+    if res.status != 0:  # pragma: no cover - always feasible and bounded
+        raise RuntimeError(f"max_min_cvar_over_box: HiGHS failed: {res.message}")
+    u = np.clip(res.x[:m], u_min, u_max)
+    return min_cvar(A, b, eps, u)[0], u
+
+
+def _draw_n_k(rng: np.random.Generator) -> int:
+    return int(min(_draw_n(rng), 200))
+
+
+def _try_k_instance(rng: np.random.Generator, kind: str, k: int):
+    """One draw of ``kind`` with ``k`` constraints; ``(KInstance, KInfo)`` or None to re-draw."""
+    n = _draw_n_k(rng)
+    eps = _draw_eps(rng)
+    lo, hi = _draw_box(rng)
+    h = (hi - lo) / 2.0
+    drawn = [_draw_rows(rng, n, h) for _ in range(k)]
+    A = np.stack([a for a, _ in drawn])
+    b0 = np.stack([b for _, b in drawn])
+    scale = max(instance_scale(A_k, lo, hi) for A_k in A)
+    m_star = float("nan")
+
+    def shifted(u: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """b with CVaR_k(A_k u + b_k) = levels[k] for every k."""
+        return np.stack(
+            [b0[j] - cvar_by_sorting(A[j] @ u + b0[j], eps) + levels[j] for j in range(k)]
+        )
+
+    def slack_levels(active: list[int]) -> np.ndarray:
+        levels = np.array([_log_uniform(rng, 1e-3, 0.3) * scale for _ in range(k)])
+        levels[active] = 0.0
+        return levels
+
+    def supergrads(b: np.ndarray, u: np.ndarray, active: list[int]) -> list[np.ndarray]:
+        return [tail_supergradient(A[j], b[j], eps, u)[1] for j in active]
+
+    def nom(u_star, grads, normals):
+        step = np.zeros(2)
+        for g in grads:
+            step -= _log_uniform(rng, 1e-3, 0.5) * g / np.linalg.norm(g / h)
+        for nf in normals:
+            step += _log_uniform(rng, 1e-3, 0.3) * nf * h
+        return u_star + step
+
+    n_active = 0
+    if kind == "inactive":
+        u_star = rng.uniform(lo, hi)
+        b = shifted(u_star, slack_levels([]))
+        u_nom = u_star.copy()
+    elif kind in ("active", "two_active"):
+        u_star = rng.uniform(lo + 0.02 * h, hi - 0.02 * h)
+        active = [int(j) for j in rng.choice(k, size=1 if kind == "active" else 2, replace=False)]
+        b = shifted(u_star, slack_levels(active))
+        u_nom = nom(u_star, supergrads(b, u_star, active), [])
+        n_active = len(active)
+        if min_cvar(A, b, eps, u_nom)[0] >= 0.0:
+            return None
+    elif kind == "box_active":
+        u_star, normals = _face_point(rng, lo, hi, corner=rng.uniform() < 0.2)
+        active = [] if rng.uniform() < 0.4 else [int(rng.integers(k))]
+        b = shifted(u_star, slack_levels(active))
+        u_nom = nom(u_star, supergrads(b, u_star, active), normals)
+        n_active = len(active)
+        if np.all(np.isclose(u_nom, u_star, rtol=0, atol=1e-12)):
+            return None
+    elif kind == "near_infeasible":
+        m0, u_top = max_min_cvar_over_box(A, b0, eps, lo, hi)
+        level = _log_uniform(rng, 1e-3, 1e-2) * scale
+        b1 = b0 + (level - m0)
+        m_star = level
+        direction = rng.normal(size=2) * h
+        for nf in _faces_at(u_top, lo, hi, h):  # walk into the box
+            direction -= max(0.0, direction @ nf) * nf * 1.5
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_hi = np.where(direction > 0, (hi - u_top) / direction, (lo - u_top) / direction)
+        t_max = float(np.min(np.where(np.isfinite(t_hi) & (t_hi >= 0), t_hi, np.inf)))
+        if not np.isfinite(t_max) or t_max <= 0:
+            return None
+
+        def level_at(t: float) -> float:
+            return min_cvar(A, b1, eps, np.clip(u_top + t * direction, lo, hi))[0]
+
+        if level_at(0.0) <= 0.0 or level_at(t_max) >= 0.0:
+            return None
+        t_lo, t_up = 0.0, t_max
+        for _ in range(80):
+            mid = 0.5 * (t_lo + t_up)
+            t_lo, t_up = (mid, t_up) if level_at(mid) >= 0.0 else (t_lo, mid)
+        u_star = np.clip(u_top + t_lo * direction, lo, hi)
+        value, j = min_cvar(A, b1, eps, u_star)
+        b = b1 - value  # the smallest CVaR at u* is 0 up to rounding
+        m_star -= value
+        values = [cvar_by_sorting(A[i] @ u_star + b[i], eps) for i in range(k)]
+        if sorted(values)[1] < 1e-6 * scale:
+            return None  # two constraints nearly tie at u*: re-draw (one active by construction)
+        normals = _faces_at(u_star, lo, hi, h)
+        u_nom = nom(u_star, supergrads(b, u_star, [j]), normals)
+        n_active = 1
+    elif kind == "infeasible":
+        m0, u_top = max_min_cvar_over_box(A, b0, eps, lo, hi)
+        level = -_log_uniform(rng, 1e-3, 0.3) * scale
+        b = b0 + (level - m0)
+        m_star = level
+        u_star = u_top
+        u_nom = rng.uniform(lo - 0.1 * h, hi + 0.1 * h)
+    else:
+        raise ValueError(f"unknown kind {kind!r}; expected one of {K_KINDS}")
+
+    if not _in_slack_box(u_nom, lo, hi, h):
+        return None
+    inst = KInstance(A, b, u_nom, float(eps), lo, hi, kind)
+    return inst, KInfo(scale, u_star, m_star, n_active)
+
+
+@functools.lru_cache(maxsize=4)
+def _k_corpus(seed: int, n: int) -> tuple:
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed, 1_000_003, i])
+        kind = K_KINDS[i % len(K_KINDS)]
+        k = 2 + (i // len(K_KINDS)) % 3
+        for _ in range(200):
+            drawn = _try_k_instance(rng, kind, k)
+            if drawn is not None:
+                break
+        else:  # pragma: no cover
+            raise RuntimeError(f"could not draw a {kind!r} K instance (seed {seed}, index {i})")
+        inst, info = drawn
+        out.append((KInstance(*(_freeze(x) for x in inst)), KInfo(*(_freeze(x) for x in info))))
+    return tuple(out)
+
+
+def make_k_corpus(seed: int = 0, n: int = 1200) -> list[tuple[KInstance, KInfo]]:
+    """``n`` filter instances with K = 2, 3, 4 CVaR constraints, ``(KInstance, KInfo)`` pairs.
+
+    Kinds cycle through ``K_KINDS`` (equal shares) and K through 2, 3, 4 within each kind;
+    instance i depends only on ``(seed, i)``. N from 1 to 200 (the draws of ``make_corpus``,
+    capped), the same for the K constraints of an instance; eps and box as ``make_corpus``; each
+    constraint's rows drawn independently (its own obstacle). Arrays are read-only (cached).
+    """
+    return list(_k_corpus(int(seed), int(n)))

@@ -16,11 +16,15 @@ References, each independent of the code under test:
   1e-6. The same feasible checks hold for the Newton polish alone (one Kelley step).
 """
 
+from pathlib import Path
+from typing import NamedTuple
+
 import casadi as ca
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from k_reference import gauss_filter
 from scipy import integrate, stats
 
 from wbjax import gauss_cbf
@@ -99,6 +103,16 @@ def ipopt():
     return qp, lv, ca.Function("c", [u, p], [c])
 
 
+# the batch filter (shared by the tests below: one compilation each); SHORT: one Kelley step, so
+# that the Newton polish finishes most feasible solves (with the default budget Kelley certifies
+# every feasible instance here by itself)
+SHORT = gauss_cbf.GaussOptions(iters=1)
+_SOLVE = jax.jit(jax.vmap(lambda m, c, u, e: gauss_cbf.solve(m, c, u, e, LO, HI)))
+_SOLVE_SHORT = jax.jit(
+    jax.vmap(lambda m, c, u, e: gauss_cbf.solve(m, c, u, e, LO, HI, options=SHORT))
+)
+
+
 def test_filter_matches_ipopt(ipopt):
     qp, lv, cfun = ipopt
     rng = np.random.default_rng(0)
@@ -108,15 +122,8 @@ def test_filter_matches_ipopt(ipopt):
     C = np.stack([c for _, c in moments])
     U = np.stack([c["u_nom"] for c in cases])
     E = np.array([c["eps"] for c in cases])
-    solve = jax.jit(jax.vmap(gauss_cbf.solve, (0, 0, 0, 0, None, None)))
-    sol = jax.device_get(solve(M, C, U, E, LO, HI))
-    # one Kelley step, so that the Newton polish finishes most feasible solves (with the
-    # default budget Kelley certifies every feasible instance here by itself)
-    short = gauss_cbf.GaussOptions(iters=1)
-    solve_short = jax.jit(
-        jax.vmap(lambda *a: gauss_cbf.solve(*a, LO, HI, options=short), (0, 0, 0, 0))
-    )
-    sol_short = jax.device_get(solve_short(M, C, U, E))
+    sol = jax.device_get(_SOLVE(M, C, U, E))
+    sol_short = jax.device_get(_SOLVE_SHORT(M, C, U, E))
     n_polished = 0
     kappa = np.asarray(gauss_cbf.gaussian_cvar_factor(jnp.asarray(E)))
     n_feasible = n_infeasible = 0
@@ -134,7 +141,7 @@ def test_filter_matches_ipopt(ipopt):
             assert abs(f_ours - f_ref) <= 1e-7 * (1.0 + f_ref), i
             assert ours_c >= -1e-7, i
             np.testing.assert_allclose(sol.u[i], np.asarray(r["x"]).ravel(), atol=1e-3)
-            if sol_short.iters[i] == short.iters:  # Kelley stopped short: polished
+            if sol_short.iters[i] == SHORT.iters:  # Kelley stopped short: polished
                 n_polished += 1
                 f_short = 0.5 * np.sum((sol_short.u[i] - U[i]) ** 2)
                 assert abs(f_short - f_ref) <= 1e-7 * (1.0 + f_ref), i
@@ -155,3 +162,167 @@ def test_filter_matches_ipopt(ipopt):
     # the first certified projection (the checks above hold for both)
     assert np.sum(sol.iters == 0) > 50
     assert np.sum(sol.feasible & (sol.iters > 0) & (sol.iters < 16)) > 20
+
+
+def test_k1_equals_main_bit_for_bit():
+    """K = 1 through the K-constraint filter gives main's bits (tests/data/make_k1_golden.py,
+    main at 4a784e6) on the 200 cases above: default and one-Kelley-step options in float64 (the
+    compiled filters above), the default in float32, and (1, 3) / (1, 3, 3) inputs with active =
+    [True]."""
+    golden = np.load(Path(__file__).parent / "data" / "k1_golden.npz")
+    args = [golden[f"gauss_in_{x}"] for x in ("mean", "cov", "u", "eps")]
+
+    def one_axis(m, c, u, e):
+        return gauss_cbf.solve(m[None], c[None], u, e, LO, HI, active=jnp.array([True]))
+
+    runs = [
+        ("gauss64", _SOLVE, jnp.float64),
+        ("gauss164", _SOLVE_SHORT, jnp.float64),
+        ("gauss32", _SOLVE, jnp.float32),
+        ("gauss64", jax.jit(jax.vmap(one_axis)), jnp.float64),
+    ]
+    for tag, fn, dtype in runs:
+        sol = jax.device_get(fn(*(jnp.asarray(x, dtype) for x in args)))
+        for f in ("u", "gamma", "cvar", "feasible", "converged", "iters", "residual"):
+            got = np.asarray(getattr(sol, f))
+            np.testing.assert_array_equal(got, golden[f"{tag}_{f}"], err_msg=f"{tag} {f}")
+
+
+# ---------------------------------------------------------------------------------------------
+# K constraints (one per obstacle): 200 scenes of 2..4 obstacles around one AV, padded to K = 4
+# (the extra constraints violated garbage, switched off with `active`), against IPOPT on
+# ``min 1/2||u - u_nom||^2 s.t. c_k(u) >= 0 (every k), box`` and, where IPOPT finds it infeasible,
+# on the least-violation problem ``max t s.t. c_k(u) >= t`` (the same tolerances as above:
+# feasible, objective to 1e-7 (1 + f relative), u to 1e-3, every c_k >= -1e-7; infeasible, the
+# largest smallest c_k to 1e-6). Clarabel on the second-order-cone form (tests/k_reference.py)
+# agrees where it reports Solved (it stalls at "AlmostSolved" on some rank-2 covariances).
+
+K_PAD = 4
+
+
+def _k_scenes(n=200, seed=7):
+    """Scenes of 2..4 obstacles (positions, velocities, covariances as _case) around one AV."""
+    rng = np.random.default_rng(seed)
+    egos, counts, obstacles = [], [], []
+    for _ in range(n):
+        egos.append(_case(rng))
+        counts.append(int(rng.integers(2, K_PAD + 1)))
+        obstacles += [{**egos[-1], **{f: _case(rng)[f] for f in ("o", "v_o", "S")}}
+                      for _ in range(counts[-1])]  # fmt: skip
+    stack = {f: jnp.asarray(np.stack([c[f] for c in obstacles])) for f in obstacles[0]}
+    moments = jax.jit(jax.vmap(_moments_traced))(stack)
+    M, C = (np.asarray(x) for x in moments)
+    ends = np.cumsum(counts)
+    return [(M[e - k : e], C[e - k : e], ego["u_nom"], ego["eps"])
+            for ego, k, e in zip(egos, counts, ends, strict=True)]  # fmt: skip
+
+
+def _moments_traced(c):
+    jparams = BarrierParams(*(jnp.asarray(x, jnp.float64) for x in PARAMS))
+    return gauss_cbf.barrier_moments(
+        jnp.zeros(2), c["gps_std"], c["o"], c["S"], c["psi"], c["v"], c["v_o"], jparams,
+        jnp.asarray(2.7), c["u_nom"][1],
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def k_scenes():
+    scenes = _k_scenes()
+    M = np.zeros((len(scenes), K_PAD, 3))
+    C = np.tile(np.eye(3), (len(scenes), K_PAD, 1, 1))
+    act = np.zeros((len(scenes), K_PAD), bool)
+    M[:, :, 2] = -100.0  # garbage: violated everywhere
+    for i, (m, c, _, _) in enumerate(scenes):
+        M[i, : len(m)], C[i, : len(m)], act[i, : len(m)] = m, c, True
+    U = np.stack([s[2] for s in scenes])
+    E = np.array([s[3] for s in scenes])
+    return scenes, (M, C, U, E, act)
+
+
+_SOLVE_K = jax.jit(jax.vmap(lambda m, c, u, e, a: gauss_cbf.solve(m, c, u, e, LO, HI, active=a)))
+
+
+def _ipopt_k(k):
+    """IPOPT on the K-constraint SOC filter and on its least-violation problem."""
+    u, t, p = ca.SX.sym("u", 2), ca.SX.sym("t"), ca.SX.sym("p", 12 * k + 3)
+    u_nom, kappa = p[12 * k : 12 * k + 2], p[12 * k + 2]
+    g = ca.vertcat(u, 1)
+    cs = []
+    for j in range(k):
+        mean, cov = p[3 * j : 3 * j + 3], ca.reshape(p[3 * k + 9 * j : 3 * k + 9 * j + 9], 3, 3)
+        cs.append(ca.dot(mean, g) - kappa * ca.sqrt(ca.mtimes([g.T, cov, g]) + 1e-30))
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-12,
+            "ipopt.bound_relax_factor": 0.0, "ipopt.constr_viol_tol": 1e-12}  # fmt: skip
+    f = 0.5 * ca.sumsqr(u - u_nom)
+    qp = ca.nlpsol(f"qp{k}", "ipopt", {"x": u, "p": p, "f": f, "g": ca.vertcat(*cs)}, opts)
+    x = ca.vertcat(u, t)
+    lv_g = ca.vertcat(*(c - t for c in cs))
+    lv = ca.nlpsol(f"lv{k}", "ipopt", {"x": x, "p": p, "f": -t + 1e-9 * f, "g": lv_g}, opts)
+    return qp, lv
+
+
+def test_k_constraints_match_ipopt(k_scenes):
+    scenes, args = k_scenes
+    sol = jax.device_get(_SOLVE_K(*args))
+    kappa = np.asarray(gauss_cbf.gaussian_cvar_factor(jnp.asarray(args[3])))
+    nlps = {k: _ipopt_k(k) for k in range(2, K_PAD + 1)}
+    n_feasible = n_infeasible = n_two = n_clarabel = 0
+    for i, (m, c, u_nom, _) in enumerate(scenes):
+        k = len(m)
+        qp, lv = nlps[k]
+        p = np.concatenate([m.ravel(), *(ck.ravel(order="F") for ck in c), u_nom, [kappa[i]]])
+        x0 = np.clip(u_nom, LO, HI)
+        r = qp(x0=x0, p=p, lbx=LO, ubx=HI, lbg=0.0, ubg=np.inf)
+        if qp.stats()["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            ref = _Ref(np.asarray(r["x"]).ravel(), np.nan, True)
+        else:
+            r = lv(x0=np.append(x0, -1e3), p=p, lbx=np.append(LO, -np.inf),
+                   ubx=np.append(HI, np.inf), lbg=0.0, ubg=np.inf)  # fmt: skip
+            ref = _Ref(np.asarray(r["x"]).ravel()[:2], float(np.asarray(r["x"]).ravel()[2]), False)
+        clar = gauss_filter(m, c, u_nom, kappa[i], LO, HI)
+        if clar.status.endswith("/Solved"):  # the second reference, where it is sure
+            n_clarabel += 1
+            assert clar.feasible == ref.feasible, i
+            np.testing.assert_allclose(clar.u, ref.u, atol=1e-3)
+        values = np.array(
+            [_c_numpy(sol.u[i], mk, ck, kappa[i]) for mk, ck in zip(m, c, strict=True)]
+        )
+        assert abs(values.min() - sol.cvar[i]) < 1e-9, i  # cvar: the smallest c_k at u
+        assert bool(sol.feasible[i]) == ref.feasible, i
+        if ref.feasible:
+            n_feasible += 1
+            f_ref = 0.5 * np.sum((ref.u - u_nom) ** 2)
+            f_ours = 0.5 * np.sum((sol.u[i] - u_nom) ** 2)
+            assert abs(f_ours - f_ref) <= 1e-7 * (1.0 + f_ref), i
+            assert values.min() >= -1e-7, i
+            np.testing.assert_allclose(sol.u[i], ref.u, atol=1e-3)
+            n_two += int(np.sum(np.abs(values) < 1e-6) >= 2)
+        else:
+            n_infeasible += 1
+            assert abs(ref.m_star - values.min()) < 1e-6, i
+    assert n_feasible > 80 and n_infeasible > 10 and n_two >= 5  # every regime is exercised
+    assert n_clarabel > 150
+    assert np.mean(sol.converged) >= 0.99
+    # switching constraints off is traced (no recompilation) and drops them: the one-constraint
+    # filter's answers (to its accuracy: K = 4 holds more cuts, so Kelley's path differs)
+    first = args[4].copy()
+    first[:, 1:] = False
+    sol1 = jax.device_get(_SOLVE_K(*args[:4], first))
+    one = jax.device_get(_SOLVE(*(x[:, 0] for x in args[:2]), *args[2:4]))
+    np.testing.assert_array_equal(sol1.feasible, one.feasible)
+    f1, f0 = (0.5 * np.sum((x - args[2]) ** 2, axis=1) for x in (sol1.u, one.u))
+    feas = one.feasible
+    assert np.all(np.abs(f1 - f0)[feas] <= 1e-7 * (1 + f0[feas]))
+    np.testing.assert_allclose(sol1.u, one.u, atol=1e-3)
+    assert _SOLVE_K._cache_size() == 1
+
+
+class _Ref(NamedTuple):
+    u: np.ndarray
+    m_star: float
+    feasible: bool
+
+
+def _c_numpy(u, mean, cov, kappa):
+    g = np.array([u[0], u[1], 1.0])
+    return float(mean @ g - kappa * np.sqrt(max(g @ cov @ g, 0.0)))

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -24,7 +26,9 @@ from qp_corpus import (
     cvar_by_sorting,
     make_corpus,
     make_corpus_with_info,
+    make_k_corpus,
     max_cvar_over_box,
+    min_cvar,
 )
 from scipy.optimize import linprog
 
@@ -230,3 +234,41 @@ def test_ipopt_bad_input_raises(change, match):
     )
     with pytest.raises(ValueError, match=match):
         solve_ipopt(**{**good, **change})
+
+
+def test_k1_equals_main_bit_for_bit(ipopt_runs):
+    """K = 1 through the K-constraint NLPs gives main's bits (tests/data/make_k1_golden.py, main
+    at 4a784e6) on every 7th corpus instance; and a (1, N, 2) call builds no other NLP."""
+    golden = np.load(Path(__file__).parent / "data" / "k1_golden.npz")
+    sub, sols = ipopt_runs
+    for f in ("u", "gamma", "cvar", "feasible", "converged", "iters", "residual", "status"):
+        got = np.array([getattr(s, f) for s in sols])
+        np.testing.assert_array_equal(got, golden[f"ipopt_{f}"], err_msg=f)
+    for r in (0, 1, 3):
+        inst = sub[r][0]
+        again = solve_ipopt(inst.A[None], inst.b[None], inst.u_nom, inst.eps, inst.u_min,
+                            inst.u_max)  # fmt: skip
+        np.testing.assert_array_equal(again.u, sols[r].u)
+        assert again.status == sols[r].status
+
+
+def test_ipopt_with_k_constraints():
+    """IPOPT on the K-constraint epigraph NLP, every 19th instance of the K corpus (64, every
+    kind, K = 2..4): u within 1e-4 of Clarabel's (tests/data/k_reference.npz), infeasible ones
+    flagged with the smallest CVaR equal to the LP's maximum to 1e-4 x scale."""
+    ref = np.load(Path(__file__).parent / "data" / "k_reference.npz")
+    corpus = make_k_corpus(0, 1200)
+    kinds = set()
+    for r in range(0, len(corpus), 19):
+        inst, info = corpus[r]
+        sol = solve_ipopt(inst.A, inst.b, inst.u_nom, inst.eps, inst.u_min, inst.u_max)
+        kinds.add((inst.kind, inst.A.shape[0]))
+        assert sol.converged, (r, sol.status)
+        assert np.max(np.abs(sol.u - ref["u"][r])) <= 1e-4, (r, inst.kind, sol.status)
+        assert sol.feasible == bool(ref["feasible"][r]), r
+        value, _ = min_cvar(inst.A, inst.b, inst.eps, sol.u)
+        assert sol.cvar == value
+        if not sol.feasible:
+            assert sol.status.startswith("least-violation")
+            assert abs(value - info.m_star) <= 1e-4 * info.scale, r
+    assert len(kinds) >= 15

@@ -4,6 +4,8 @@ All tests share one recording config (one compilation of the closed loop for the
 run a handful of float32 runs of the paper's scenarios.
 """
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -258,3 +260,15 @@ def test_method_validation():
         rollout.method("WB-CVaR-CBF", eps=1.0)
     with pytest.raises(ValueError, match="MPC step"):
         scenarios.paper_scenario(1, timing=scenarios.Timing(replan_every=3))
+
+
+def test_k1_closed_loop_equals_main_bit_for_bit(runs):
+    """The closed loop with the K-constraint filters (K = 1) gives main's bits: every method,
+    6 runs of scenario 2 (tests/data/make_k1_golden.py, main at 4a784e6)."""
+    golden = np.load(Path(__file__).parent / "data" / "k1_golden.npz")
+    _, by_name = runs
+    for name, (metrics, traj) in by_name.items():
+        for f, v in metrics._asdict().items():
+            np.testing.assert_array_equal(np.asarray(v), golden[f"loop_{name}_{f}"], err_msg=name)
+        np.testing.assert_array_equal(traj.u_safe, golden[f"loop_{name}_u_safe"], err_msg=name)
+        np.testing.assert_array_equal(traj.feasible, golden[f"loop_{name}_feasible"], err_msg=name)

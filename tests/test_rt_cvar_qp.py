@@ -17,18 +17,23 @@ CVaR over the box by HiGHS. Tolerances:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from qp_corpus import (
     FEASIBLE_KINDS,
+    K_FEASIBLE_KINDS,
     U_MAX,
     U_MIN,
     cvar_by_sorting,
     make_corpus_with_info,
+    make_k_corpus,
     max_cvar_over_box,
+    min_cvar,
 )
 
-from wbjax.rt.cvar_qp import CvarCuts, CvarQP, QPSolution, cvar, solve, solve_cuts
+from wbjax.rt.cvar_qp import _QP_CACHE, CvarCuts, CvarQP, QPSolution, cvar, solve, solve_cuts
 
 
 @pytest.fixture(scope="module")
@@ -224,3 +229,91 @@ def test_bad_method_and_dimension():
         solve(**_GOOD, method="nope")
     with pytest.raises(ValueError, match="needs m = 2"):
         solve(np.ones((3, 3)), np.zeros(3), np.zeros(3), 0.1, -np.ones(3), np.ones(3))
+
+
+def test_k1_equals_main_bit_for_bit(corpus):
+    """K = 1 through the K-constraint twin gives main's bits (tests/data/make_k1_golden.py, main
+    at 4a784e6), cuts and osqp on every 10th corpus instance, as (N, 2) and as (1, N, 2). OSQP
+    warm-starts from its cached workspace's last solution, so the cache starts empty as it did
+    for the golden run, and the solves run in the same order."""
+    golden = np.load(Path(__file__).parent / "data" / "k1_golden.npz")
+    fields = ("u", "gamma", "cvar", "feasible", "converged", "iters", "residual", "status")
+    for axis in (False, True):
+        _QP_CACHE.clear()
+        for method in ("cuts", "osqp"):
+            sols = []
+            for inst, _ in corpus[::10]:
+                A, b = (inst.A[None], inst.b[None]) if axis else (inst.A, inst.b)
+                sols.append(solve(A, b, inst.u_nom, inst.eps, inst.u_min, inst.u_max,
+                                  method=method))  # fmt: skip
+            for f in fields:
+                got = np.array([getattr(s, f) for s in sols])
+                np.testing.assert_array_equal(got, golden[f"rt_{method}_{f}"], err_msg=f)
+    _QP_CACHE.clear()
+
+
+# ---------------------------------------------------------------------------------------------
+# K constraints: the K corpus (qp_corpus.make_k_corpus, K = 2..4) against Clarabel's answers
+# (tests/data/k_reference.npz, checked current in test_cvar_qp.py) and the exact constructions.
+
+
+@pytest.fixture(scope="module")
+def k_corpus():
+    return make_k_corpus(0, 1200)
+
+
+def test_k_cuts_on_corpus(k_corpus):
+    """Cutting planes with K constraints: u within 1e-4 of Clarabel's on every instance, within
+    1e-7 of the exact construction for the feasible kinds (1e-4 at two-constraint vertices, see
+    test_cvar_qp), the smallest CVaR at the least-violation point equal to the LP's maximum to
+    1e-8 x scale; as (K, N, 2) and, with an extra violated constraint switched off, (K+1, N, 2)."""
+    ref = np.load(Path(__file__).parent / "data" / "k_reference.npz")
+    for r, (inst, info) in enumerate(k_corpus):
+        sol = solve(inst.A, inst.b, inst.u_nom, inst.eps, inst.u_min, inst.u_max)
+        assert sol.converged and sol.status in ("optimal", "infeasible"), (r, sol.status)
+        assert np.max(np.abs(sol.u - ref["u"][r])) <= 1e-4, r
+        assert sol.feasible == bool(ref["feasible"][r]), r
+        value, _ = min_cvar(inst.A, inst.b, inst.eps, sol.u)
+        assert abs(value - sol.cvar) <= 1e-12 * (1 + np.abs(inst.b).max()), r
+        if inst.kind in K_FEASIBLE_KINDS:
+            tol = 1e-4 if inst.kind == "two_active" else 1e-7
+            assert np.max(np.abs(sol.u - info.u_ref)) <= tol, (r, inst.kind)
+        else:
+            assert abs(value - info.m_star) <= 1e-8 * info.scale, r
+        if r % 10 == 0:
+            A = np.concatenate([inst.A, np.ones((1, *inst.A.shape[1:]))])
+            b = np.concatenate([inst.b, np.full((1, inst.b.shape[1]), -1e3)])
+            active = np.arange(len(A)) < len(inst.A)
+            off = solve(A, b, inst.u_nom, inst.eps, inst.u_min, inst.u_max, active=active)
+            np.testing.assert_array_equal(off.u, sol.u)
+
+
+def test_k_osqp_on_a_subsample(k_corpus):
+    """OSQP on the K-constraint epigraph (with its crossover) on every 10th instance: the cutting
+    planes' answers to 1e-6; without the crossover, the ADMM point near them."""
+    for r in range(0, len(k_corpus), 10):
+        inst, _ = k_corpus[r]
+        args = (inst.A, inst.b, inst.u_nom, inst.eps, inst.u_min, inst.u_max)
+        fast = solve(*args)
+        sol = solve(*args, method="osqp")
+        assert sol.feasible == fast.feasible, r
+        assert np.max(np.abs(sol.u - fast.u)) <= 1e-6, (r, sol.status)
+    qp = CvarQP(k_corpus[1][0].A.shape[1], U_MIN, U_MAX, n_constraints=k_corpus[1][0].A.shape[0],
+                refine=False, eps_abs=1e-7, eps_rel=1e-7, max_iter=20000)  # fmt: skip
+    inst, info = k_corpus[1]
+    sol = qp.solve(inst.A, inst.b, inst.u_nom, inst.eps, inst.u_min, inst.u_max)
+    assert np.max(np.abs(sol.u - info.u_ref)) <= 1e-3
+
+
+def test_k_no_active_constraint_and_bad_mask():
+    A, b = np.ones((2, 3, 2)), np.full((2, 3), -5.0)
+    u_nom = np.array([5.0, 0.1])
+    sol = solve(A, b, u_nom, 0.1, U_MIN, U_MAX, active=np.array([False, False]))
+    np.testing.assert_array_equal(sol.u, np.clip(u_nom, U_MIN, U_MAX))
+    assert sol.feasible and sol.cvar == np.inf and sol.status == "optimal"
+    with pytest.raises(ValueError, match="active must be"):
+        solve(A, b, u_nom, 0.1, U_MIN, U_MAX, active=np.array([1, 0]))
+    with pytest.raises(ValueError, match="b must have shape"):
+        solve(A, b[:, :2], u_nom, 0.1, U_MIN, U_MAX)
+    with pytest.raises(ValueError, match="active needs A"):
+        solve(A[0], b[0], u_nom, 0.1, U_MIN, U_MAX, active=np.array([True]))

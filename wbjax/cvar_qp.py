@@ -1,37 +1,51 @@
 """The CVaR control-barrier-function filter: an exact outer-approximation projection solver in JAX.
 
-Problem (u in R^2, N barrier-condition samples ``CBC_n(u) = A[n] @ u + b[n]``, risk level eps)::
+Problem (u in R^2; K constraints, one per obstacle, each over its own N barrier-condition samples
+``CBC_kn(u) = A[k, n] @ u + b[k, n]``; risk level eps)::
 
     min_{u, gamma}  1/2 ||u - u_nom||^2
-    s.t.            gamma - 1/(N eps) sum_n [gamma - (A u + b)_n]^+ >= 0,   u_min <= u <= u_max.
+    s.t.            gamma_k - 1/(N eps) sum_n [gamma_k - (A_k u + b_k)_n]^+ >= 0   (k = 1..K),
+                    u_min <= u <= u_max.
 
-``max_gamma`` of the constraint's left side is ``CVaR_eps(A u + b)``, the mean of the worst
-(smallest) eps-fraction of the samples with a fractional weight on the boundary sample
-(Rockafellar-Uryasev).
-It equals ``min_w w . (A u + b)`` over the capped simplex ``{0 <= w_n <= 1/(N eps), sum w = 1}``,
-so the feasible set is the intersection of the halfspaces ``(A^T w) . u + b . w >= 0``, one per w:
-a convex polygon in the plane.
+``max_gamma`` of a constraint's left side is ``CVaR_eps(A_k u + b_k)``, the mean of the worst
+(smallest) eps-fraction of its samples with a fractional weight on the boundary sample
+(Rockafellar-Uryasev). It equals ``min_w w . (A_k u + b_k)`` over the capped simplex
+``{0 <= w_n <= 1/(N eps), sum w = 1}``, so each constraint's feasible set is the intersection of
+the halfspaces ``(A_k^T w) . u + b_k . w >= 0``, one per w, and the filter's feasible set (all K
+of them and the box) is a convex polygon in the plane. ``A`` (N, 2), ``b`` (N,) is the one-obstacle
+call (K = 1; the same operations and the same bits as before K constraints existed). A constraint
+can be switched off with ``active`` (K,) (an obstacle no sensor sees: it contributes nothing),
+traced, so visibility changes never recompile.
 
 Method (Kelley's outer approximation, exact in 2-D). Each step
 
-1. evaluates the exact tail weights ``w_k`` of ``A u_k + b`` at the current point (the VaR by
+1. evaluates the exact tail weights ``w_k`` of every constraint at the current point (the VaR by
    bisection on the sample count, then snapped to a sample: no sort, no shape depends on eps);
-2. adds the cut ``(A^T w_k) . u + b . w_k >= 0``, a valid outer halfspace that is tight at ``u_k``;
+2. adds the cut ``(A_k^T w_k) . u + b_k . w_k >= 0`` of **every violated constraint** to one
+   shared cut memory: each is a valid outer halfspace of the feasible set, tight at ``u_k``;
 3. projects ``u_nom`` exactly onto the box intersected with all cuts so far. In the plane the
    projection is ``u_nom`` itself, its projection onto one constraint line, or a vertex of two
    lines; all candidates are enumerated in closed form and the nearest feasible one is kept.
 
-A projection that satisfies the true CVaR constraint is optimal (it is the projection onto a
+A projection that satisfies all K true CVaR constraints is optimal (it is the projection onto a
 superset that lies in the set): that is the convergence certificate. If the box and the cuts leave
-nothing, the problem is certainly infeasible and the solver maximises the cut model
-``min_k (g_k . u + h_k)`` over the box instead (the LP optimum is a box corner, a point on a box
-edge where two cuts are equal, or a point where three cuts are equal: enumerated), adding cuts at
-the maximiser; the result is the least-violation box point, flagged ``feasible=False``.
+nothing, the problem is certainly infeasible, and the solver returns the **least-violation**
+answer: the box point that maximises the smallest CVaR, ``max_{u in box} min_k CVaR_k(u)``
+(nearest ``u_nom`` among ties), flagged ``feasible=False``. It maximises the cut model
+``min_c (g_c . u + h_c)`` over all cuts of all constraints, an upper bound of ``min_k CVaR_k``
+(the LP optimum is a box corner, a point on a box edge where two cuts are equal, or a point where
+three cuts are equal: enumerated), adding the cut of every constraint that lies below the model
+at the maximiser, until the model's value there equals the smallest true CVaR (the certificate).
+With K = 1 that is the box point of largest CVaR.
+
+The cut memory holds ``cuts + 2 (K - 1)`` cuts (:func:`cut_memory`); once full, the oldest cuts are
+overwritten (any cut set is a valid outer model, so the certificates stay exact).
 
 Gradients: the loop runs without gradients; the answer is then recomputed once from the final cut
-set, whose cuts are rebuilt from their stored tail patterns as differentiable functions of
-``A, b, eps``. Autodiff through that last closed-form step is the derivative of the active-set
-KKT solution (implicit differentiation at the solution), exact wherever the active set is stable.
+set, whose cuts are rebuilt from their stored tail patterns (and the constraint each came from) as
+differentiable functions of ``A, b, eps``. Autodiff through that last closed-form step is the
+derivative of the active-set KKT solution (implicit differentiation at the solution), exact
+wherever the active set is stable.
 """
 
 from __future__ import annotations
@@ -44,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wbjax.rt.cvar_qp import check_inputs
+from wbjax.rt.cvar_qp import check_active, check_inputs
 
 Array = jax.Array
 
@@ -58,8 +72,9 @@ class SolverOptions(NamedTuple):
 
     Attributes:
       max_iters: budget of projection steps, and again of least-violation steps.
-      cuts: size of the cut memory; once full, the oldest cut is overwritten (any cut set is a
-        valid outer model, so the certificates stay exact).
+      cuts: size of the cut memory for one constraint; with K constraints the memory holds
+        ``cuts + 2 (K - 1)`` (:func:`cut_memory`). Once full, the oldest cut is overwritten (any
+        cut set is a valid outer model, so the certificates stay exact).
       var_steps: bisection steps for the VaR threshold of each sample set.
       rtol: relative feasibility tolerance; ``None`` picks 1e-6 for float32, 1e-9 for float64.
     """
@@ -73,19 +88,32 @@ class SolverOptions(NamedTuple):
 DEFAULT_OPTIONS = SolverOptions()
 
 
+def cut_memory(options: SolverOptions, n_constraints: int) -> int:
+    """Cuts held for ``n_constraints`` constraints: ``options.cuts + 2 (K - 1)``.
+
+    A step adds up to K cuts (one per violated constraint), and the optimum of a 2-D problem is
+    pinned by at most two of them, so two more slots per extra constraint keep the recent cuts of
+    every constraint; the enumerations cost O(memory^2) (projection) and O(memory^3) (least
+    violation) small closed-form candidates, against O(K N var_steps) for the tail weights.
+    """
+    return options.cuts + 2 * (n_constraints - 1)
+
+
 class QPSolution(NamedTuple):
     """Result of :func:`solve` (all fields arrays; batch with ``vmap``).
 
     Attributes:
       u: (2,) the filtered command.
-      gamma: VaR_eps of ``A u + b`` (the boundary sample's value).
-      cvar: CVaR_eps of ``A u + b`` (the constraint value; >= 0 when feasible).
-      feasible: some box point satisfies the constraint and ``u`` does.
-      converged: the optimality certificate holds (feasible: ``cvar >= -tol``; infeasible: the
-        cut model's value at ``u`` equals the true CVaR within tol).
+      gamma: VaR_eps of the binding constraint's samples at ``u`` (its boundary sample's value).
+      cvar: the smallest CVaR_eps over the active constraints at ``u`` (>= 0 when feasible; with
+        K = 1 the constraint's CVaR). ``+inf`` when no constraint is active (an empty minimum;
+        then ``u`` is ``u_nom`` clipped to the box, and ``gamma`` is ``+inf`` too).
+      feasible: some box point satisfies every active constraint and ``u`` does.
+      converged: the optimality certificate holds (feasible: every active ``cvar_k >= -tol``;
+        infeasible: the cut model's value at ``u`` equals the smallest true CVaR within tol).
       iters: cutting-plane steps used until the certificate first held (``max_iters`` if never).
       residual: constraint violation ``max(0, -cvar)`` when a feasible point was found, otherwise
-        the least-violation optimality gap (model value minus true CVaR at ``u``).
+        the least-violation optimality gap (model value minus smallest true CVaR at ``u``).
     """
 
     u: Array
@@ -97,6 +125,14 @@ class QPSolution(NamedTuple):
     residual: Array
 
 
+class _Cuts(NamedTuple):
+    codes: Array  # (C, N) int8 tail pattern of each cut (to rebuild it with gradients)
+    owner: Array  # (C,) int32 the constraint each cut belongs to
+    g: Array  # (C, 2) cut normals A_k^T w
+    h: Array  # (C,) cut offsets b_k . w
+    used: Array  # (C,) bool
+
+
 class _LoopState(NamedTuple):
     cuts: _Cuts
     slot: Array  # next cut slot (cyclic)
@@ -106,13 +142,28 @@ class _LoopState(NamedTuple):
     u: Array  # current model answer
     meta: Array  # (6,) its two defining rows
     codes4: Array  # (4, N) tail patterns of the cuts those rows name
+    owner4: Array  # (4,) their constraints
+    codes_u: Array  # (K, N) every constraint's tail pattern at u
 
 
-class _Cuts(NamedTuple):
-    codes: Array  # (K, N) int8 tail pattern of each cut (to rebuild it with gradients)
-    g: Array  # (K, 2) cut normals A^T w
-    h: Array  # (K,) cut offsets b . w
-    used: Array  # (K,) bool
+class _Eval(NamedTuple):
+    """Every constraint at one point: tail patterns (K, N), cuts (K, 2), (K,), CVaRs (K,)."""
+
+    codes: Array
+    g: Array
+    h: Array
+    value: Array
+
+
+def _per_constraint(f, *args):
+    """``f`` (written for one constraint) over the leading K axis of ``args``.
+
+    K = 1 calls ``f`` on the single constraint and restores the axis, so the one-obstacle solve
+    runs exactly the operations it ran before K constraints existed (the same bits); K > 1 vmaps.
+    """
+    if args[0].shape[0] == 1:
+        return jax.tree.map(lambda x: x[None], f(*(x[0] for x in args)))
+    return jax.vmap(f)(*args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,13 +378,14 @@ def _maximize_table(k: int) -> np.ndarray:
     return np.array(rows, np.int32).reshape(-1, 6)
 
 
-def _rebuild(meta, codes4, A, b, eps, n, u_nom, u_min, u_max, k):
+def _rebuild(meta, codes4, owner4, A, b, eps, n, u_nom, u_min, u_max, k):
     """The point defined by ``meta`` = two rows (type, p, q), from live data (differentiable).
 
-    ``codes4`` (4, N) holds the tail patterns of the cuts named at positions (p_a, q_a, p_b, q_b).
+    ``codes4`` (4, N) holds the tail patterns of the cuts named at positions (p_a, q_a, p_b, q_b),
+    ``owner4`` (4,) their constraints.
     """
     dtype = A.dtype
-    g, h = _cuts_from_codes(codes4, A, b, eps, n)
+    g, h = _cuts_from_codes(codes4, owner4, A, b, eps, n)
     idx = meta[jnp.array([1, 2, 4, 5])]
     side = jnp.clip(idx - k, 0, 3)
     box_n = jnp.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]], dtype)[side]
@@ -362,9 +414,13 @@ def _rebuild(meta, codes4, A, b, eps, n, u_nom, u_min, u_max, k):
     return jnp.stack([p0, p1])
 
 
-def _cuts_from_codes(codes: Array, A: Array, b: Array, eps: Array, n: Array):
-    w = _weights_from_codes(codes, eps, A.dtype, n)
-    return w @ A, w @ b
+def _cuts_from_codes(codes: Array, owner: Array, A: Array, b: Array, eps: Array, n: Array):
+    """Cut normals and offsets of tail patterns ``codes`` (R, N) of constraints ``owner`` (R,)."""
+    if A.shape[0] == 1:  # one constraint: the one-constraint operations (same bits)
+        w = _weights_from_codes(codes, eps, A.dtype, n[0])
+        return w @ A[0], w @ b[0]
+    w = _weights_from_codes(codes, eps, A.dtype, n[owner][:, None])
+    return jnp.einsum("rn,rnm->rm", w, A[owner]), jnp.sum(w * b[owner], axis=-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -379,55 +435,83 @@ def _tolerances(A, b, u_min, u_max, rtol):
 
 
 class _Problem(NamedTuple):
-    A: Array
-    b: Array
+    A: Array  # (K, N, 2)
+    b: Array  # (K, N)
     u_nom: Array
     eps: Array
-    n: Array
+    n: Array  # (K,) real samples per constraint
     u_min: Array
     u_max: Array
     warm: Array
     tol_u: Array
     tol_c: Array
+    active: Array  # (K,) bool
 
 
-def _add_cut(prob: _Problem, cuts: _Cuts, slot, u, options: SolverOptions, keep=True):
-    """Write the cut tight at ``u`` into slot ``slot % K``; also return its value ``CVaR(u)``."""
-    codes = _tail_codes(prob.A @ u + prob.b, prob.eps, options.var_steps, prob.n)[0]
-    w = _weights_from_codes(codes, prob.eps, prob.A.dtype, prob.n)
-    g, h = w @ prob.A, w @ prob.b
-    i = slot % options.cuts
+def _evaluate_one(A, b, n, u, eps, steps: int):
+    """One constraint at ``u``: its tail pattern, the cut tight there and its CVaR."""
+    codes = _tail_codes(A @ u + b, eps, steps, n)[0]
+    w = _weights_from_codes(codes, eps, A.dtype, n)
+    g, h = w @ A, w @ b
+    return codes, g, h, g @ u + h
+
+
+def _evaluate(prob: _Problem, u: Array, options: SolverOptions) -> _Eval:
+    def one(A, b, n):
+        return _evaluate_one(A, b, n, u, prob.eps, options.var_steps)
+
+    return _Eval(*_per_constraint(one, prob.A, prob.b, prob.n))
+
+
+def _add_cuts(cuts: _Cuts, slot, ev: _Eval, keep: Array, memory: int):
+    """Write the cuts where ``keep`` (K,) into the next slots (cyclic); return the next slot."""
+    pos = slot + jnp.cumsum(keep) - 1
+    idx = jnp.where(keep, pos % memory, memory)  # index `memory`: out of range, dropped
+    owner = jnp.arange(keep.shape[0], dtype=jnp.int32)
+
+    def put(full, new):
+        return full.at[idx].set(new, mode="drop")
+
     new = _Cuts(
-        cuts.codes.at[i].set(jnp.where(keep, codes, cuts.codes[i])),
-        cuts.g.at[i].set(jnp.where(keep, g, cuts.g[i])),
-        cuts.h.at[i].set(jnp.where(keep, h, cuts.h[i])),
-        cuts.used.at[i].set(cuts.used[i] | keep),
-    )
-    return new, g @ u + h
+        put(cuts.codes, ev.codes), put(cuts.owner, owner), put(cuts.g, ev.g),
+        put(cuts.h, ev.h), put(cuts.used, jnp.ones_like(keep)),
+    )  # fmt: skip
+    return new, slot + jnp.sum(keep)
 
 
-def _involved_codes(cuts: _Cuts, meta: Array, k: int) -> Array:
-    return cuts.codes[jnp.clip(meta[jnp.array([1, 2, 4, 5])], 0, k - 1)]
+def _cut_rule(ok: Array, active: Array, gate: Array = True) -> tuple[Array, Array]:
+    """(every active constraint holds, which cuts to keep): the violated ones, or all when none
+    is (with K = 1: always the one cut, as the one-constraint solver does)."""
+    all_ok = jnp.all(ok)
+    return all_ok, gate & active & (~ok | all_ok)
+
+
+def _involved(cuts: _Cuts, meta: Array, memory: int) -> tuple[Array, Array]:
+    idx = jnp.clip(meta[jnp.array([1, 2, 4, 5])], 0, memory - 1)
+    return cuts.codes[idx], cuts.owner[idx]
 
 
 def _initial_state(prob: _Problem, options: SolverOptions, with_warm: bool) -> _LoopState:
-    k, dtype = options.cuts, prob.A.dtype
+    n_con, n_rows = prob.A.shape[0], prob.A.shape[1]
+    memory, dtype = cut_memory(options, n_con), prob.A.dtype
     cuts = _Cuts(
-        jnp.zeros((k, prob.A.shape[0]), jnp.int8),
-        jnp.zeros((k, 2), dtype),
-        jnp.zeros((k,), dtype),
-        jnp.zeros((k,), bool),
+        jnp.zeros((memory, n_rows), jnp.int8),
+        jnp.zeros((memory,), jnp.int32),
+        jnp.zeros((memory, 2), dtype),
+        jnp.zeros((memory,), dtype),
+        jnp.zeros((memory,), bool),
     )
-    # One initial cut: at the warm start if given (its cut is usually the active one), else at
+    # The first cuts: at the warm start if given (its cut is usually the active one), else at
     # u_nom (whose cut certifies it in one step when it is safe).
-    starts = [prob.warm] if with_warm else [jnp.clip(prob.u_nom, prob.u_min, prob.u_max)]
-    for slot, u0 in enumerate(starts):
-        cuts, _ = _add_cut(prob, cuts, slot, u0, options)
-    meta0 = jnp.asarray(_projection_table(k))[0]
+    u0 = prob.warm if with_warm else jnp.clip(prob.u_nom, prob.u_min, prob.u_max)
+    ev = _evaluate(prob, u0, options)
+    _, keep = _cut_rule(~prob.active | (ev.value >= -prob.tol_c), prob.active)
+    cuts, slot = _add_cuts(cuts, jnp.array(0), ev, keep, memory)
+    meta0 = jnp.asarray(_projection_table(memory))[0]
     false = jnp.array(False)
+    codes4, owner4 = _involved(cuts, meta0, memory)
     return _LoopState(
-        cuts, jnp.array(len(starts)), jnp.array(0), false, false, starts[0], meta0,
-        _involved_codes(cuts, meta0, k),
+        cuts, slot, jnp.array(0), false, false, u0, meta0, codes4, owner4, ev.codes
     )  # fmt: skip
 
 
@@ -435,8 +519,8 @@ def _project_phase(
     prob: _Problem, state: _LoopState, options: SolverOptions, limit: int | None = None
 ) -> _LoopState:
     """Cutting planes toward the projection, until certified, empty, or ``limit`` steps."""
-    k = options.cuts
-    table = jnp.asarray(_projection_table(k))
+    memory = cut_memory(options, prob.A.shape[0])
+    table = jnp.asarray(_projection_table(memory))
     limit = options.max_iters if limit is None else limit
 
     def running(st):
@@ -447,20 +531,25 @@ def _project_phase(
         u_k, found, best = _project(
             prob.u_nom, c.g, c.h, c.used, prob.u_min, prob.u_max, prob.tol_u
         )
-        cuts, cvar_k = _add_cut(prob, c, st.slot, u_k, options, keep=found)
+        ev = _evaluate(prob, u_k, options)
+        all_ok, keep = _cut_rule(~prob.active | (ev.value >= -prob.tol_c), prob.active, found)
+        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory)
+        codes4, owner4 = _involved(c, table[best], memory)
         return _LoopState(
-            cuts, st.slot + found, st.it + 1, found & (cvar_k >= -prob.tol_c), ~found,
+            cuts, slot, st.it + 1, found & all_ok, ~found,
             jnp.where(found, u_k, st.u), jnp.where(found, table[best], st.meta),
-            jnp.where(found, _involved_codes(c, table[best], k), st.codes4),
+            jnp.where(found, codes4, st.codes4), jnp.where(found, owner4, st.owner4),
+            jnp.where(found, ev.codes, st.codes_u),
         )  # fmt: skip
 
     return jax.lax.while_loop(running, step, state)
 
 
 def _maximize_phase(prob: _Problem, state: _LoopState, options: SolverOptions) -> _LoopState:
-    """For an empty model (infeasible problem): cutting planes toward the CVaR's box maximiser."""
-    k = options.cuts
-    table = jnp.asarray(_maximize_table(k))
+    """For an empty model (infeasible problem): cutting planes toward the box maximiser of the
+    smallest CVaR."""
+    memory = cut_memory(options, prob.A.shape[0])
+    table = jnp.asarray(_maximize_table(memory))
 
     def running(st):
         return (st.it < 2 * options.max_iters) & ~st.done & st.empty
@@ -471,10 +560,12 @@ def _maximize_phase(prob: _Problem, state: _LoopState, options: SolverOptions) -
             prob.u_nom, c.g, c.h, c.used, prob.u_min, prob.u_max, prob.tol_c
         )
         model_k = _model_value(u_k, c.g, c.h, c.used)
-        cuts, cvar_k = _add_cut(prob, c, st.slot, u_k, options)
+        ev = _evaluate(prob, u_k, options)
+        all_ok, keep = _cut_rule(~prob.active | (model_k - ev.value <= prob.tol_c), prob.active)
+        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory)
+        codes4, owner4 = _involved(c, table[best], memory)
         return _LoopState(
-            cuts, st.slot + 1, st.it + 1, model_k - cvar_k <= prob.tol_c, st.empty, u_k,
-            table[best], _involved_codes(c, table[best], k),
+            cuts, slot, st.it + 1, all_ok, st.empty, u_k, table[best], codes4, owner4, ev.codes
         )  # fmt: skip
 
     return jax.lax.while_loop(running, step, state)
@@ -548,6 +639,15 @@ def _compacted(phase, prob, state, pending, options: SolverOptions, batch: int):
     return state
 
 
+def _final_one(A, b, n, last, u, eps):
+    """One constraint's CVaR and VaR at ``u`` from its tail pattern there (differentiable)."""
+    c = A @ u + b
+    value = _weights_from_codes(last, eps, A.dtype, n) @ c
+    on_boundary = last == _BOUNDARY
+    gamma = jnp.sum(jnp.where(on_boundary, c, 0.0)) / jnp.maximum(jnp.sum(on_boundary), 1)
+    return value, gamma
+
+
 def solve(
     A: Array,
     b: Array,
@@ -558,67 +658,106 @@ def solve(
     warm_u: Array | None = None,
     sample_mask: Array | None = None,
     *,
+    active: Array | None = None,
     options: SolverOptions = DEFAULT_OPTIONS,
 ) -> QPSolution:
     """Solve the CVaR-CBF filter QP for one instance (see the module docstring).
 
     Args:
-      A: (N, 2) barrier-condition gradients, ``CBC_n(u) = A[n] @ u + b[n]``.
-      b: (N,) barrier-condition offsets.
+      A: (N, 2) barrier-condition gradients, ``CBC_n(u) = A[n] @ u + b[n]`` (one constraint), or
+        (K, N, 2): one CVaR constraint per leading index (one per obstacle).
+      b: (N,) or (K, N) barrier-condition offsets.
       u_nom: (2,) nominal command.
       eps: risk level in (0, 1); traced (no shape depends on it).
       u_min, u_max: (2,) actuator box.
       warm_u: optional (2,) warm start (e.g. the previous control step's answer): the first
-        cut is placed there instead of at ``u_nom``.
-      sample_mask: optional (N,) bool; only the True rows are samples (N_eff of them), so
-        instances of different sizes can share one compiled shape.
+        cuts are placed there instead of at ``u_nom``.
+      sample_mask: optional (N,) or (K, N) bool; only the True rows are samples (N_eff of them,
+        per constraint), so instances of different sizes can share one compiled shape.
+      active: optional (K,) bool; only the True constraints count (an obstacle that is not
+        visible contributes none). Traced: changing it never recompiles. All by default.
       options: static :class:`SolverOptions`.
 
     Returns:
-      :class:`QPSolution`. Never NaN or inf for finite input. Batch with ``jax.vmap``.
+      :class:`QPSolution`. Never NaN for finite input (and never inf unless no constraint is
+      active: see ``QPSolution.cvar``). Batch with ``jax.vmap``.
     """
     dtype = jnp.result_type(A, b, u_nom)
     A, b, u_nom = (jnp.asarray(x, dtype) for x in (A, b, u_nom))
     u_min, u_max = jnp.asarray(u_min, dtype), jnp.asarray(u_max, dtype)
     eps = jnp.asarray(eps, dtype)
+    if A.ndim == 2:  # one constraint
+        A, b = A[None], b[None]
+    n_con, n_rows = A.shape[0], A.shape[1]
+    if A.shape != (n_con, n_rows, 2) or b.shape != (n_con, n_rows):
+        raise ValueError(f"A must be (N, 2) or (K, N, 2) with b (N,) or (K, N); got {A.shape}, "
+                         f"{b.shape}")  # fmt: skip
+    all_active = active is None
+    active = jnp.ones((n_con,), bool) if all_active else jnp.asarray(active, bool)
     rtol = options.rtol if options.rtol is not None else (1e-6 if dtype == jnp.float32 else 1e-9)
     if sample_mask is None:
-        n = jnp.asarray(A.shape[0], dtype)
-        tol_u, tol_c = _tolerances(A, b, u_min, u_max, rtol)
+        n = jnp.full((n_con,), n_rows, dtype)
+        b_real = b
     else:
-        sample_mask = jnp.asarray(sample_mask, bool)
-        n = jnp.sum(sample_mask).astype(dtype)
-        A = jnp.where(sample_mask[:, None], A, 0.0)
+        sample_mask = jnp.broadcast_to(jnp.asarray(sample_mask, bool), (n_con, n_rows))
+        n = jnp.sum(sample_mask, axis=-1).astype(dtype)
+        A = jnp.where(sample_mask[..., None], A, 0.0)
         b_real = jnp.where(sample_mask, b, 0.0)
-        tol_u, tol_c = _tolerances(A, b_real, u_min, u_max, rtol)
-        # Parked rows: 0 . u + (a value above every real row anywhere in the box).
+        # Parked rows: 0 . u + (a value above every real row of their constraint in the box).
         u_abs = jnp.max(jnp.abs(jnp.stack([u_min, u_max])))
-        reach = jnp.abs(b_real) + jnp.sum(jnp.abs(A), axis=1) * u_abs
-        b = jnp.where(sample_mask, b, _above(reach, sample_mask))
+        reach = jnp.abs(b_real) + jnp.sum(jnp.abs(A), axis=-1) * u_abs
+        top = jnp.max(jnp.where(sample_mask, jnp.abs(reach), 0.0), axis=-1, keepdims=True)
+        b = jnp.where(sample_mask, b, jax.lax.stop_gradient(2.0 * top + 1.0))
+    if all_active:
+        tol_u, tol_c = _tolerances(A, b_real, u_min, u_max, rtol)
+    else:  # the scale of the active constraints only (an inactive one's data is ignored)
+        tol_u, tol_c = _tolerances(
+            jnp.where(active[:, None, None], A, 0.0), jnp.where(active[:, None], b_real, 0.0),
+            u_min, u_max, rtol,
+        )  # fmt: skip
 
     # ---- the cutting-plane search, without gradients ----------------------------------
     stop = jax.lax.stop_gradient
     warm = jnp.clip(u_nom if warm_u is None else jnp.asarray(warm_u, dtype), u_min, u_max)
-    prob = _Problem(*(stop(x) for x in (A, b, u_nom, eps, n, u_min, u_max, warm, tol_u, tol_c)))
+    prob = _Problem(
+        *(stop(x) for x in (A, b, u_nom, eps, n, u_min, u_max, warm, tol_u, tol_c)), active
+    )
     state = _searcher(options, warm_u is not None)(prob)
 
     # ---- the answer, rebuilt from its active constraints with gradients -----------------
-    u = _rebuild(state.meta, state.codes4, A, b, eps, n, u_nom, u_min, u_max, options.cuts)
+    memory = cut_memory(options, n_con)
+    u = _rebuild(state.meta, state.codes4, state.owner4, A, b, eps, n, u_nom, u_min, u_max, memory)
     u = jnp.where(jnp.all(jnp.isfinite(u)), u, state.u)  # guard: degenerate rebuild
     u = u + jax.lax.stop_gradient(jnp.clip(u, u_min, u_max) - u)  # in the box, to rounding
-    # The newest cut was taken at state.u (= u up to rounding): its tail pattern gives the CVaR.
+    # The newest cuts were taken at state.u (= u up to rounding): their tail patterns give the
+    # CVaRs; the smallest over the active constraints is the answer's.
+    values, gammas = _per_constraint(
+        lambda A_k, b_k, n_k, last: _final_one(A_k, b_k, n_k, last, u, eps),
+        A, b, n, state.codes_u,
+    )  # fmt: skip
+    values = jnp.where(active, values, jnp.inf)
+    binding = jnp.argmin(values)
+    value, gamma = values[binding], jnp.where(active[binding], gammas[binding], jnp.inf)
     cuts = state.cuts
-    last = cuts.codes[(state.slot - 1) % options.cuts]
-    c = A @ u + b
-    value = _weights_from_codes(last, eps, dtype, n) @ c
-    on_boundary = last == _BOUNDARY
-    gamma = jnp.sum(jnp.where(on_boundary, c, 0.0)) / jnp.maximum(jnp.sum(on_boundary), 1)
     model_gap = _model_value(jax.lax.stop_gradient(u), cuts.g, cuts.h, cuts.used) - value
     feasible = ~state.empty & (value >= -tol_c)
     residual = jnp.where(
         state.empty, jnp.maximum(jax.lax.stop_gradient(model_gap), 0.0), jnp.maximum(-value, 0.0)
     )
     return QPSolution(u, gamma, value, feasible, state.done, state.it.astype(jnp.int32), residual)
+
+
+def cvars(
+    A: Array, b: Array, u: Array, eps: Array, sample_mask: Array | None = None,
+    active: Array | None = None,
+) -> Array:  # fmt: skip
+    """``CVaR_eps(A_k u + b_k)`` of each constraint (K,) at a point ``u`` (``+inf`` where not
+    ``active``); A (K, N, 2), b (K, N), ``sample_mask`` (K, N) as in :func:`solve`."""
+    A, b = jnp.asarray(A), jnp.asarray(b)
+    masks = jnp.ones(b.shape, bool) if sample_mask is None else jnp.asarray(sample_mask, bool)
+    masks = jnp.broadcast_to(masks, b.shape)
+    values = jax.vmap(lambda A_k, b_k, m_k: cvar(A_k @ u + b_k, eps, mask=m_k)[0])(A, b, masks)
+    return values if active is None else jnp.where(jnp.asarray(active, bool), values, jnp.inf)
 
 
 def solve_halfspace(a: Array, b: Array, u_nom: Array, u_min: Array, u_max: Array) -> QPSolution:
@@ -631,11 +770,16 @@ def solve_halfspace(a: Array, b: Array, u_nom: Array, u_min: Array, u_max: Array
     return solve(a[None, :], jnp.reshape(b, (1,)), u_nom, 0.5, u_min, u_max, options=options)
 
 
-def validate(A, b, u_nom, eps, u_min, u_max) -> None:
+def validate(A, b, u_nom, eps, u_min, u_max, active=None) -> None:
     """Check one problem's inputs at the edge (outside jit); raise ``ValueError`` on bad input.
 
-    The vehicle path's checks (shapes, finiteness, eps in (0, 1), ordered box), plus m = 2.
+    The vehicle path's checks (shapes (N, 2) / (N,) or (K, N, 2) / (K, N), finiteness, eps in
+    (0, 1), ordered box, ``active`` a (K,) bool array), plus m = 2.
     """
     A = check_inputs(A, b, u_nom, eps, u_min, u_max)[0]
-    if A.shape[1] != 2:
+    if A.shape[-1] != 2:
         raise ValueError(f"this solver is for u in R^2 (acceleration, steering); A is {A.shape}")
+    if active is not None:
+        if A.ndim != 3:
+            raise ValueError("active needs A of shape (K, N, 2)")
+        check_active(active, A.shape[0])

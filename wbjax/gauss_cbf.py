@@ -41,7 +41,15 @@ import jax.numpy as jnp
 from jax.scipy.special import ndtri
 
 from wbjax.cbf import barrier_row
-from wbjax.cvar_qp import QPSolution, _maximize_model, _project
+from wbjax.cvar_qp import (
+    QPSolution,
+    _combinations,
+    _maximize_model,
+    _per_constraint,
+    _project,
+    cut_memory,
+)
+from wbjax.cvar_qp import SolverOptions as CutOptions
 
 Array = jax.Array
 
@@ -112,15 +120,20 @@ def barrier_moments(
 
 
 class _State(NamedTuple):
-    g: Array  # (K, 2) cut normals
-    h: Array  # (K,) cut offsets
-    used: Array  # (K,) bool
+    g: Array  # (C, 2) cut normals
+    h: Array  # (C,) cut offsets
+    used: Array  # (C,) bool
     u: Array  # (2,) current point
-    cut_g: Array  # (2,) normal of c's tangent cut at u (the next cut)
-    cut_h: Array  # offset of that cut
+    cut_g: Array  # (K, 2) normals of each c_k's tangent cut at u (the next cuts)
+    cut_h: Array  # (K,) offsets of those cuts
+    value: Array  # (K,) c_k(u)
+    slot: Array  # int: next cut slot (cyclic)
     empty: Array  # bool: box ∩ cuts was empty at the last step
-    done: Array  # bool: u is feasible, c(u) >= -tol (so optimal: the cuts are an outer model)
+    done: Array  # bool: u is feasible, every active c_k(u) >= -tol (so optimal: outer model)
     it: Array  # int32: steps taken
+    model: Array  # the cut model's value at u (before u's own cuts)
+    best_u: Array  # (2,) K > 1, infeasible: the iterate of largest min_k c_k so far
+    best: Array  # its min_k c_k
 
 
 def _constraint(u: Array, mean: Array, cov: Array, kappa: Array):
@@ -189,6 +202,78 @@ def _polish(u0, u_nom, mean, cov, kappa, u_min, u_max, tol_u, tol_c, empty, step
     return jnp.clip(pick, u_min, u_max)
 
 
+def _polish_k(u0, u_nom, mean, cov, kappa, active, u_min, u_max, tol_u, tol_c, steps: int = 4):
+    """:func:`_polish` for K > 1 constraints: Newton from Kelley's point on every active set of at
+    most two constraints that can hold the optimum in the plane. Candidates: u0; for each k the
+    projection onto the curve ``c_k = 0`` alone and the root of ``c_k`` along the box side u0 lies
+    on; for each pair (j, k) the point where ``c_j = c_k = 0`` (2-D Newton). Of those in the box
+    with every active ``c >= -tol``, the nearest to ``u_nom`` is returned (u0 if none).
+    """
+    dtype = u0.dtype
+    grad = jax.grad(_value)
+    hess = jax.jacfwd(grad)
+
+    def on_curve(m, c):
+        def curve_step(_, z):
+            u, lam = z[:2], z[2]
+            gc, hc = grad(u, m, c, kappa), hess(u, m, c, kappa)
+            r = jnp.concatenate([u - u_nom - lam * gc, _value(u, m, c, kappa)[None]])
+            jac = jnp.zeros((3, 3), dtype)
+            jac = jac.at[:2, :2].set(jnp.eye(2, dtype=dtype) - lam * hc)
+            jac = jac.at[:2, 2].set(-gc).at[2, :2].set(gc)
+            dz = jnp.linalg.solve(jac, -r)
+            return jnp.where(jnp.all(jnp.isfinite(dz)), z + dz, z)
+
+        g0 = grad(u0, m, c, kappa)
+        lam0 = jnp.sqrt(jnp.sum((u0 - u_nom) ** 2) / jnp.maximum(jnp.sum(g0**2), 1e-30))
+        return jax.lax.fori_loop(0, steps, curve_step, jnp.concatenate([u0, lam0[None]]))[:2]
+
+    dist = jnp.abs(jnp.stack([u0 - u_min, u_max - u0]))
+    free = 1 - jnp.argmin(jnp.min(dist, axis=0))  # the coordinate free along u0's nearest side
+    unit = jnp.eye(2, dtype=dtype)[free]
+
+    def on_edge(m, c):
+        def edge_step(_, u):
+            v, gc = _value(u, m, c, kappa), grad(u, m, c, kappa)
+            d = -v / jnp.where(jnp.abs(gc[free]) > 1e-30, gc[free], 1e-30)
+            return jnp.where(jnp.isfinite(d), u + d * unit, u)
+
+        return jax.lax.fori_loop(0, steps, edge_step, u0)
+
+    def on_pair(mj, cj, mk, ck):
+        def pair_step(_, u):
+            r = jnp.stack([_value(u, mj, cj, kappa), _value(u, mk, ck, kappa)])
+            jac = jnp.stack([grad(u, mj, cj, kappa), grad(u, mk, ck, kappa)])
+            du = jnp.linalg.solve(jac, -r)
+            return jnp.where(jnp.all(jnp.isfinite(du)), u + du, u)
+
+        return jax.lax.fori_loop(0, steps, pair_step, u0)
+
+    j, k = _combinations(mean.shape[0], 2)
+    cands = jnp.concatenate(
+        [
+            u0[None],
+            jax.vmap(on_curve)(mean, cov),
+            jax.vmap(on_edge)(mean, cov),
+            jax.vmap(on_pair)(mean[j], cov[j], mean[k], cov[k]),
+        ]
+    )
+    owners = jnp.concatenate([jnp.ones((1,), bool), active, active, active[j] & active[k]])
+    inside = jnp.all((cands >= u_min - tol_u) & (cands <= u_max + tol_u), axis=1)
+    vals = jax.vmap(lambda u: jax.vmap(lambda m, c: _value(u, m, c, kappa))(mean, cov))(cands)
+    safe = jnp.all(~active[None, :] | (vals >= -tol_c), axis=1)
+    ok = owners & inside & safe & jnp.all(jnp.isfinite(cands), axis=1)
+    score = jnp.where(ok, jnp.sum((cands - u_nom) ** 2, axis=1), jnp.inf)
+    best = jnp.argmin(score)
+    pick = jnp.where(jnp.isfinite(score[best]), cands[best], u0)
+    return jnp.clip(pick, u_min, u_max)
+
+
+def _tol_c(mean, cov, u_scale, rtol):
+    spread = jnp.sqrt(jnp.maximum(jnp.max(jnp.diag(cov)), 0.0))
+    return rtol * (1.0 + jnp.abs(mean[2]) + (jnp.max(jnp.abs(mean[:2])) + spread) * u_scale)
+
+
 def solve(
     mean: Array,
     cov: Array,
@@ -197,41 +282,84 @@ def solve(
     u_min: Array,
     u_max: Array,
     *,
+    active: Array | None = None,
     options: GaussOptions = DEFAULT_GAUSS,
 ) -> QPSolution:
     """The Gaussian-CVaR CBF filter for one instance (module doc); vmap for a batch.
 
+    With K constraints (one per obstacle) every ``c_k(u) >= 0`` must hold; Kelley adds the
+    tangent cut of every violated constraint at each step (one shared cut memory of
+    ``wbjax.cvar_qp.cut_memory`` cuts), the certificate is that every active ``c_k >= -tol`` at
+    a projection, and an infeasible problem returns the box point maximising ``min_k c_k``.
+
     Args:
-        mean: (3,) mean of ``(a_0, a_1, b)``; cov: (3, 3) its covariance (PSD).
+        mean: (3,) mean of ``(a_0, a_1, b)``; cov: (3, 3) its covariance (PSD). Or (K, 3) and
+            (K, 3, 3): one constraint per obstacle.
         u_nom: (2,) nominal command; eps: risk level in (0, 1), traced.
         u_min, u_max: (2,) actuator box.
+        active: optional (K,) bool: only the True constraints count (traced, no recompilation).
         options: static :class:`GaussOptions`.
 
     Returns:
-        ``wbjax.cvar_qp.QPSolution``: ``cvar`` is ``c(u)`` (the Gaussian CVaR of the condition),
-        ``gamma`` its VaR ``mu - z_{1-eps} sigma``; never NaN for finite input.
+        ``wbjax.cvar_qp.QPSolution``: ``cvar`` is the smallest active ``c_k(u)`` (the Gaussian
+        CVaR of the condition; ``+inf`` when none is active), ``gamma`` that constraint's VaR
+        ``mu - z_{1-eps} sigma``; never NaN for finite input.
     """
     dtype = jnp.result_type(mean, cov, u_nom)
     mean, cov, u_nom = (jnp.asarray(x, dtype) for x in (mean, cov, u_nom))
+    if mean.ndim == 1:  # one constraint
+        mean, cov = mean[None], cov[None]
+    n_con = mean.shape[0]
+    if mean.shape != (n_con, 3) or cov.shape != (n_con, 3, 3):
+        raise ValueError(f"mean must be (3,) or (K, 3), cov (3, 3) or (K, 3, 3); got "
+                         f"{mean.shape}, {cov.shape}")  # fmt: skip
+    all_active = active is None
+    active = jnp.ones((n_con,), bool) if all_active else jnp.asarray(active, bool)
     u_min, u_max = jnp.asarray(u_min, dtype), jnp.asarray(u_max, dtype)
     eps = jnp.asarray(eps, dtype)
     kappa = gaussian_cvar_factor(eps)
     rtol = options.rtol if options.rtol is not None else (1e-6 if dtype == jnp.float32 else 1e-9)
     u_scale = 1.0 + jnp.max(jnp.abs(jnp.stack([u_min, u_max])))
     tol_u = rtol * u_scale
-    spread = jnp.sqrt(jnp.maximum(jnp.max(jnp.diag(cov)), 0.0))
-    tol_c = rtol * (1.0 + jnp.abs(mean[2]) + (jnp.max(jnp.abs(mean[:2])) + spread) * u_scale)
-    k = options.cuts
+    tol_c = jnp.max(
+        jnp.where(active, _per_constraint(lambda m, c: _tol_c(m, c, u_scale, rtol), mean, cov), 0.0)
+    )
+    memory = cut_memory(CutOptions(cuts=options.cuts), n_con)
+
+    def at(u):
+        """Every constraint at u: values (K,), tangent cuts (K, 2), (K,)."""
+        return _per_constraint(lambda m, c: _constraint(u, m, c, kappa), mean, cov)
+
+    def holds(value):
+        return ~active | (value >= -tol_c)
 
     def step(st: _State) -> _State:
-        slot = st.it % k
-        g, h = st.g.at[slot].set(st.cut_g), st.h.at[slot].set(st.cut_h)
-        used = st.used.at[slot].set(True)
+        all_ok = jnp.all(holds(st.value))
+        if n_con == 1:  # the one-constraint rule: the tangent cut at every step
+            keep = active & (~holds(st.value) | all_ok)
+        else:  # the violated constraints' cuts; least violation: those below the model at u
+            below = active & (st.model - st.value > tol_c)
+            keep = jnp.where(st.empty, below, active & (~holds(st.value) | all_ok))
+        pos = st.slot + jnp.cumsum(keep) - 1
+        idx = jnp.where(keep, pos % memory, memory)
+        g = st.g.at[idx].set(st.cut_g, mode="drop")
+        h = st.h.at[idx].set(st.cut_h, mode="drop")
+        used = st.used.at[idx].set(True, mode="drop")
         p, found, _ = _project(u_nom, g, h, used, u_min, u_max, tol_u)
         q, _ = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
         u = jnp.where(found, p, q)
-        value, cut_g, cut_h = _constraint(u, mean, cov, kappa)  # the certificate and next cut
-        return _State(g, h, used, u, cut_g, cut_h, ~found, found & (value >= -tol_c), st.it + 1)
+        value, cut_g, cut_h = at(u)  # the certificate and the next cuts
+        done = found & jnp.all(holds(value))
+        model = jnp.min(jnp.where(used, g @ u + h, jnp.inf))
+        smallest = jnp.min(jnp.where(active, value, jnp.inf))
+        if n_con > 1:  # least violation: stop on its certificate (model at u = min_k c_k(u))
+            done = done | (~found & (model - smallest <= tol_c))
+        better = ~found & (smallest > st.best)
+        return _State(
+            g, h, used, u, cut_g, cut_h, value, st.slot + jnp.sum(keep, dtype=jnp.int32),
+            ~found, done, st.it + 1, model, jnp.where(better, u, st.best_u),
+            jnp.where(better, smallest, st.best),
+        )  # fmt: skip
 
     def running(st: _State) -> Array:
         return (st.it < options.iters) & ~st.done
@@ -240,19 +368,26 @@ def solve(
     # steps), and Kelley stops at the first projection that is feasible. Under vmap a while_loop
     # runs until every member stops, so a batch far from the obstacle costs one evaluation of c.
     u_box = jnp.clip(u_nom, u_min, u_max)
-    value0, cut_g0, cut_h0 = _constraint(u_box, mean, cov, kappa)
+    value0, cut_g0, cut_h0 = at(u_box)
     start = _State(
-        g=jnp.zeros((k, 2), dtype),
-        h=jnp.zeros((k,), dtype),
-        used=jnp.zeros((k,), bool),
+        g=jnp.zeros((memory, 2), dtype),
+        h=jnp.zeros((memory,), dtype),
+        used=jnp.zeros((memory,), bool),
         u=u_box,
         cut_g=cut_g0,
         cut_h=cut_h0,
+        value=value0,
+        slot=jnp.zeros((), jnp.int32),
         empty=jnp.asarray(False),
-        done=value0 >= -tol_c,
+        done=jnp.all(holds(value0)),
         it=jnp.zeros((), jnp.int32),
+        model=jnp.asarray(jnp.inf, dtype),
+        best_u=u_box,
+        best=jnp.asarray(-jnp.inf, dtype),
     )
     st = jax.lax.while_loop(running, step, start)
+    if n_con > 1:  # least violation: the best iterate (Kelley's iterates need not improve)
+        st = st._replace(u=jnp.where(st.empty, st.best_u, st.u))
     kelley = jnp.clip(st.u, u_min, u_max)
 
     # The Newton polish only where Kelley stopped short of the certificate on a feasible
@@ -260,17 +395,28 @@ def solve(
     # batch in which every member is done skips it.
     def polish(carry):
         u, _ = carry
-        return _polish(u, u_nom, mean, cov, kappa, u_min, u_max, tol_u, tol_c, st.empty), True
+        if n_con == 1:
+            args = (mean[0], cov[0], kappa, u_min, u_max, tol_u, tol_c, st.empty)
+            return _polish(u, u_nom, *args), True
+        u = _polish_k(u, u_nom, mean, cov, kappa, active, u_min, u_max, tol_u, tol_c)
+        return jnp.where(st.empty, carry[0], u), True
 
     u, _ = jax.lax.while_loop(lambda carry: ~carry[1], polish, (kelley, st.done | st.empty))
-    value, _, _ = _constraint(u, mean, cov, kappa)
+    values, _, _ = at(u)
     g3 = jnp.concatenate([u, jnp.ones((1,), dtype)])
-    sigma = jnp.sqrt(jnp.maximum(g3 @ cov @ g3, 0.0))
-    gamma = mean @ g3 + ndtri(eps) * sigma
+
+    def var_one(m, c):
+        sigma = jnp.sqrt(jnp.maximum(g3 @ c @ g3, 0.0))
+        return m @ g3 + ndtri(eps) * sigma
+
+    values = jnp.where(active, values, jnp.inf)
+    binding = jnp.argmin(values)
+    value = values[binding]
+    gamma = jnp.where(active[binding], _per_constraint(var_one, mean, cov)[binding], jnp.inf)
     # feasible: box ∩ cuts is not empty (the cuts prove infeasibility when it is); whether u
-    # satisfies c(u) >= -tol is the certificate, ``converged``
+    # satisfies every c_k(u) >= -tol is the certificate, ``converged``
     feasible = ~st.empty
-    # infeasible: the certificate is that the cut model's value at u equals c(u) (Kelley's gap)
+    # infeasible: the certificate is that the cut model's value at u equals min_k c_k(u)
     model = jnp.min(jnp.where(st.used, st.g @ u + st.h, jnp.inf))
     gap = jnp.maximum(model - value, 0.0)
     converged = jnp.where(st.empty, gap <= tol_c, value >= -tol_c)

@@ -8,18 +8,22 @@ For u in R^m, N barrier samples ``CBC_n(u) = A[n] @ u + b[n]`` and risk level ep
 
 which is ``min 1/2 ||u - u_nom||^2 s.t. CVaR_eps(A u + b) >= 0`` over the box, since the largest
 ``gamma - 1/(N eps) sum_n [gamma - c_n]^+`` over gamma is the lower-tail CVaR (Rockafellar-Uryasev).
+With K obstacles (A (K, N, m), b (K, N)) there is one such constraint per obstacle, each with its
+own ``gamma_k`` and slacks ``s_k``.
 
 When IPOPT does not solve it (it reports the problem infeasible, or fails otherwise), the
 least-violation problem is solved with the same machinery::
 
     max_{u, gamma, s}  gamma - 1/(N eps) sum_n s_n - mu/2 ||u - u_nom||^2   (same s rows, box)
 
-i.e. the box point of largest CVaR, nearest u_nom among ties; ``mu = 1e-6 s / |h|^2`` (h the box
+i.e. the box point of largest CVaR, nearest u_nom among ties; with K constraints the box point
+of largest smallest CVaR, ``max t - mu/2 ||u - u_nom||^2 s.t. t <= gamma_k - 1/(N eps) sum_n
+s_kn`` (one epigraph variable t); ``mu = 1e-6 s / |h|^2`` (h the box
 half-widths, s the rows' mean half-range over the box) makes the maximiser unique and moves the
 CVaR by at most about 1e-6 s. If that maximum is >= -tol the problem was feasible after all and
 the QP is re-solved from the maximiser.
 
-The NLPs are built once per (N, m, tol) and cached, so repeated calls measure solves, not symbol
+The NLPs are built once per (K, N, m, tol) and cached, so repeated calls measure solves, not symbol
 construction. IPOPT prints nothing.
 """
 
@@ -46,32 +50,41 @@ cvar_sorted = cvar
 """Exact lower-tail CVaR of samples (the vehicle path's; re-exported for compatibility)."""
 
 
-_SOLVERS: dict[tuple[int, int, float, str], ca.Function] = {}
+_SOLVERS: dict[tuple[int, int, int, float, str], ca.Function] = {}
 
 
-def _solver(n: int, m: int, tol: float, kind: str) -> ca.Function:
+def _solver(n: int, m: int, tol: float, kind: str, k: int = 1) -> ca.Function:
     """IPOPT on the epigraph NLP (``kind="qp"``) or the least-violation NLP (``"maxcvar"``).
 
-    x = (u (m), gamma, s (N)); parameters p = (A row-major (N m), b (N), u_nom (m), eps, mu).
+    x = (u (m), gamma (K), s (K N)[, t]); parameters p = (A row-major (K N m), b (K N), u_nom
+    (m), eps, mu). With K = 1 the least-violation objective is the CVaR itself (no t).
     """
-    key = (n, m, tol, kind)
+    key = (k, n, m, tol, kind)
     if key in _SOLVERS:
         return _SOLVERS[key]
-    x = ca.SX.sym("x", m + 1 + n)
-    p = ca.SX.sym("p", n * m + n + m + 2)
-    u, gamma, s = x[:m], x[m], x[m + 1 :]
-    A = ca.reshape(p[: n * m], m, n).T
-    b = p[n * m : n * m + n]
-    u_nom = p[n * m + n : n * m + n + m]
+    with_t = kind != "qp" and k > 1
+    x = ca.SX.sym("x", m + k + k * n + int(with_t))
+    p = ca.SX.sym("p", k * n * m + k * n + m + 2)
+    u, gamma = x[:m], x[m : m + k]
+    u_nom = p[k * n * m + k * n : k * n * m + k * n + m]
     eps, mu = p[-2], p[-1]
-    slack_rows = s - gamma + ca.mtimes(A, u) + b  # s_n - gamma + CBC_n(u) >= 0
-    F = gamma - ca.sum1(s) / (n * eps)
+    F, slack_rows = [], []
+    for j in range(k):
+        s = x[m + k + j * n : m + k + (j + 1) * n]
+        A = ca.reshape(p[j * n * m : (j + 1) * n * m], m, n).T
+        b = p[k * n * m + j * n : k * n * m + (j + 1) * n]
+        slack_rows.append(s - gamma[j] + ca.mtimes(A, u) + b)  # s_n - gamma + CBC_n(u) >= 0
+        F.append(gamma[j] - ca.sum1(s) / (n * eps))
     if kind == "qp":
         f = 0.5 * ca.sumsqr(u - u_nom)
-        g = ca.vertcat(F, slack_rows)
+        g = ca.vertcat(*F, *slack_rows)
+    elif not with_t:
+        f = -F[0] + 0.5 * mu * ca.sumsqr(u - u_nom)
+        g = slack_rows[0]
     else:
-        f = -F + 0.5 * mu * ca.sumsqr(u - u_nom)
-        g = slack_rows
+        t = x[-1]
+        f = -t + 0.5 * mu * ca.sumsqr(u - u_nom)
+        g = ca.vertcat(*(F_j - t for F_j in F), *slack_rows)
     opts = {
         "print_time": False,
         "ipopt.print_level": 0,
@@ -85,7 +98,8 @@ def _solver(n: int, m: int, tol: float, kind: str) -> ca.Function:
         "ipopt.jac_c_constant": "yes",
         "ipopt.jac_d_constant": "yes",
     }
-    solver = ca.nlpsol(f"cvar_{kind}_{n}", "ipopt", {"x": x, "p": p, "f": f, "g": g}, opts)
+    name = f"cvar_{kind}_{n}" if k == 1 else f"cvar_{kind}_{k}x{n}"
+    solver = ca.nlpsol(name, "ipopt", {"x": x, "p": p, "f": f, "g": g}, opts)
     _SOLVERS[key] = solver
     return solver
 
@@ -94,6 +108,13 @@ def _run(solver, x0, p, lbx, ubx, n_g):
     out = solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=np.zeros(n_g), ubg=np.full(n_g, np.inf))
     st = solver.stats()
     return np.asarray(out["x"]).ravel(), st["return_status"], int(st.get("iter_count", 0))
+
+
+def _min_cvar(A: np.ndarray, b: np.ndarray, u: np.ndarray, eps: float) -> tuple[float, int]:
+    """The smallest exact CVaR over the K constraints at u, and which constraint it is."""
+    values = [cvar_sorted(A_k @ u + b_k, eps) for A_k, b_k in zip(A, b, strict=True)]
+    j = int(np.argmin(values))
+    return values[j], j
 
 
 def solve_ipopt(
@@ -110,55 +131,71 @@ def solve_ipopt(
     """Solve the CVaR filter with IPOPT (see the module docstring for the maths).
 
     Args:
-      A: (N, m) rows, b: (N,), u_nom: (m,), eps in (0, 1), u_min <= u_max: (m,) box.
+      A: (N, m) rows, b: (N,) (one constraint) or A (K, N, m), b (K, N) (one per obstacle);
+        u_nom: (m,), eps in (0, 1), u_min <= u_max: (m,) box.
       tol: IPOPT's ``tol`` (also its absolute dual, constraint and complementarity tolerances).
         1e-12 by default: at 1e-9 IPOPT stops with complementarity ``y_n slack_n ~ 1e-9`` on
         nearly active rows, multipliers y ~ 1e-6 survive and move u by up to 4e-4 (measured on
         the test corpus); at 1e-12 u is within about 3e-6 of the exact solution, for about the
         same number of iterations.
-      feas_tol: ``feasible`` iff the exact CVaR at u is >= -feas_tol * (1 + max |b| + max_n
-        |A_n| . max(|u_min|, |u_max|)).
+      feas_tol: ``feasible`` iff the smallest exact CVaR at u is >= -feas_tol * (1 + max |b| +
+        max_n |A_n| . max(|u_min|, |u_max|)) (the largest over the constraints).
+
+    Returns:
+      ``cvar`` is the smallest CVaR at u, ``gamma`` the binding constraint's IPOPT gamma.
 
     Raises:
       ValueError: on bad shapes, eps outside (0, 1), u_min > u_max or non-finite input.
     """
     A, b, u_nom, eps, u_min, u_max = check_inputs(A, b, u_nom, eps, u_min, u_max)
-    n, m = A.shape
+    if A.ndim == 2:
+        A, b = A[None], b[None]
+    k, n, m = A.shape
     bound = np.maximum(np.abs(u_min), np.abs(u_max))
-    tol_abs = feas_tol * (1.0 + np.abs(b).max() + (np.abs(A) @ bound).max())
-    h = (u_max - u_min) / 2.0
-    s_c = max(float(np.mean(np.abs(A) @ h)), 1e-12)
-    mu = 1e-6 * s_c / max(float(h @ h), 1e-12)
-    p = np.concatenate([A.ravel(), b, u_nom, [eps, mu]])
-    lbx = np.concatenate([u_min, [-np.inf], np.zeros(n)])
-    ubx = np.concatenate([u_max, [np.inf], np.full(n, np.inf)])
-
-    def start(u: np.ndarray) -> np.ndarray:
-        c = A @ u + b
-        gamma = float(np.sort(c)[min(int(n * eps), n - 1)])
-        return np.concatenate([u, [gamma], np.maximum(gamma - c, 0.0)])
-
-    x, status, iters = _run(
-        _solver(n, m, tol, "qp"), start(np.clip(u_nom, u_min, u_max)), p, lbx, ubx, n + 1
+    tol_abs = feas_tol * max(
+        1.0 + np.abs(b_k).max() + (np.abs(A_k) @ bound).max() for A_k, b_k in zip(A, b, strict=True)
     )
+    h = (u_max - u_min) / 2.0
+    s_c = max(float(np.mean(np.concatenate([np.abs(A_k) @ h for A_k in A]))), 1e-12)
+    mu = 1e-6 * s_c / max(float(h @ h), 1e-12)
+    p = np.concatenate([A.ravel(), b.ravel(), u_nom, [eps, mu]])
+    lbx = np.concatenate([u_min, np.full(k, -np.inf), np.zeros(k * n)])
+    ubx = np.concatenate([u_max, np.full(k, np.inf), np.full(k * n, np.inf)])
+    with_t = k > 1
+    lbx_l = np.concatenate([lbx, [-np.inf]]) if with_t else lbx
+    ubx_l = np.concatenate([ubx, [np.inf]]) if with_t else ubx
+
+    def start(u: np.ndarray, t: bool = False) -> np.ndarray:
+        gammas, slacks = [], []
+        for A_k, b_k in zip(A, b, strict=True):
+            c = A_k @ u + b_k
+            gamma = float(np.sort(c)[min(int(n * eps), n - 1)])
+            gammas.append(gamma)
+            slacks.append(np.maximum(gamma - c, 0.0))
+        x0 = np.concatenate([u, gammas, *slacks])
+        return np.concatenate([x0, [_min_cvar(A, b, u, eps)[0]]]) if t else x0
+
+    n_qp, n_lv = k + k * n, k * n + (k if with_t else 0)
+    u0 = np.clip(u_nom, u_min, u_max)
+    x, status, iters = _run(_solver(n, m, tol, "qp", k), start(u0), p, lbx, ubx, n_qp)
     converged = status in _OK
     if not converged:
         xl, st_l, it_l = _run(
-            _solver(n, m, tol, "maxcvar"), start(np.clip(u_nom, u_min, u_max)), p, lbx, ubx, n
+            _solver(n, m, tol, "maxcvar", k), start(u0, with_t), p, lbx_l, ubx_l, n_lv
         )
         iters += it_l
         u_l = np.clip(xl[:m], u_min, u_max)
-        if cvar_sorted(A @ u_l + b, eps) < -tol_abs:  # infeasible: the least-violation point
+        if _min_cvar(A, b, u_l, eps)[0] < -tol_abs:  # infeasible: the least-violation point
             x, status, converged = xl, "least-violation: " + st_l, st_l in _OK
         else:  # feasible after all: re-solve the QP from the maximiser
-            x2, st2, it2 = _run(_solver(n, m, tol, "qp"), start(u_l), p, lbx, ubx, n + 1)
+            x2, st2, it2 = _run(_solver(n, m, tol, "qp", k), start(u_l), p, lbx, ubx, n_qp)
             iters += it2
             x, status, converged = x2, st2, st2 in _OK
     u = np.clip(x[:m], u_min, u_max)
-    value = cvar_sorted(A @ u + b, eps)
+    value, j = _min_cvar(A, b, u, eps)
     return ReferenceSolution(
         u=u,
-        gamma=float(x[m]),
+        gamma=float(x[m + j]),
         cvar=value,
         feasible=bool(value >= -tol_abs),
         converged=bool(converged),

@@ -6,6 +6,13 @@ The problem, for u in R^m (m = 2 here: acceleration m/s^2, steering rad) and N b
     min_{u, gamma}  1/2 ||u - u_nom||^2
     s.t.  gamma - 1/(N eps) sum_n [gamma - (A u + b)_n]^+ >= 0,   u_min <= u <= u_max.
 
+With K obstacles, A is (K, N, m) and b (K, N): one such CVaR constraint per obstacle, all of them
+required (``active`` (K,) switches constraints off: an obstacle that is not seen). The filter is
+then the projection onto the intersection of the K constraint sets and the box; when that is
+empty, the least-violation answer is the box point that maximises the smallest CVaR,
+``max_{u in box} min_k CVaR_k(u)`` (K = 1: the box point of largest CVaR), nearest u_nom among
+ties. A (N, m), b (N,) is the one-obstacle call: the same operations and results as before.
+
 Maximising the left side over gamma gives ``CVaR_eps(A u + b)``, the mean of the worst eps-fraction
 of the samples (Rockafellar-Uryasev): with the samples sorted ascending and k = floor(N eps), the k
 smallest carry weight 1/(N eps) and the next one the rest, 1 - k/(N eps). Equivalently
@@ -26,7 +33,9 @@ Two solvers, the same answers:
   ends. If box and cuts have no common point, C is empty: maximise the cut model
   ``min_k (g_k . u + c_k)`` over the box (an LP whose optimum is a box corner, a point on a side
   where two cuts are equal, or a point where three are equal) and add cuts at the maximiser until
-  the model's maximum equals the true CVaR there (to tol).
+  the model's maximum equals the true CVaR there (to tol). With K constraints every point is
+  checked against all of them and each violated one adds its cut (phase 2: each one below the
+  model's maximum); the model is the minimum over all cuts, an upper bound of ``min_k CVaR_k``.
 * ``CvarQP``: OSQP on the epigraph QP with one slack per sample, set up once per N (fixed sparsity,
   values updated), warm-started. The cross-check and fallback; see its docstring for the
   infeasibility scheme and the settings.
@@ -52,6 +61,7 @@ __all__ = [
     "CvarQP",
     "cvar",
     "check_inputs",
+    "check_active",
     "solve",
     "solve_cuts",
 ]
@@ -133,18 +143,28 @@ def _cut(A: np.ndarray, AB: np.ndarray, b: np.ndarray, ne: float, u: np.ndarray)
 def check_inputs(A, b, u_nom, eps, u_min, u_max):
     """Validate and convert the filter's inputs; raise ``ValueError`` with a clear message.
 
-    Returns float64 arrays ``(A (N, m), b (N,), u_nom (m,), eps, u_min (m,), u_max (m,))``.
+    Returns float64 arrays ``(A, b, u_nom (m,), eps, u_min (m,), u_max (m,))`` with A (N, m), b
+    (N,) for one constraint or A (K, N, m), b (K, N) for K constraints, as given.
     """
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
     u_nom = np.asarray(u_nom, dtype=float)
     u_min = np.asarray(u_min, dtype=float)
     u_max = np.asarray(u_max, dtype=float)
-    if A.ndim != 2 or A.shape[0] < 1 or A.shape[1] < 1:
-        raise ValueError(f"A must have shape (N, m) with N >= 1, m >= 1; got {A.shape}")
-    n, m = A.shape
-    if b.shape != (n,):
-        raise ValueError(f"b must have shape (N,) = ({n},) to match A {A.shape}; got {b.shape}")
+    if A.ndim == 3:
+        if A.shape[0] < 1 or A.shape[1] < 1 or A.shape[2] < 1:
+            raise ValueError(f"A must have shape (K, N, m) with K, N, m >= 1; got {A.shape}")
+        if b.shape != A.shape[:2]:
+            raise ValueError(
+                f"b must have shape (K, N) = {A.shape[:2]} to match A {A.shape}; got {b.shape}"
+            )
+    else:
+        if A.ndim != 2 or A.shape[0] < 1 or A.shape[1] < 1:
+            raise ValueError(f"A must have shape (N, m) with N >= 1, m >= 1; got {A.shape}")
+        n = A.shape[0]
+        if b.shape != (n,):
+            raise ValueError(f"b must have shape (N,) = ({n},) to match A {A.shape}; got {b.shape}")
+    m = A.shape[-1]
     for name, v in (("u_nom", u_nom), ("u_min", u_min), ("u_max", u_max)):
         if v.shape != (m,):
             raise ValueError(
@@ -165,9 +185,29 @@ def check_inputs(A, b, u_nom, eps, u_min, u_max):
     return A, b, u_nom, eps, u_min, u_max
 
 
+def check_active(active, n_constraints: int) -> np.ndarray:
+    """``active`` as a (K,) bool array (all True when None); ``ValueError`` on a wrong shape."""
+    if active is None:
+        return np.ones(n_constraints, bool)
+    out = np.asarray(active)
+    if out.shape != (n_constraints,) or out.dtype != bool:
+        raise ValueError(
+            f"active must be a (K,) = ({n_constraints},) bool array; got {out.dtype} {out.shape}"
+        )
+    return out
+
+
 def _magnitude(A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    """A bound on |CBC_n(u)| over the box: the unit of the solvers' absolute tolerances."""
-    return float(np.abs(b).max() + (np.abs(A) @ np.maximum(np.abs(lo), np.abs(hi))).max())
+    """A bound on |CBC_n(u)| over the box: the unit of the solvers' absolute tolerances.
+
+    A (K, N, m), b (K, N): the largest over the constraints (each one's own operations)."""
+    if A.ndim == 2:
+        A, b = A[None], b[None]
+    bound = np.maximum(np.abs(lo), np.abs(hi))
+    return max(
+        float(np.abs(b_k).max() + (np.abs(A_k) @ bound).max())
+        for A_k, b_k in zip(A, b, strict=True)
+    )
 
 
 def _solution(u, value, var, tol_abs, converged, iters, status) -> QPSolution:
@@ -281,6 +321,13 @@ def _model_max(u_nom, GC, lo, hi, tol_v):
     return v, float((GC[:, :2] @ v + GC[:, 2]).min())
 
 
+def _at(parts, v):
+    """Every constraint at v: ``(min CVaR, its VaR, [(cvar_k, var_k, gc_k, c_k)])``."""
+    evals = [_cut(A, AB, b, ne, v) for A, AB, b, ne in parts]
+    k = int(np.argmin([e[0] for e in evals])) if len(evals) > 1 else 0
+    return evals[k][0], evals[k][1], evals
+
+
 def solve_cuts(
     A: np.ndarray,
     b: np.ndarray,
@@ -296,36 +343,44 @@ def solve_cuts(
     """The filter by exact cutting planes (2-D inputs); no input validation (see ``solve``).
 
     Args:
-      A, b: barrier rows (N, 2) and offsets (N,).
+      A, b: barrier rows (N, 2) and offsets (N,), or (K, N, 2) and (K, N) for K constraints.
       u_nom: (2,) nominal input; u_min, u_max: (2,) box.
       eps: risk level in (0, 1).
-      warm_u: optional point (e.g. the previous step's solution) whose cut is added first.
+      warm_u: optional point (e.g. the previous step's solution) whose cuts are added first.
       tol: relative tolerance; its unit is ``scale = 1 + max_n |CBC_n(v0)| + |g0| . max(|lo|,
-        |hi|)`` (v0 = clip(u_nom), g0 the first cut's slope), a bound on the CBC values' size.
-        ``feasible`` iff the exact CVaR at the result is >= -tol * scale. The cut loop stops at a
-        tenth of that: a projection is accepted when its CVaR is >= -0.1 tol scale, and the
-        infeasible phase when the cut model's maximum exceeds the best true CVaR by at most that.
-      max_cuts: cap on the number of exact CVaR evaluations (one O(N) partition each).
+        |hi|)`` (v0 = clip(u_nom), g0 the first cut's slope; the largest over the constraints),
+        a bound on the CBC values' size. ``feasible`` iff the smallest exact CVaR at the result
+        is >= -tol * scale. The cut loop stops at a tenth of that: a projection is accepted when
+        every CVaR is >= -0.1 tol scale, and the infeasible phase when the cut model's maximum
+        exceeds the best smallest true CVaR by at most that.
+      max_cuts: cap on the number of points at which the CVaRs are evaluated (one O(N)
+        partition per constraint each).
 
     Returns:
-      ``QPSolution``; ``iters`` counts exact CVaR evaluations (one per cut).
+      ``QPSolution`` (``cvar``: the smallest CVaR at u; ``gamma``: that constraint's VaR);
+      ``iters`` counts the points at which the CVaRs were evaluated.
     """
-    ne = A.shape[0] * eps
+    if A.ndim == 2:
+        A, b = A[None], b[None]
+    ne = A.shape[1] * eps
+    parts = [(A_k, np.column_stack([A_k, b_k]), b_k, ne) for A_k, b_k in zip(A, b, strict=True)]
     lo, hi = u_min, u_max
-    AB = np.column_stack([A, b])
     bound = np.maximum(np.abs(lo), np.abs(hi))
 
     v = np.minimum(np.maximum(u_nom, lo), hi)
-    value, var, gc, c = _cut(A, AB, b, ne, v)
-    tol_abs = tol * (1.0 + np.abs(c).max() + np.abs(gc[:2]) @ bound)
+    value, var, evals = _at(parts, v)
+    c_max = max(np.abs(e[3]).max() for e in evals)
+    g_max = max(np.abs(e[2][:2]) @ bound for e in evals)
+    tol_abs = tol * (1.0 + c_max + g_max)
     stop = 0.1 * tol_abs
     if value >= -stop:
         return _solution(v, value, var, tol_abs, True, 1, "optimal")
     tol_u = 1e-10 * (1.0 + bound.max())
     # cuts[:K] = [g | c0] of every cut; lines[:L] = [unit normal | offset] of the box sides and
     # of every sloped cut, n . v >= offset.
-    cuts = np.empty((max_cuts + 2, 3))
-    lines = np.empty((max_cuts + 6, 3))
+    n_con = len(parts)
+    cuts = np.empty((n_con * (max_cuts + 2), 3))
+    lines = np.empty((n_con * (max_cuts + 2) + 4, 3))
     lines[:4] = [[1.0, 0.0, lo[0]], [-1.0, 0.0, -hi[0]], [0.0, 1.0, lo[1]], [0.0, -1.0, -hi[1]]]
     K, L, empty = 0, 4, False
 
@@ -341,10 +396,16 @@ def solve_cuts(
         elif gc[2] < -stop:
             empty = True  # a cut with no slope and a negative value: C is empty
 
-    add(gc)
+    def add_violated(evals, below: float) -> None:
+        """The cuts of the constraints whose CVaR is below ``below`` (all, if none is)."""
+        low = [e for e in evals if e[0] < below]
+        for e in low or evals:
+            add(e[2])
+
+    add_violated(evals, -stop)
     iters = 1
     if warm_u is not None:
-        add(_cut(A, AB, b, ne, np.minimum(np.maximum(warm_u, lo), hi))[2])
+        add_violated(_at(parts, np.minimum(np.maximum(warm_u, lo), hi))[2], -stop)
         iters += 1
 
     # Phase 1: project u_nom onto the box and the cuts; stop once the projection is in C.
@@ -353,20 +414,20 @@ def solve_cuts(
         if v is None:
             break  # box and cuts have no common point: C is empty
         v = np.minimum(np.maximum(v, lo), hi)  # vertices may sit a rounding error outside
-        value, var, gc, _ = _cut(A, AB, b, ne, v)
+        value, var, evals = _at(parts, v)
         iters += 1
         if value >= -stop:
             return _solution(v, value, var, tol_abs, True, iters, "optimal")
         if iters >= max_cuts:
             return _solution(v, value, var, tol_abs, False, iters, "max_iter")
-        add(gc)
+        add_violated(evals, -stop)
 
-    # Phase 2: C is empty; maximise the CVaR over the box through its cut model.
+    # Phase 2: C is empty; maximise the smallest CVaR over the box through its cut model.
     best = (-np.inf, 0.0, v)
     while True:
         v, model = _model_max(u_nom, cuts[:K], lo, hi, stop)
         v = np.minimum(np.maximum(v, lo), hi)
-        value, var, gc, _ = _cut(A, AB, b, ne, v)
+        value, var, evals = _at(parts, v)
         iters += 1
         if value > best[0]:
             best = (value, var, v)
@@ -374,7 +435,9 @@ def solve_cuts(
             return _solution(best[2], best[0], best[1], tol_abs, True, iters, "infeasible")
         if iters >= max_cuts:
             return _solution(best[2], best[0], best[1], tol_abs, False, iters, "max_iter")
-        add(gc)
+        for e in evals:  # each constraint below the model at v (the smallest one always is)
+            if model - e[0] > stop:
+                add(e[2])
 
 
 class CvarCuts:
@@ -420,30 +483,32 @@ class CvarCuts:
 
 
 class CvarQP:
-    """OSQP on the epigraph form of the filter, set up once for N samples and m inputs.
+    """OSQP on the epigraph form of the filter, set up once for K constraints, N samples, m inputs.
 
-    Variables ``x = (u (m), gamma, sigma, s (N))``; rows (``l <= K x <= u``)::
+    Variables ``x = (u (m), gamma (K), sigma, s (K N))``; rows (``l <= M x <= u``)::
 
-        row 0          gamma + sigma - 1/(N eps) sum_n s_n  in [0, inf)   (the CVaR row)
-        rows 1..N      A_n u - gamma + s_n                  in [-b_n, inf) (s_n >= gamma - CBC_n)
-        rows N+1..2N   s_n                                  in [0, inf)
-        rows 2N+1..    u                                    in [u_min, u_max]
-        last row       sigma                                in [0, 0] or [0, inf)
+        rows 0..K-1     gamma_k + sigma - 1/(N eps) sum_n s_kn  in [0, inf)  (the CVaR rows)
+        next K N rows   A_kn u - gamma_k + s_kn          in [-b_kn, inf) (s_kn >= gamma_k - CBC_kn)
+        next K N rows   s_kn                              in [0, inf)
+        next m rows     u                                 in [u_min, u_max]
+        last row        sigma                             in [0, 0] or [0, inf)
 
-    cost ``1/2 ||u - u_nom||^2 + q_sigma sigma``. The sparsity pattern is fixed; OSQP is set up
-    on the first solve (so its Ruiz scaling sees real data) and afterwards a solve writes the
-    values of A and of -1/(N eps) into the known slots of K's CSC data (``Ax``), updates q, l, u,
-    and warm-starts. ``warm_start``: ``"solution"`` (default) starts ADMM at the previous
-    solution's u with gamma and s recomputed for the new samples (gamma = VaR, s = (gamma - c)^+)
-    and zero duals; ``"nominal"`` does the same at clip(u_nom) (best for unrelated instances);
-    ``"previous"`` keeps OSQP's last iterate (poor here: the samples are redrawn every step, so
-    the old s and duals carry no information; measured p99 25 ms against 9 ms for "solution").
+    cost ``1/2 ||u - u_nom||^2 + q_sigma sigma``. K = 1 (the default) is the one-obstacle layout.
+    The sparsity pattern is fixed; OSQP is set up on the first solve (so its Ruiz scaling sees
+    real data) and afterwards a solve writes the values of A and of -1/(N eps) into the known
+    slots of M's CSC data (``Ax``), updates q, l, u, and warm-starts. ``warm_start``:
+    ``"solution"`` (default) starts ADMM at the previous solution's u with gamma and s recomputed
+    for the new samples (gamma = VaR, s = (gamma - c)^+) and zero duals; ``"nominal"`` does the
+    same at clip(u_nom) (best for unrelated instances); ``"previous"`` keeps OSQP's last iterate
+    (poor here: the samples are redrawn every step, so the old s and duals carry no information;
+    measured p99 25 ms against 9 ms for "solution").
 
     Infeasibility, two phases in the same workspace. Phase 1 pins sigma = 0: the plain QP. If OSQP
-    reports it primal infeasible, or stops unsolved at a point whose exact CVaR is below -tol,
-    phase 2 frees sigma >= 0 at cost ``q_sigma = M``: the elastic (exact-penalty) problem
-    ``min 1/2 ||u - u_nom||^2 - M min(0, CVaR(A u + b))``, whose solution for M above a finite
-    threshold is exactly the max-CVaR box point nearest u_nom (the CVaR is piecewise linear).
+    reports it primal infeasible, or stops unsolved at a point whose smallest exact CVaR is below
+    -tol, phase 2 frees sigma >= 0 at cost ``q_sigma = M``: the elastic (exact-penalty) problem
+    ``min 1/2 ||u - u_nom||^2 - M min(0, min_k CVaR_k(u))`` (one sigma shared by the K rows),
+    whose solution for M above a finite threshold is exactly the box point of largest smallest
+    CVaR nearest u_nom (the CVaRs are piecewise linear).
     Why not the elastic form alone: a large M dominates OSQP's cost scaling and slows ADMM badly
     on feasible instances (measured: errors up to 1e-1 at M = 1e3-1e5 after 4000 iterations),
     while phase 1 is the plain QP; and why not OSQP's infeasibility certificate alone: it gives
@@ -463,6 +528,7 @@ class CvarQP:
         u_min: np.ndarray,
         u_max: np.ndarray,
         *,
+        n_constraints: int = 1,
         max_iter: int = 4000,
         eps_abs: float = 1e-5,
         eps_rel: float = 1e-5,
@@ -477,11 +543,14 @@ class CvarQP:
     ) -> None:
         self.u_min = np.asarray(u_min, dtype=float)
         self.u_max = np.asarray(u_max, dtype=float)
-        n = int(n_samples)
+        n, nk = int(n_samples), int(n_constraints)
         m = self.u_min.shape[0]
-        if n < 1 or self.u_max.shape != (m,):
-            raise ValueError(f"need n_samples >= 1 and u_min, u_max of one shape; got {n}, {m}")
-        self.n, self.m = n, m
+        if n < 1 or nk < 1 or self.u_max.shape != (m,):
+            raise ValueError(
+                f"need n_samples >= 1, n_constraints >= 1 and u_min, u_max of one shape; got "
+                f"{n}, {nk}, {m}"
+            )
+        self.n, self.k, self.m = n, nk, m
         if warm_start not in ("previous", "nominal", "solution"):
             raise ValueError(
                 f"warm_start must be 'solution', 'nominal' or 'previous'; got {warm_start!r}"
@@ -499,24 +568,30 @@ class CvarQP:
             verbose=False,
             warm_starting=True,
         )
-        # K in CSC, column by column, with the slots of A and of -1/(N eps) recorded.
+        # M in CSC, column by column, with the slots of A and of -1/(N eps) recorded.
+        kn = nk * n
+        r_a, r_s, r_box = nk, nk + kn, nk + 2 * kn  # first rows of the blocks
         rows, indptr = [], [0]
         for j in range(m):
-            rows += [*range(1, n + 1), 2 * n + 1 + j]
+            rows += [*range(r_a, r_a + kn), r_box + j]
             indptr.append(len(rows))
-        rows += [0, *range(1, n + 1)]  # gamma
+        for k in range(nk):  # gamma_k
+            rows += [k, *range(r_a + k * n, r_a + (k + 1) * n)]
+            indptr.append(len(rows))
+        rows += [*range(nk), r_box + m]  # sigma
         indptr.append(len(rows))
-        rows += [0, 2 * n + m + 1]  # sigma
-        indptr.append(len(rows))
-        for i in range(n):  # s_i
-            rows += [0, 1 + i, n + 1 + i]
+        for i in range(kn):  # s_i (constraint i // n)
+            rows += [i // n, r_a + i, r_s + i]
             indptr.append(len(rows))
         data = np.ones(len(rows))
-        g0 = m * (n + 1)
-        data[g0 + 1 : g0 + 1 + n] = -1.0
-        self._slot_a = np.concatenate([j * (n + 1) + np.arange(n) for j in range(m)])
-        self._slot_eps = g0 + (n + 1) + 2 + 3 * np.arange(n)
-        self._nv, self._nc = m + 2 + n, 2 * n + m + 2
+        g0 = m * (kn + 1)
+        for k in range(nk):
+            data[g0 + k * (n + 1) + 1 : g0 + (k + 1) * (n + 1)] = -1.0
+        self._slot_a = np.concatenate([j * (kn + 1) + np.arange(kn) for j in range(m)])
+        s0 = g0 + nk * (n + 1) + nk + 1
+        self._slot_eps = s0 + 3 * np.arange(kn)
+        self._sigma = m + nk
+        self._nv, self._nc = m + nk + 1 + kn, nk + 2 * kn + m + 1
         self._K = sp.csc_matrix(
             (data, np.array(rows), np.array(indptr)), shape=(self._nc, self._nv)
         )
@@ -534,14 +609,15 @@ class CvarQP:
         self.last_osqp: tuple[np.ndarray, str, int] | None = None
 
     def _load(self, A, b, u_nom, eps, lo, hi) -> None:
-        n, m = self.n, self.m
-        self._data[self._slot_a] = A.T.ravel()
+        n, nk, m = self.n, self.k, self.m
+        kn = nk * n
+        self._data[self._slot_a] = A.reshape(kn, m).T.ravel()
         self._data[self._slot_eps] = -1.0 / (n * eps)
         self._q[:m] = -u_nom
-        self._q[m + 1] = 0.0
-        self._l[1 : n + 1] = -b
-        self._l[2 * n + 1 : 2 * n + 1 + m] = lo
-        self._u[2 * n + 1 : 2 * n + 1 + m] = hi
+        self._q[self._sigma] = 0.0
+        self._l[nk : nk + kn] = -b.ravel()
+        self._l[nk + 2 * kn : nk + 2 * kn + m] = lo
+        self._u[nk + 2 * kn : nk + 2 * kn + m] = hi
         self._u[-1] = 0.0
         if self._solver is None:  # set up once, on the first data (so OSQP's scaling fits it)
             self._K.data = self._data.copy()
@@ -554,8 +630,9 @@ class CvarQP:
         """Solve one instance (no validation; see the module-level ``solve``).
 
         Args:
-          A (N, m), b (N,): barrier rows; u_nom (m,); eps in (0, 1);
-          u_min, u_max: (m,) box for this call (default: the box given at construction).
+          A (N, m), b (N,): barrier rows (K = 1), or A (K, N, m), b (K, N); u_nom (m,); eps in
+            (0, 1); u_min, u_max: (m,) box for this call (default: the box given at
+            construction).
 
         Returns:
           ``QPSolution``; ``iters`` is the number of ADMM iterations (both phases); ``status``
@@ -564,15 +641,19 @@ class CvarQP:
         """
         lo = self.u_min if u_min is None else np.asarray(u_min, dtype=float)
         hi = self.u_max if u_max is None else np.asarray(u_max, dtype=float)
+        if A.ndim == 2:
+            A, b = A[None], b[None]
         n, m = self.n, self.m
         ne = n * eps
         self._load(A, b, u_nom, eps, lo, hi)
-        AB = np.column_stack([A, b])
+        parts = [(A_k, np.column_stack([A_k, b_k]), b_k, ne) for A_k, b_k in zip(A, b, strict=True)]
         if self.warm_start != "previous":
             start = u_nom if self.warm_start == "nominal" or self._u_prev is None else self._u_prev
             v = np.minimum(np.maximum(start, lo), hi)
-            _, var, _, c = _cut(A, AB, b, ne, v)
-            x0 = np.concatenate([v, [var, 0.0], np.maximum(var - c, 0.0)])
+            evals = _at(parts, v)[2]
+            x0 = np.concatenate(
+                [v, [e[1] for e in evals], [0.0], *(np.maximum(e[1] - e[3], 0.0) for e in evals)]
+            )
             self._solver.warm_start(x=x0, y=np.zeros(self._nc))
         res = self._solver.solve(raise_error=False)
         iters = res.info.iter
@@ -586,11 +667,11 @@ class CvarQP:
         )
         tol_abs = self.tol * (1.0 + _magnitude(A, b, lo, hi))
         if not need_phase2 and not solved:
-            need_phase2 = _cut(A, AB, b, ne, u)[0] < -tol_abs
+            need_phase2 = _at(parts, u)[0] < -tol_abs
         if need_phase2:
             h = (hi - lo) / 2.0
-            s_c = max(float(np.mean(np.abs(A) @ h)), 1e-12)
-            self._q[m + 1] = self.penalty * float(h @ h) / s_c
+            s_c = max(float(np.mean(np.concatenate([np.abs(A_k) @ h for A_k in A]))), 1e-12)
+            self._q[self._sigma] = self.penalty * float(h @ h) / s_c
             self._u[-1] = np.inf
             self._solver.update(q=self._q, u=self._u)
             res = self._solver.solve(raise_error=False)
@@ -610,7 +691,7 @@ class CvarQP:
             if fine.converged:
                 self._u_prev = fine.u
                 return fine._replace(converged=True, iters=iters, status=status + "+refined")
-        value, var, _, _ = _cut(A, AB, b, ne, u)
+        value, var, _ = _at(parts, u)
         return _solution(u, value, var, tol_abs, solved, iters, status)
 
 
@@ -626,27 +707,44 @@ def solve(
     u_max: np.ndarray,
     *,
     method: str = "cuts",
+    active: np.ndarray | None = None,
     **opts,
 ) -> QPSolution:
     """The CVaR filter, ``wbjax.rt.cvar_qp.solve`` of the design's contract.
 
-    ``min_u 1/2 ||u - u_nom||^2  s.t.  CVaR_eps(A u + b) >= 0, u_min <= u <= u_max``, or, when no
-    box point meets the constraint, the box point of largest CVaR (``feasible=False``).
+    ``min_u 1/2 ||u - u_nom||^2  s.t.  CVaR_eps(A_k u + b_k) >= 0 (every active k), u_min <= u <=
+    u_max``, or, when no box point meets the constraints, the box point of largest smallest CVaR
+    (``feasible=False``).
 
     Args:
-      A: (N, m) barrier rows, ``CBC_n(u) = A[n] @ u + b[n]``; b: (N,).
+      A: (N, m) barrier rows, ``CBC_n(u) = A[n] @ u + b[n]``; b: (N,). Or A (K, N, m), b (K, N):
+        one CVaR constraint per obstacle.
       u_nom: (m,) nominal input (may lie outside the box).
       eps: risk level in (0, 1).
       u_min, u_max: (m,) actuator box, u_min <= u_max.
       method: ``"cuts"`` (default; exact cutting planes, m = 2; falls back to OSQP if it stops
-        on its cut cap) or ``"osqp"`` (``CvarQP``, any m, cached per (N, m, opts)).
+        on its cut cap) or ``"osqp"`` (``CvarQP``, any m, cached per (K, N, m, opts)).
+      active: optional (K,) bool: only the True constraints count. With none active the answer
+        is u_nom clipped to the box (``cvar`` and ``gamma`` are ``+inf``: the empty minimum).
       **opts: ``tol``, ``max_cuts`` for cuts; ``CvarQP`` keyword arguments for osqp.
 
     Raises:
       ValueError: on shape mismatch, eps outside (0, 1), u_min > u_max or non-finite input.
     """
     A, b, u_nom, eps, u_min, u_max = check_inputs(A, b, u_nom, eps, u_min, u_max)
-    n, m = A.shape
+    if A.ndim == 3:
+        keep = check_active(active, A.shape[0])
+        if not keep.all():
+            A, b = A[keep], b[keep]
+            if A.shape[0] == 0:
+                u = np.minimum(np.maximum(u_nom, u_min), u_max)
+                return QPSolution(u, math.inf, math.inf, True, True, 0, 0.0, "optimal")
+        k = A.shape[0]
+    elif active is not None:
+        raise ValueError("active needs A of shape (K, N, m)")
+    else:
+        k = 1
+    n, m = A.shape[-2], A.shape[-1]
     if method == "cuts":
         if m != 2:
             raise ValueError(f"method='cuts' needs m = 2 inputs; got m = {m} (use method='osqp')")
@@ -656,8 +754,8 @@ def solve(
         opts = {"tol": opts["tol"]} if "tol" in opts else {}
     elif method != "osqp":
         raise ValueError(f"method must be 'cuts' or 'osqp'; got {method!r}")
-    key = (n, m, tuple(sorted(opts.items())))
+    key = (k, n, m, tuple(sorted(opts.items())))
     qp = _QP_CACHE.get(key)
     if qp is None:
-        qp = _QP_CACHE[key] = CvarQP(n, u_min, u_max, **opts)
+        qp = _QP_CACHE[key] = CvarQP(n, u_min, u_max, n_constraints=k, **opts)
     return qp.solve(A, b, u_nom, eps, u_min, u_max)
