@@ -38,8 +38,9 @@ three cuts are equal: enumerated), adding the cut of every constraint that lies 
 at the maximiser, until the model's value there equals the smallest true CVaR (the certificate).
 With K = 1 that is the box point of largest CVaR.
 
-The cut memory holds ``cuts + 2 (K - 1)`` cuts (:func:`cut_memory`); once full, the oldest cuts are
-overwritten (any cut set is a valid outer model, so the certificates stay exact).
+The cut memory holds ``cuts`` cuts for one constraint and ``cuts + K - 1`` for K constraints
+(:func:`cut_memory`); once full, the oldest cuts are overwritten, with K > 1 never those that define
+the current point (any cut set is a valid outer model, so the certificates stay exact).
 
 Gradients: the loop runs without gradients; the answer is then recomputed once from the final cut
 set, whose cuts are rebuilt from their stored tail patterns (and the constraint each came from) as
@@ -73,7 +74,7 @@ class SolverOptions(NamedTuple):
     Attributes:
       max_iters: budget of projection steps, and again of least-violation steps.
       cuts: size of the cut memory for one constraint; with K constraints the memory holds
-        ``cuts + 2 (K - 1)`` (:func:`cut_memory`). Once full, the oldest cut is overwritten (any
+        ``cuts + K - 1`` (:func:`cut_memory`). Once full, the oldest cut is overwritten (any
         cut set is a valid outer model, so the certificates stay exact).
       var_steps: bisection steps for the VaR threshold of each sample set.
       rtol: relative feasibility tolerance; ``None`` picks 1e-6 for float32, 1e-9 for float64.
@@ -89,14 +90,40 @@ DEFAULT_OPTIONS = SolverOptions()
 
 
 def cut_memory(options: SolverOptions, n_constraints: int) -> int:
-    """Cuts held for ``n_constraints`` constraints: ``options.cuts + 2 (K - 1)``.
+    """Cuts held for ``n_constraints`` constraints: ``options.cuts`` for one, ``options.cuts +
+    K - 1`` for K > 1.
 
-    A step adds up to K cuts (one per violated constraint), and the optimum of a 2-D problem is
-    pinned by at most two of them, so two more slots per extra constraint keep the recent cuts of
-    every constraint; the enumerations cost O(memory^2) (projection) and O(memory^3) (least
-    violation) small closed-form candidates, against O(K N var_steps) for the tail weights.
+    A step adds up to K cuts (one per violated constraint); with K > 1 they go to the unused or
+    oldest slots but never to those of the (at most four) cuts that define the current point
+    (:func:`cut_slots`), so ``cuts + K - 1 >= K + 4`` slots always have room, and the model that
+    produced the current point survives the step (each projection is then no nearer u_nom than
+    the last). The enumerations cost O(memory^3) (projection) and O(memory^4) (least violation,
+    infeasible problems only) small closed-form operations, against O(K N var_steps) for the
+    tail weights.
     """
-    return options.cuts + 2 * (n_constraints - 1)
+    return options.cuts if n_constraints == 1 else options.cuts + n_constraints - 1
+
+
+_NEVER = 2**30
+
+
+def cut_slots(keep: Array, slot: Array, stamp: Array, used: Array, protect: Array, memory: int):
+    """Slots for the cuts where ``keep`` (K,) (``memory``, out of range, for the others), and the
+    slots' new write stamps.
+
+    K = 1: the next slot of the cyclic memory (the one-constraint rule). K > 1: the unused slots
+    first, then the oldest, never one of ``protect`` (indices of the cuts defining the current
+    point; indices >= memory are ignored).
+    """
+    rank = jnp.cumsum(keep) - 1
+    if keep.shape[0] == 1:
+        idx = jnp.where(keep, (slot + rank) % memory, memory)
+    else:
+        held = jnp.zeros((memory,), bool).at[protect].set(True, mode="drop")
+        score = jnp.where(held, _NEVER, jnp.where(used, stamp, -_NEVER))
+        order = jnp.argsort(score)  # oldest first
+        idx = jnp.where(keep, order[jnp.clip(rank, 0, memory - 1)], memory)
+    return idx, stamp.at[idx].set((slot + rank).astype(stamp.dtype), mode="drop")
 
 
 class QPSolution(NamedTuple):
@@ -131,6 +158,7 @@ class _Cuts(NamedTuple):
     g: Array  # (C, 2) cut normals A_k^T w
     h: Array  # (C,) cut offsets b_k . w
     used: Array  # (C,) bool
+    stamp: Array  # (C,) int32 when each slot was written
 
 
 class _LoopState(NamedTuple):
@@ -463,10 +491,9 @@ def _evaluate(prob: _Problem, u: Array, options: SolverOptions) -> _Eval:
     return _Eval(*_per_constraint(one, prob.A, prob.b, prob.n))
 
 
-def _add_cuts(cuts: _Cuts, slot, ev: _Eval, keep: Array, memory: int):
-    """Write the cuts where ``keep`` (K,) into the next slots (cyclic); return the next slot."""
-    pos = slot + jnp.cumsum(keep) - 1
-    idx = jnp.where(keep, pos % memory, memory)  # index `memory`: out of range, dropped
+def _add_cuts(cuts: _Cuts, slot, ev: _Eval, keep: Array, memory: int, protect: Array):
+    """Write the cuts where ``keep`` (K,) into free slots (:func:`cut_slots`); next slot count."""
+    idx, stamp = cut_slots(keep, slot, cuts.stamp, cuts.used, protect, memory)
     owner = jnp.arange(keep.shape[0], dtype=jnp.int32)
 
     def put(full, new):
@@ -474,9 +501,14 @@ def _add_cuts(cuts: _Cuts, slot, ev: _Eval, keep: Array, memory: int):
 
     new = _Cuts(
         put(cuts.codes, ev.codes), put(cuts.owner, owner), put(cuts.g, ev.g),
-        put(cuts.h, ev.h), put(cuts.used, jnp.ones_like(keep)),
+        put(cuts.h, ev.h), put(cuts.used, jnp.ones_like(keep)), stamp,
     )  # fmt: skip
     return new, slot + jnp.sum(keep)
+
+
+def _defining(meta: Array) -> Array:
+    """The cut indices a candidate row names (box sides and axes included: harmless)."""
+    return meta[jnp.array([1, 2, 4, 5])]
 
 
 def _cut_rule(ok: Array, active: Array, gate: Array = True) -> tuple[Array, Array]:
@@ -500,13 +532,14 @@ def _initial_state(prob: _Problem, options: SolverOptions, with_warm: bool) -> _
         jnp.zeros((memory, 2), dtype),
         jnp.zeros((memory,), dtype),
         jnp.zeros((memory,), bool),
+        jnp.zeros((memory,), jnp.int32),
     )
     # The first cuts: at the warm start if given (its cut is usually the active one), else at
     # u_nom (whose cut certifies it in one step when it is safe).
     u0 = prob.warm if with_warm else jnp.clip(prob.u_nom, prob.u_min, prob.u_max)
     ev = _evaluate(prob, u0, options)
     _, keep = _cut_rule(~prob.active | (ev.value >= -prob.tol_c), prob.active)
-    cuts, slot = _add_cuts(cuts, jnp.array(0), ev, keep, memory)
+    cuts, slot = _add_cuts(cuts, jnp.array(0), ev, keep, memory, jnp.full((4,), memory))
     meta0 = jnp.asarray(_projection_table(memory))[0]
     false = jnp.array(False)
     codes4, owner4 = _involved(cuts, meta0, memory)
@@ -533,7 +566,7 @@ def _project_phase(
         )
         ev = _evaluate(prob, u_k, options)
         all_ok, keep = _cut_rule(~prob.active | (ev.value >= -prob.tol_c), prob.active, found)
-        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory)
+        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory, _defining(table[best]))
         codes4, owner4 = _involved(c, table[best], memory)
         return _LoopState(
             cuts, slot, st.it + 1, found & all_ok, ~found,
@@ -562,7 +595,7 @@ def _maximize_phase(prob: _Problem, state: _LoopState, options: SolverOptions) -
         model_k = _model_value(u_k, c.g, c.h, c.used)
         ev = _evaluate(prob, u_k, options)
         all_ok, keep = _cut_rule(~prob.active | (model_k - ev.value <= prob.tol_c), prob.active)
-        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory)
+        cuts, slot = _add_cuts(c, st.slot, ev, keep, memory, _defining(table[best]))
         codes4, owner4 = _involved(c, table[best], memory)
         return _LoopState(
             cuts, slot, st.it + 1, all_ok, st.empty, u_k, table[best], codes4, owner4, ev.codes

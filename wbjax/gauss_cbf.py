@@ -44,10 +44,14 @@ from wbjax.cbf import barrier_row
 from wbjax.cvar_qp import (
     QPSolution,
     _combinations,
+    _defining,
     _maximize_model,
+    _maximize_table,
     _per_constraint,
     _project,
+    _projection_table,
     cut_memory,
+    cut_slots,
 )
 from wbjax.cvar_qp import SolverOptions as CutOptions
 
@@ -131,6 +135,8 @@ class _State(NamedTuple):
     empty: Array  # bool: box ∩ cuts was empty at the last step
     done: Array  # bool: u is feasible, every active c_k(u) >= -tol (so optimal: outer model)
     it: Array  # int32: steps taken
+    stamp: Array  # (C,) int32 when each slot was written
+    protect: Array  # (4,) the cuts that define u (kept when new cuts come, K > 1)
     model: Array  # the cut model's value at u (before u's own cuts)
     best_u: Array  # (2,) K > 1, infeasible: the iterate of largest min_k c_k so far
     best: Array  # its min_k c_k
@@ -325,6 +331,8 @@ def solve(
         jnp.where(active, _per_constraint(lambda m, c: _tol_c(m, c, u_scale, rtol), mean, cov), 0.0)
     )
     memory = cut_memory(CutOptions(cuts=options.cuts), n_con)
+    projection_rows = jnp.asarray(_projection_table(memory))
+    maximize_rows = jnp.asarray(_maximize_table(memory))
 
     def at(u):
         """Every constraint at u: values (K,), tangent cuts (K, 2), (K,)."""
@@ -340,14 +348,16 @@ def solve(
         else:  # the violated constraints' cuts; least violation: those below the model at u
             below = active & (st.model - st.value > tol_c)
             keep = jnp.where(st.empty, below, active & (~holds(st.value) | all_ok))
-        pos = st.slot + jnp.cumsum(keep) - 1
-        idx = jnp.where(keep, pos % memory, memory)
+        idx, stamp = cut_slots(keep, st.slot, st.stamp, st.used, st.protect, memory)
         g = st.g.at[idx].set(st.cut_g, mode="drop")
         h = st.h.at[idx].set(st.cut_h, mode="drop")
         used = st.used.at[idx].set(True, mode="drop")
-        p, found, _ = _project(u_nom, g, h, used, u_min, u_max, tol_u)
-        q, _ = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
+        p, found, best_p = _project(u_nom, g, h, used, u_min, u_max, tol_u)
+        q, best_q = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
         u = jnp.where(found, p, q)
+        protect = jnp.where(
+            found, _defining(projection_rows[best_p]), _defining(maximize_rows[best_q])
+        )
         value, cut_g, cut_h = at(u)  # the certificate and the next cuts
         done = found & jnp.all(holds(value))
         model = jnp.min(jnp.where(used, g @ u + h, jnp.inf))
@@ -357,7 +367,7 @@ def solve(
         better = ~found & (smallest > st.best)
         return _State(
             g, h, used, u, cut_g, cut_h, value, st.slot + jnp.sum(keep, dtype=jnp.int32),
-            ~found, done, st.it + 1, model, jnp.where(better, u, st.best_u),
+            ~found, done, st.it + 1, stamp, protect, model, jnp.where(better, u, st.best_u),
             jnp.where(better, smallest, st.best),
         )  # fmt: skip
 
@@ -381,6 +391,8 @@ def solve(
         empty=jnp.asarray(False),
         done=jnp.all(holds(value0)),
         it=jnp.zeros((), jnp.int32),
+        stamp=jnp.zeros((memory,), jnp.int32),
+        protect=jnp.full((4,), memory),
         model=jnp.asarray(jnp.inf, dtype),
         best_u=u_box,
         best=jnp.asarray(-jnp.inf, dtype),
