@@ -272,3 +272,50 @@ def test_k1_closed_loop_equals_main_bit_for_bit(runs):
             np.testing.assert_array_equal(np.asarray(v), golden[f"loop_{name}_{f}"], err_msg=name)
         np.testing.assert_array_equal(traj.u_safe, golden[f"loop_{name}_u_safe"], err_msg=name)
         np.testing.assert_array_equal(traj.feasible, golden[f"loop_{name}_feasible"], err_msg=name)
+
+
+def test_paper_scenario_file_runs_bit_for_bit_as_the_preset(runs):
+    """wbjax/data/scenarios/paper2.toml through the closed loop: the preset's runs, bit for bit,
+    for every method (the preset's own runs are the `runs` fixture)."""
+    from wbjax import scenario_file
+
+    keys, by_name = runs
+    scen, timing = scenario_file.to_scenario(scenario_file.shipped("paper2"))
+    assert timing == CFG.timing
+    for name in rollout.METHODS:
+        _assert_tree_equal(_run(scen, name, keys), by_name[name])
+
+
+def test_curved_road_file_is_followed(tmp_path):
+    """A K = 1 scenario file on a left bend (radius 40 m from the start, points every 2 m): the
+    MPC alone follows the road (centre within 0.3 m of the polyline, heading along it), with the
+    obstacle standing far off the road (never in the way)."""
+    from wbjax import road as road_lib
+    from wbjax import scenario_file
+
+    phi = np.linspace(0.0, 2.0, 41)
+    pts = np.stack([40 * np.sin(phi), 40 * (1 - np.cos(phi))], axis=1)
+    text = f"""
+name = "bend"
+steps = 120
+sensing = "scenario1"
+[ego]
+start = [0.0, 0.0, 0.0, 8.0]
+[road]
+centerline = {pts.tolist()}
+speed = 8.0
+[[obstacle]]
+radius = 1.0
+waypoints = [[0.0, -50.0, -50.0]]
+"""
+    (tmp_path / "bend.toml").write_text(text)
+    spec = scenario_file.load(tmp_path / "bend.toml")
+    scen, _ = scenario_file.to_scenario(spec)
+    _, traj = _run(scen, "none", rollout.run_keys(0, N))
+    xy = np.asarray(traj.state)[:, :, :2].astype(float)
+    off = [[road_lib.project(spec.road, p)[1] for p in run] for run in xy]
+    assert np.max(off) < 0.3, np.max(off)
+    s_end = road_lib.project(spec.road, xy[0, -1])[0]
+    assert s_end > 40.0  # it went round the bend, not straight on
+    psi = np.asarray(traj.state)[0, -1, 2]
+    assert abs(psi - road_lib.heading_at(spec.road, s_end)) < 0.05

@@ -1,7 +1,9 @@
-"""``wbjax scenario import``: a CommonRoad XML file into a wbjax scenario file (TOML).
+"""``wbjax scenario import``: a CommonRoad XML file into a wbjax scenario file (TOML);
+``wbjax scenario check``: validate scenario files (``wbjax.scenario_file``, issue 15).
 
 Thin edge over :mod:`wbjax.scenario_import`: flags are validated while parsing; a file that
-cannot be imported, or a missing ``commonroad-io``, is a message on stderr and exit status 2.
+cannot be imported, or a missing ``commonroad-io``, is a message on stderr and exit status 2; so is
+a scenario file that does not validate (the message names the file and the key).
 Imports nothing heavy at module level (``wbjax --help`` stays fast; no JAX here at all).
 """
 
@@ -13,7 +15,10 @@ import shlex
 import sys
 from pathlib import Path
 
-HELP = "scenario files: import a CommonRoad XML scenario (wbjax scenario import FILE.xml ...)"
+HELP = (
+    "scenario files: import a CommonRoad XML scenario (wbjax scenario import FILE.xml ...), "
+    "validate files (wbjax scenario check FILE.toml ...)"
+)
 DESCRIPTION = (
     "Scenario files. `wbjax scenario import FILE.xml --out SCENARIO.toml` converts a CommonRoad "
     "scenario (needs the extra: pip install \"wbjax[commonroad]\"): the ego's start (CommonRoad's "
@@ -62,12 +67,20 @@ def _out_file(text: str) -> Path:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``wbjax scenario ACTION``; today one action, ``import``."""
+    """``wbjax scenario ACTION``: ``import`` and ``check``."""
     sub = p.add_subparsers(
         dest="scenario_action", metavar="ACTION", required=True,
-        help="import: convert a CommonRoad XML file (`wbjax scenario import --help`; no "
-        "default: the action is required)",
+        help="import: convert a CommonRoad XML file (`wbjax scenario import --help`); check: "
+        "validate scenario files (no default: the action is required)",
     )  # fmt: skip
+    c = sub.add_parser(
+        "check",
+        help="validate scenario files (TOML) and say what they hold",
+        description="Validate scenario files (the format of docs/scenarios.md) and print what "
+        "each holds: run length, sensing, road (length, curvature), obstacles. Exit status 2 "
+        "if any file does not validate; the message names the file and the key.",
+    )
+    c.add_argument("files", type=Path, nargs="+", metavar="FILE.toml", help="scenario files")
     q = sub.add_parser(
         "import",
         help="convert a CommonRoad XML scenario into a scenario file (TOML)",
@@ -136,8 +149,27 @@ def _command(args: argparse.Namespace) -> str:
     return shlex.join([*words, "--out", str(args.out)])
 
 
+def check(args: argparse.Namespace) -> int:
+    """Validates every file of ``args.files``; 2 if any fails (each failure on stderr)."""
+    from wbjax import scenario_file
+
+    rc = 0
+    for path in args.files:
+        try:
+            spec = scenario_file.load(path)
+        except scenario_file.ScenarioFileError as exc:
+            print(f"wbjax scenario check: error: {exc}", file=sys.stderr)
+            rc = 2
+            continue
+        print(f"{path}: ok, {spec.n_obstacles} obstacle(s)")
+        print(scenario_file.describe(spec))
+    return rc
+
+
 def run(args: argparse.Namespace) -> int:
     """Imports ``args.file`` and writes ``args.out``; prints what the import decided."""
+    if args.scenario_action == "check":
+        return check(args)
     from wbjax import scenario_import as si
 
     opts = si.ImportOptions(
