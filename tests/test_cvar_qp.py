@@ -662,3 +662,24 @@ def test_k_gradients_match_finite_differences(r):
             assert np.all(np.asarray(jac[2]) == 0)
         else:
             assert np.abs(analytic).max() > 0  # an active constraint moves u
+
+
+def test_k_cvars_helper_and_validation():
+    inst, _ = next((i, f) for i, f in K_CORPUS if i.kind == "two_active" and len(i.A) == 2)
+    u = np.array([0.3, -0.1])
+    got = np.asarray(cvar_qp.cvars(inst.A, inst.b, u, inst.eps))
+    rows = zip(inst.A, inst.b, strict=True)
+    ref = [cvar_by_sorting(A_k @ u + b_k, inst.eps) for A_k, b_k in rows]
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * (1 + np.abs(inst.b).max()))
+    off = np.asarray(cvar_qp.cvars(inst.A, inst.b, u, inst.eps, active=np.array([True, False])))
+    assert off[0] == got[0] and off[1] == np.inf
+    lo, hi = np.array([-6.0, -0.5]), np.array([3.0, 0.5])
+    cvar_qp.validate(inst.A, inst.b, np.zeros(2), 0.1, lo, hi, active=np.array([True, True]))
+    with pytest.raises(ValueError, match=r"b must have shape \(K, N\)"):
+        cvar_qp.validate(inst.A, inst.b[:, :-1], np.zeros(2), 0.1, lo, hi)
+    with pytest.raises(ValueError, match="active must be"):
+        cvar_qp.validate(inst.A, inst.b, np.zeros(2), 0.1, lo, hi, active=np.array([True]))
+    with pytest.raises(ValueError, match="active needs A"):
+        cvar_qp.validate(inst.A[0], inst.b[0], np.zeros(2), 0.1, lo, hi, active=np.array([True]))
+    with pytest.raises(ValueError, match="A must be"):
+        cvar_qp.solve(jnp.ones((2, 3, 3, 2)), jnp.ones((2, 3, 3)), jnp.zeros(2), 0.1, lo, hi)
