@@ -262,6 +262,23 @@ def test_method_validation():
         scenarios.paper_scenario(1, timing=scenarios.Timing(replan_every=3))
 
 
+def test_default_steer_rate_reproduces_the_golden_runs(runs):
+    """``RolloutConfig.steer_rate`` (issue 17) defaults to None: today's loop bit for bit, against
+    the outputs of main's code before the option existed (tests/data/rollout_golden_4a784e6.npz,
+    made by tests/data/make_golden_issue17.py on commit 4a784e6)."""
+    from pathlib import Path
+
+    assert CFG.steer_rate is None
+    golden = np.load(Path(__file__).parent / "data" / "rollout_golden_4a784e6.npz")
+    _, out = runs
+    for name in ("none", "CBF", "WB-CVaR-CBF", "WB-Gauss-CBF"):
+        metrics, traj = out[name]
+        np.testing.assert_array_equal(np.asarray(traj.u_safe), golden[f"{name}/u_safe"])
+        np.testing.assert_array_equal(
+            np.asarray(metrics.min_distance), golden[f"{name}/min_distance"]
+        )
+
+
 def test_k1_closed_loop_equals_main_bit_for_bit(runs):
     """The closed loop with the K-constraint filters (K = 1) gives main's bits: every method,
     6 runs of scenario 2 (tests/data/make_k1_golden.py, main at 4a784e6)."""
