@@ -323,8 +323,11 @@ def _model_max(u_nom, GC, lo, hi, tol_v):
 
 def _at(parts, v):
     """Every constraint at v: ``(min CVaR, its VaR, [(cvar_k, var_k, gc_k, c_k)])``."""
+    if len(parts) == 1:
+        e = _cut(*parts[0], v)
+        return e[0], e[1], (e,)
     evals = [_cut(A, AB, b, ne, v) for A, AB, b, ne in parts]
-    k = int(np.argmin([e[0] for e in evals])) if len(evals) > 1 else 0
+    k = min(range(len(evals)), key=lambda i: evals[i][0])
     return evals[k][0], evals[k][1], evals
 
 
@@ -360,17 +363,21 @@ def solve_cuts(
       ``QPSolution`` (``cvar``: the smallest CVaR at u; ``gamma``: that constraint's VaR);
       ``iters`` counts the points at which the CVaRs were evaluated.
     """
-    if A.ndim == 2:
-        A, b = A[None], b[None]
-    ne = A.shape[1] * eps
-    parts = [(A_k, np.column_stack([A_k, b_k]), b_k, ne) for A_k, b_k in zip(A, b, strict=True)]
+    if A.ndim == 2:  # one constraint
+        parts = [(A, np.column_stack([A, b]), b, A.shape[0] * eps)]
+    else:
+        ne = A.shape[1] * eps
+        parts = [(A_k, np.column_stack([A_k, b_k]), b_k, ne) for A_k, b_k in zip(A, b, strict=True)]
     lo, hi = u_min, u_max
     bound = np.maximum(np.abs(lo), np.abs(hi))
 
     v = np.minimum(np.maximum(u_nom, lo), hi)
     value, var, evals = _at(parts, v)
-    c_max = max(np.abs(e[3]).max() for e in evals)
-    g_max = max(np.abs(e[2][:2]) @ bound for e in evals)
+    if len(evals) == 1:
+        c_max, g_max = np.abs(evals[0][3]).max(), np.abs(evals[0][2][:2]) @ bound
+    else:
+        c_max = max(np.abs(e[3]).max() for e in evals)
+        g_max = max(np.abs(e[2][:2]) @ bound for e in evals)
     tol_abs = tol * (1.0 + c_max + g_max)
     stop = 0.1 * tol_abs
     if value >= -stop:
@@ -398,6 +405,9 @@ def solve_cuts(
 
     def add_violated(evals, below: float) -> None:
         """The cuts of the constraints whose CVaR is below ``below`` (all, if none is)."""
+        if len(evals) == 1:
+            add(evals[0][2])
+            return
         low = [e for e in evals if e[0] < below]
         for e in low or evals:
             add(e[2])
