@@ -19,7 +19,7 @@ machine's load falls on every K alike:
 
 * ``cvar``: ``jit(vmap(wbjax.cvar_qp.solve))`` in float32 (the rollout's configuration, cold);
   K = 1 as the (N, 2) call;
-* ``gauss``: ``jit(vmap(wbjax.gauss_cbf.solve))`` in float32 on the first-order row moments of the
+* ``gauss``: ``jit(vmap(wbjax.gauss_cbf.solve_gaussian_cvar))`` in float32 on the first-order row moments of the
   same obstacles (``barrier_moments``);
 * ``rt``: the vehicle path's cutting planes, ``wbjax.rt.cvar_qp.solve_cuts``, one solve at a time
   on every scene (the median per category).
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         return cvar_qp.solve(A, b, u, jnp.float32(EPS), lo, hi)
 
     def gauss_one(m, c, u):
-        return gauss_cbf.solve(m, c, u, jnp.float32(EPS), lo, hi)
+        return gauss_cbf.solve_gaussian_cvar(m, c, u, jnp.float32(EPS), lo, hi)
 
     refs, picks, batches, compile_s = {}, {}, {}, {}
     for k in KS:

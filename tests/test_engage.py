@@ -16,11 +16,11 @@ import uuid
 import can
 import pytest
 
+from wbjax.cli import main as cli_main
 from wbjax.rt.can import CanAdapter, load_mapping
 from wbjax.rt.can import engage as E
 from wbjax.rt.loop import DEFAULT_VEHICLE_TOML, VehicleLoop, load_vehicle_config
 from wbjax.rt.messages import Command, GnssFix
-from wbjax.vehicle_cli import main as cli_main
 
 PERIOD = 1.0 / 30.0
 IDS = {"GLOBAL_CMD": 0x80, "ACCEL_CMD": 0x100, "BRAKE_DECEL_CMD": 0x13C, "STEERING_CMD": 0x12C}

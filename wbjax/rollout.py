@@ -50,41 +50,34 @@ import numpy as np
 from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
+from wbjax import config_types
 from wbjax import fusion as fusion_lib
 from wbjax._small import inv2, mm, mv
 from wbjax.cbf import barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
-from wbjax.gauss_cbf import barrier_moments
-from wbjax.gauss_cbf import solve as gauss_solve
+from wbjax.gauss_cbf import barrier_moments, solve_gaussian_cvar
+from wbjax.methods import ADAPTIVE_METHODS, FILTERS, FUSIONS, METHODS, PAPER_WEIGHTS
 from wbjax.mpc import (
-    DEFAULT_CONFIG,
-    MPCConfig,
     MPCSolution,
-    MPCWeights,
     cross_track_error,
     shift_policy,
     solve_mpc,
     zero_solution,
 )
+from wbjax.rt.mpc import DEFAULT_CONFIG, MPCConfig, MPCWeights
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario, Timing, reference_window
 from wbjax.sensors import Noise, readings_from_noise
 
 Array = jax.Array
 
 __all__ = [
-    "FUSIONS",
-    "FILTERS",
-    "METHODS",
-    "PAPER_METHODS",
-    "ADAPTIVE_METHODS",
-    "PAPER_WEIGHTS",
     "Method",
     "method",
     "RolloutConfig",
     "DEFAULT_ROLLOUT",
-    "Controller",
-    "DEFAULT_CONTROLLER",
+    "ControllerParams",
+    "DEFAULT_CONTROLLER_PARAMS",
     "StepNoise",
     "step_noise",
     "RunMetrics",
@@ -93,36 +86,6 @@ __all__ = [
     "run_keys",
     "batch_simulator",
 ]
-
-FUSIONS = ("wb", "mean", "product", "ci")
-"""Fusion rules by code (index); names as in ``wbjax.fusion.FUSIONS``."""
-
-FILTERS = ("none", "point", "cvar", "gauss")
-"""Safety filters by code: MPC only, the one-row CBF at the point estimates, the sampled
-CVaR-CBF, the closed-form Gaussian-CVaR CBF (``wbjax.gauss_cbf``)."""
-
-METHODS: dict[str, tuple[str, str]] = {
-    "none": ("wb", "none"),
-    "CBF": ("mean", "point"),
-    "WB-CBF": ("wb", "point"),
-    "WB-CVaR-CBF": ("wb", "cvar"),
-    "Bayes-CVaR-CBF": ("product", "cvar"),
-    "CI-CVaR-CBF": ("ci", "cvar"),
-    "WB-Gauss-CBF": ("wb", "gauss"),
-    "WB-CVaR-CBF-adaptive": ("wb", "cvar"),
-}
-"""Method name -> (fusion rule, filter). ``none`` is the MPC alone (the reference row); the last
-four go beyond the paper: product (Bayesian) fusion, covariance intersection, the Gaussian CVaR in
-closed form, and weights renormalised over the fresh readings under dropout
-(:data:`ADAPTIVE_METHODS`)."""
-
-PAPER_METHODS = ("CBF", "WB-CBF", "WB-CVaR-CBF")
-
-ADAPTIVE_METHODS = ("WB-CVaR-CBF-adaptive",)
-"""Methods that renormalise over the fresh readings under dropout; the others hold (module doc)."""
-
-PAPER_WEIGHTS = (0.4, 0.4, 0.2)
-"""The paper's sensor weights (lidar, camera, v2x)."""
 
 
 class Method(NamedTuple):
@@ -157,8 +120,9 @@ def method(
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose one of {list(METHODS)}")
     w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+    if w.shape != (3,):
         raise ValueError(f"weights must be 3 positive numbers (lidar, camera, v2x), got {weights}")
+    w = np.asarray(config_types.sensor_weights(w.tolist(), normalize=True))
     e = float(eps)
     if not 0.0 < e < 1.0:
         raise ValueError(f"eps must lie in (0, 1), got {eps}")
@@ -166,7 +130,7 @@ def method(
     return Method(
         fusion=jnp.asarray(FUSIONS.index(fusion), jnp.int32),
         filter=jnp.asarray(FILTERS.index(filt), jnp.int32),
-        weights=jnp.asarray(w / w.sum(), dtype),
+        weights=jnp.asarray(w, dtype),
         eps=jnp.asarray(e, dtype),
         hold=jnp.asarray(name not in ADAPTIVE_METHODS),
     )
@@ -215,7 +179,7 @@ class RolloutConfig(NamedTuple):
 DEFAULT_ROLLOUT = RolloutConfig()
 
 
-class Controller(NamedTuple):
+class ControllerParams(NamedTuple):
     """Traced controller settings shared by every method.
 
     Attributes:
@@ -233,7 +197,7 @@ class Controller(NamedTuple):
     nominal_fallback: ArrayLike = False
 
 
-DEFAULT_CONTROLLER = Controller()
+DEFAULT_CONTROLLER_PARAMS = ControllerParams()
 
 
 class StepNoise(NamedTuple):
@@ -333,7 +297,7 @@ def _tracker_init(dtype) -> _Tracker:
 
 
 def _tracker_step(
-    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: Controller
+    tr: _Tracker, z: Array, R: Array, seen: Array, dt: float, controller: ControllerParams
 ) -> _Tracker:
     """Predict over dt (white-noise acceleration), then update with ``z ~ N(p, R)`` if seen.
 
@@ -408,7 +372,7 @@ def simulate(
     method: Method,
     key: Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
-    controller: Controller = DEFAULT_CONTROLLER,
+    controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
 ) -> RunMetrics | tuple[RunMetrics, Trajectory]:
     """One closed-loop run (see the module docstring); vmap over ``key`` for a batch.
 
@@ -461,7 +425,7 @@ def simulate(
                 gps, gps_std, fused.mean, fused.cov, state.psi, state.v, v_o,
                 scenario.barrier, params.wheelbase, u_nom[1],
             )  # fmt: skip
-            sol = gauss_solve(mean, cov, u_nom, method.eps, u_min, u_max)
+            sol = solve_gaussian_cvar(mean, cov, u_nom, method.eps, u_min, u_max)
             return sol.u, sol.feasible
 
         return [filt_none, filt_point, filt_cvar, filt_gauss]

@@ -28,13 +28,14 @@ not the same computation: the verdicts are compared (and the commands, as a clos
 ``--jax-samples`` gives the vehicle the JAX run's sample normals instead.
 
 Writes ``DIR/sil.csv`` (one row per run, as runs finish), ``DIR/sil_summary.json`` and, with
-``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able).
+``--logs``, the vehicle loop's log of each run (``DIR/logs/run_RRRR.jsonl``, ``wbjax replay``-able);
+with ``--mcap MDIR``, each run's cycles as ROS 2 messages in ``MDIR/run_RRRR.mcap``.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
+import io
 import json
 import math
 import os
@@ -46,29 +47,32 @@ import uuid
 from pathlib import Path
 from typing import NamedTuple
 
+import can
+import jax
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
+
+from wbjax import outputs
+from wbjax import rollout as R
+from wbjax.precision import x64_scope
+from wbjax.rt.can import load_mapping
+from wbjax.rt.cbf import BarrierParams
+from wbjax.rt.controller import Controller, ControllerConfig, StepInputs, config_to_dict
+from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
+from wbjax.rt.loop import VehicleLoop, load_vehicle_config
+from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
+from wbjax.rt.sil_bus import HELLO_ID, TICK_NEW_RUN, TICK_QUIT, SimPeer, tick_frame
+from wbjax.scenarios import CLEARANCE_SUCCESS, paper_scenario
 
 __all__ = [
-    "HELP",
-    "DESCRIPTION",
     "JaxReference",
     "World",
-    "add_arguments",
     "jax_reference",
-    "run",
+    "check_out",
+    "run_and_report",
     "run_sil",
 ]
-
-HELP = "software-in-the-loop: the vehicle loop on a CAN bus vs the JAX rollout, same noise"
-DESCRIPTION = (
-    "Play the paper's scenario K as a simulator (true motion, sensor readings from the JAX "
-    "rollout's own noise draws) against the real-time vehicle loop, which gets the readings as "
-    "CAN frames and sends actuator frames back, in a separate process over udp_multicast on "
-    "loopback (default) or in-process over the virtual interface; simulated time, so runs are "
-    "deterministic. Compares each run's verdict and minimum distance with the JAX rollout of "
-    "the same noise. Writes DIR/sil.csv (one row per run), DIR/sil_summary.json and, with "
-    "--logs, one vehicle log per run. Exit status 0 when every run completed, 1 otherwise."
-)
 
 CSV_FIELDS = (
     "run",
@@ -139,22 +143,23 @@ def jax_reference(
     eps: float = 0.05,
     steer_rate: float | None = None,
 ) -> JaxReference:
-    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise;
-    ``steer_rate`` (rad/s at the road wheels): the steering actuator's rate limit in both loops
-    (``RolloutConfig.steer_rate``, ``ControllerConfig.steer_rate`` and the simulator's plant)."""
-    import jax
+    """Run the JAX rollout (float64, recorded) of ``runs`` runs and extract their noise
+    (in a JAX x64 scope: the caller's mode is left as it was); ``steer_rate`` (rad/s at the road
+    wheels): the steering actuator's rate limit in both loops (``RolloutConfig.steer_rate``,
+    ``ControllerConfig.steer_rate`` and the simulator's plant)."""
 
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
+    with x64_scope(True):
+        return _jax_reference(scenario, runs, seed, method, eps, steer_rate)
 
-    from wbjax import rollout as R
-    from wbjax.scenarios import paper_scenario
 
+def _jax_reference(
+    scenario: int, runs: int, seed: int, method: str, eps: float, steer_rate: float | None
+) -> JaxReference:
     cfg = R.RolloutConfig(record=True, steer_rate=steer_rate)
     sc = paper_scenario(scenario, dtype=jnp.float64)
     m = R.method(method, eps=eps, dtype=jnp.float64)
     keys = R.run_keys(seed, runs)
-    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER)
+    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER_PARAMS)
     steps = jnp.arange(cfg.timing.n_steps)
     noise = jax.vmap(
         lambda key: jax.vmap(lambda k: R.step_noise(key, k, cfg.samples, jnp.float64))(steps)
@@ -207,8 +212,6 @@ class World:
 
     def inputs(self, k: int, state, steering: float):
         """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``."""
-        from wbjax.rt.controller import StepInputs
-        from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
 
         sc, ref, r = self.sc, self.ref, self.r
         t = k * sc.dt
@@ -239,8 +242,6 @@ class World:
 
 def controller_config(ref: JaxReference, seed: int = 0):
     """The vehicle controller's settings for the reference's scenario and method."""
-    from wbjax.rt.cbf import BarrierParams
-    from wbjax.rt.controller import ControllerConfig
 
     sc = ref.scenario
     return ControllerConfig(
@@ -272,7 +273,6 @@ def _toml_value(v) -> str:
 
 def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller) -> None:
     """A ``vehicle.toml`` that ``wbjax vehicle --config`` (and the SIL's vehicle side) reads."""
-    from wbjax.rt.controller import config_to_dict
 
     lines = ["# written by `wbjax sil`: the vehicle loop's configuration of this run", ""]
     for name, table in (("can", can_table), ("loop", loop_table)):
@@ -286,7 +286,7 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
     for name, table in nested.items():
         lines += ["", f"[controller.{name}]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-    path.write_text("\n".join(lines) + "\n")
+    outputs.atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 # ----------------------------------------------------------------------------- the links
@@ -295,25 +295,31 @@ def write_vehicle_toml(path: Path, can_table: dict, loop_table: dict, controller
 class _InProcess:
     """The loop in this process on ``virtual``; the simulator calls its cycles."""
 
-    def __init__(self, cfg, log_dir: Path | None) -> None:
-        import can
-
-        self.cfg, self.log_dir = cfg, log_dir
+    def __init__(self, cfg, log_dir: Path | None, mcap_dir: Path | None = None) -> None:
+        self.cfg, self.log_dir, self.mcap_dir, self.mcap = cfg, log_dir, mcap_dir, None
         self.sim_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.car_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
         self.loop = None
         self.period = 1.0 / cfg.loop.rate_hz
 
     def start_run(self, r: int, normals=None) -> None:
-        from wbjax.rt.controller import Controller
-        from wbjax.rt.loop import VehicleLoop
-
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         log = None if self.log_dir is None else self.log_dir / f"run_{r:04d}.jsonl"
+        if self.mcap_dir is not None:
+            from wbjax.rt.sil_bus import sil_mcap
+
+            self.mcap = sil_mcap(self.mcap_dir, r, self.cfg.loop.rate_hz)
         ctl = Controller(self.cfg.controller, normals=normals)
         self.loop = VehicleLoop(
-            self.cfg, bus=self.car_bus, controller=ctl, log_path=log, simulated=True
+            self.cfg,
+            bus=self.car_bus,
+            controller=ctl,
+            log_path=log,
+            simulated=True,
+            on_cycle=None if self.mcap is None else self.mcap.on_cycle,
         )
 
     def exchange(self, k: int, frames, command_ids) -> list:
@@ -329,6 +335,8 @@ class _InProcess:
     def close(self) -> None:
         if self.loop is not None:
             self.loop.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.sim_bus.shutdown()
         self.car_bus.shutdown()
 
@@ -336,17 +344,22 @@ class _InProcess:
 class _Process:
     """The loop in its own process (``python -m wbjax.rt.sil_bus``), clocked by tick frames."""
 
-    def __init__(self, cfg, cfg_path: Path, log_dir: Path | None, timeout: float = 30.0) -> None:
-        import can
-
-        from wbjax.rt.sil_bus import HELLO_ID
-
+    def __init__(
+        self,
+        cfg,
+        cfg_path: Path,
+        log_dir: Path | None,
+        timeout: float = 30.0,
+        mcap_dir: Path | None = None,
+    ) -> None:
         kw = dict(cfg.can.options)
         self.sim_bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
         self.timeout = timeout
         cmd = [sys.executable, "-m", "wbjax.rt.sil_bus", str(cfg_path)]
         if log_dir is not None:
             cmd += ["--log-dir", str(log_dir)]
+        if mcap_dir is not None:
+            cmd += ["--mcap-dir", str(mcap_dir)]
         self.proc = subprocess.Popen(cmd)
         self.run, self.new_run = 0, True
         deadline = time.monotonic() + 120.0
@@ -366,8 +379,6 @@ class _Process:
         self.run, self.new_run = r, True
 
     def exchange(self, k: int, frames, command_ids) -> list:
-        from wbjax.rt.sil_bus import TICK_NEW_RUN, tick_frame
-
         for f in frames:
             self.sim_bus.send(f)
         self.sim_bus.send(tick_frame(k, self.run, TICK_NEW_RUN if self.new_run else 0))
@@ -389,8 +400,6 @@ class _Process:
         return out
 
     def close(self) -> None:
-        from wbjax.rt.sil_bus import TICK_QUIT, tick_frame
-
         try:
             if self.proc.poll() is None:
                 self.sim_bus.send(tick_frame(0, self.run, TICK_QUIT))
@@ -420,9 +429,6 @@ class SilRow(NamedTuple):
 
 
 def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow:
-    from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
-    from wbjax.scenarios import CLEARANCE_SUCCESS
-
     sc = ref.scenario
     world = World(ref, r)
     link.start_run(r, world.normals if jax_samples else None)
@@ -476,19 +482,24 @@ def run_sil(
     logs: bool = False,
     jax_samples: bool = False,
     progress: bool = True,
+    mcap_dir: Path | None = None,
 ) -> list[SilRow]:
-    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish."""
-    from tqdm import tqdm
+    """Play every run of ``ref`` against the vehicle loop; rows are written as runs finish.
 
-    from wbjax.rt.can import load_mapping
-    from wbjax.rt.loop import load_vehicle_config
-    from wbjax.rt.sil_bus import SimPeer
+    With ``mcap_dir`` (needs ``wbjax[ros2]``), each run's cycles also go to
+    ``mcap_dir/run_RRRR.mcap`` (``wbjax.rt.ros2.mcap_log``; stamps = simulated time)."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / "logs" if logs else None
     if log_dir is not None:
         log_dir.mkdir(exist_ok=True)
+    if mcap_dir is not None:
+        from wbjax.rt.ros2 import require
+
+        require("rosbags", "mcap")
+        mcap_dir = Path(mcap_dir)
+        mcap_dir.mkdir(parents=True, exist_ok=True)
     if transport == "inprocess":
         interface, channel, options = "virtual", channel or f"sil-{uuid.uuid4().hex}", {}
     elif transport == "process":
@@ -515,34 +526,36 @@ def run_sil(
     cfg = load_vehicle_config(cfg_path)
     peer = SimPeer(load_mapping("wbjax"))
     link = (
-        _InProcess(cfg, log_dir) if transport == "inprocess" else _Process(cfg, cfg_path, log_dir)
+        _InProcess(cfg, log_dir, mcap_dir)
+        if transport == "inprocess"
+        else _Process(cfg, cfg_path, log_dir, mcap_dir=mcap_dir)
     )
     rows = []
+    table = io.StringIO()  # sil.csv, rewritten atomically after every run
+    w = csv.writer(table)
+    w.writerow(CSV_FIELDS)
     try:
-        with (out_dir / "sil.csv").open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(CSV_FIELDS)
-            bar = tqdm(range(len(ref.runs)), desc="sil", unit="run", disable=not progress)
-            for r in bar:
-                row = _one_run(ref, r, link, peer, jax_samples)
-                rows.append(row)
-                w.writerow(
-                    [
-                        row.run,
-                        int(row.success),
-                        f"{row.min_distance_m:.6f}",
-                        int(row.jax_success),
-                        f"{row.jax_min_distance_m:.6f}",
-                        int(row.agree),
-                        f"{row.t_min_distance_s:.2f}",
-                        f"{row.jax_t_min_distance_s:.2f}",
-                        f"{row.max_abs_du:.6f}",
-                        row.infeasible_cycles,
-                        row.stop_cycles,
-                    ]
-                )
-                fh.flush()
-                bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
+        bar = tqdm(range(len(ref.runs)), desc="sil", unit="run", disable=not progress)
+        for r in bar:
+            row = _one_run(ref, r, link, peer, jax_samples)
+            rows.append(row)
+            w.writerow(
+                [
+                    row.run,
+                    int(row.success),
+                    f"{row.min_distance_m:.6f}",
+                    int(row.jax_success),
+                    f"{row.jax_min_distance_m:.6f}",
+                    int(row.agree),
+                    f"{row.t_min_distance_s:.2f}",
+                    f"{row.jax_t_min_distance_s:.2f}",
+                    f"{row.max_abs_du:.6f}",
+                    row.infeasible_cycles,
+                    row.stop_cycles,
+                ]
+            )
+            outputs.atomic_write_text(out_dir / "sil.csv", table.getvalue())
+            bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
     finally:
         link.close()
     return rows
@@ -567,143 +580,91 @@ def summary(rows: list[SilRow], **extra) -> dict:
     }
 
 
-# ----------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------- the command
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``wbjax sil``."""
-    from wbjax.rt.controller import METHODS
+def check_out(out: str | Path, config: dict, *, force: bool = False) -> None:
+    """Whether :func:`run_and_report` may write into ``out`` (empty, missing, or ``force``).
 
-    parser.add_argument(
-        "--scenario",
-        type=int,
-        required=True,
-        choices=(1, 2, 3),
-        metavar="K",
-        help="the paper scenario, 1, 2 or 3 (required: no default)",
-    )
-    parser.add_argument("--runs", type=int, default=100, metavar="N", help="runs; default: 100")
-    parser.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="S",
-        help="run r uses fold_in(PRNGKey(S), r); default: 0",
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/sil"),
-        metavar="DIR",
-        help="output directory; default: out/sil",
-    )
-    parser.add_argument(
-        "--method", default="WB-CVaR-CBF", choices=METHODS, help="the filter; default: WB-CVaR-CBF"
-    )
-    parser.add_argument("--eps", type=float, default=0.05, help="CVaR risk level; default: 0.05")
-    parser.add_argument(
-        "--transport",
-        choices=("process", "inprocess"),
-        default="process",
-        help="the vehicle loop in its own process over --interface (default), or in this "
-        "process over python-can's virtual interface",
-    )
-    parser.add_argument(
-        "--interface",
-        default=None,
-        help="python-can interface of --transport process (default udp_multicast)",
-    )
-    parser.add_argument(
-        "--channel",
-        default=None,
-        help="its channel; default: for udp_multicast the group 239.74.163.2",
-    )
-    parser.add_argument(
-        "--port", type=int, default=None, help="udp_multicast port (default: a random one)"
-    )
-    parser.add_argument(
-        "--logs",
-        action="store_true",
-        help="keep the vehicle loop's log of each run in DIR/logs; default: off",
-    )
-    parser.add_argument(
-        "--jax-samples",
-        action="store_true",
-        help="give the vehicle the JAX run's CVaR sample normals (needs --transport "
-        "inprocess); default: off",
-    )
-    parser.add_argument(
-        "--steer-rate",
-        type=float,
-        default=None,
-        metavar="R",
-        help="the steering actuator's rate limit at the road wheels, rad/s, in both loops "
-        "(the JAX rollout, the vehicle controller and the simulated plant); default: none",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
+    """
+    outputs.claim(out, "sil_summary.json", config, force=force, what="SIL run",
+                  resumable=False)  # fmt: skip
 
 
-def run(args: argparse.Namespace) -> int:
-    """``wbjax sil``; returns the exit status."""
-    if args.runs < 1:
-        print("wbjax sil: --runs must be >= 1", file=sys.stderr)
-        return 2
-    if not 0.0 < args.eps < 1.0:
-        print("wbjax sil: --eps must lie in (0, 1)", file=sys.stderr)
-        return 2
-    steer_rate = getattr(args, "steer_rate", None)
-    if steer_rate is not None and not (math.isfinite(steer_rate) and steer_rate > 0):
-        print("wbjax sil: --steer-rate must be finite and > 0", file=sys.stderr)
-        return 2
-    if args.jax_samples and args.transport != "inprocess":
-        print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
-        return 2
+def run_and_report(
+    *,
+    scenario: int,
+    runs: int,
+    seed: int = 0,
+    method: str = "WB-CVaR-CBF",
+    eps: float = 0.05,
+    out: str | Path = Path("out/sil"),
+    transport: str = "process",
+    interface: str | None = None,
+    channel: str | None = None,
+    port: int | None = None,
+    logs: bool = False,
+    jax_samples: bool = False,
+    steer_rate: float | None = None,
+    mcap: str | Path | None = None,
+    progress: bool = True,
+    force: bool = False,
+) -> int:
+    """``wbjax sil``: ``out/sil_summary.json`` first (the configuration, ``complete: false``),
+    the JAX reference, :func:`run_sil`, then ``out/sil_summary.json`` with the figures
+    (``complete: true``) and a line of agreement printed; returns the exit status (0, or 1
+    when a run could not complete). ``out`` must be empty or missing unless ``force``. With
+    ``mcap`` (a directory; needs ``wbjax[ros2]``) each run's cycles also go there as MCAP.
+
+    Raises:
+        ConfigError: ``out`` holds files and not ``force``.
+    """
+    config = dict(scenario=scenario, runs=runs, seed=seed, method=method, eps=eps,
+                  transport=transport, interface=interface, channel=channel, port=port,
+                  logs=logs, jax_samples=jax_samples, steer_rate=steer_rate,
+                  mcap=None if mcap is None else str(mcap))  # fmt: skip
+    check_out(out, config, force=force)
+    outputs.start(out, "sil_summary.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
-    print(f"JAX reference: scenario {args.scenario}, {args.runs} runs, {args.method} ...")
-    ref = jax_reference(args.scenario, args.runs, args.seed, args.method, args.eps, steer_rate)
+    print(f"JAX reference: scenario {scenario}, {runs} runs, {method} ...")
+    ref = jax_reference(scenario, runs, seed, method, eps, steer_rate)
     t_jax = time.perf_counter() - t0
     try:
         rows = run_sil(
             ref,
-            args.out,
-            transport=args.transport,
-            interface=args.interface,
-            channel=args.channel,
-            port=args.port,
-            logs=args.logs,
-            jax_samples=args.jax_samples,
-            progress=not args.no_progress,
+            out,
+            transport=transport,
+            interface=interface,
+            channel=channel,
+            port=port,
+            logs=logs,
+            jax_samples=jax_samples,
+            progress=progress,
+            mcap_dir=mcap,
         )
     except (RuntimeError, ValueError, OSError) as e:
         print(f"wbjax sil: {e}", file=sys.stderr)
         return 1
     s = summary(
         rows,
-        scenario=args.scenario,
-        method=args.method,
-        seed=args.seed,
-        transport=args.transport,
-        interface="virtual" if args.transport == "inprocess" else args.interface or "udp_multicast",
-        jax_samples=bool(args.jax_samples),
+        scenario=scenario,
+        method=method,
+        seed=seed,
+        transport=transport,
+        interface="virtual" if transport == "inprocess" else interface or "udp_multicast",
+        jax_samples=bool(jax_samples),
         steer_rate=steer_rate,
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )
-    Path(args.out, "sil_summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    outputs.atomic_write_json(Path(out, "sil_summary.json"), {**s, "config": config,
+                                                              "complete": True})  # fmt: skip
     print(
         f"verdict agreement SIL vs JAX: {s['agree']}/{s['runs']} ({100 * s['agreement']:.1f}%); "
         f"success SIL {100 * s['success_rate']:.1f}%, JAX {100 * s['jax_success_rate']:.1f}%; "
         f"|min distance SIL - JAX| mean {s['min_distance_abs_diff_mean_m']:.3f} m, max "
-        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(args.out, 'sil.csv')}"
+        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(out, 'sil.csv')}"
     )
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="wbjax sil", description=DESCRIPTION)
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

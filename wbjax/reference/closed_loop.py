@@ -43,17 +43,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wbjax.mpc import MPCWeights, Reference
-from wbjax.reference.cvar_qp import solve_ipopt
-from wbjax.reference.mpc import solve_mpc_ipopt
-from wbjax.rollout import (
-    DEFAULT_CONTROLLER,
-    DEFAULT_ROLLOUT,
+from wbjax.methods import (
     FILTERS,
     FUSIONS,
     METHODS,
     PAPER_WEIGHTS,
-    Controller,
+    REFERENCE_FILTERS,
+    REFERENCE_METHODS,
+)
+from wbjax.mpc import Reference
+from wbjax.reference.cvar_qp import solve_ipopt
+from wbjax.reference.mpc import solve_mpc_ipopt
+from wbjax.rollout import (
+    DEFAULT_CONTROLLER_PARAMS,
+    DEFAULT_ROLLOUT,
+    ControllerParams,
     Method,
     RolloutConfig,
     RunMetrics,
@@ -64,6 +68,7 @@ from wbjax.rollout import (
 from wbjax.rt import fusion as rt_fusion
 from wbjax.rt.cbf import BarrierParams, barrier_row, barrier_rows
 from wbjax.rt.dynamics import BicycleParams, VehicleState, bicycle_step, input_box
+from wbjax.rt.mpc import MPCWeights
 from wbjax.scenarios import CLEARANCE_SUCCESS, Scenario
 
 __all__ = [
@@ -185,13 +190,6 @@ def _cross_track(state: VehicleState, reference: Reference, j: int) -> float:
     return float(-np.sin(pr) * (state.x - xr) + np.cos(pr) * (state.y - yr))
 
 
-REFERENCE_FILTERS = ("none", "point", "cvar")
-"""The filters the reference stack has NLPs for (not ``gauss``: ``wbjax.gauss_cbf`` has its own
-IPOPT check in the tests)."""
-
-REFERENCE_METHODS = tuple(m for m, (_, f) in METHODS.items() if f in REFERENCE_FILTERS)
-
-
 def _method_parts(method: Method | str) -> tuple[str, str, np.ndarray, float]:
     """(fusion name, filter name, weights, eps) of a ``rollout.Method`` or a method name.
 
@@ -223,7 +221,7 @@ def simulate_reference(
     method: Method | str,
     key: jax.Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
-    controller: Controller = DEFAULT_CONTROLLER,
+    controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
     *,
     noise: StepNoise | None = None,
     mpc_tol: float = 1e-12,
@@ -238,7 +236,7 @@ def simulate_reference(
         config: ``rollout.RolloutConfig`` (timing, MPC horizon, samples, vehicle); its
             ``mpc_warm_iterations``, ``qp`` and ``fusion_iters`` are JAX-solver settings and unused
             here (the reference solves to convergence).
-        controller: ``rollout.Controller`` (MPC weights, tracker settings).
+        controller: ``rollout.ControllerParams`` (MPC weights, tracker settings).
         noise: the run's stacked ``StepNoise`` (numpy); default :func:`run_noise` of ``key``.
         mpc_tol, qp_tol: IPOPT tolerances of the MPC and the filter NLPs.
 

@@ -80,14 +80,20 @@ __all__ = [
 
 
 class MPCConfig(NamedTuple):
-    """Static MPC settings, the fields and defaults of ``wbjax.mpc.MPCConfig``.
+    """Static MPC settings of both paths (hashable; the batch path passes it as a static
+    argument; ``wbjax.mpc`` imports this one definition).
 
     Attributes:
-      horizon: H steps of the MPC's own grid (10 steps of 0.1 s: 1 s ahead).
-      dt: the MPC's step, s (each input held over dt). The controller replans every dt and
-        applies the plan's current entry in between (the filter runs at the control rate).
-      iterations: iteration cap here (the solver stops on its tolerance, usually far earlier).
-      substeps: RK4 sub-steps per MPC step.
+      horizon: H steps of the MPC's own grid. 10 steps of 0.1 s look 1 s (8 m at 8 m/s) ahead:
+        DESIGN.md asks for 1-2 s; 1 s is enough to settle a 3 m offset in closed loop with the
+        default weights, and a short horizon keeps the solve cheap.
+      dt: the MPC's step, s (zero-order hold of each input over dt). The closed loop replans
+        every ``dt`` (10 Hz) and applies the plan's current entry in between (the safety filter
+        runs at the control rate, 20 Hz).
+      iterations: the batch path's fixed iLQR iteration count for a cold start (15: from U = 0
+        the test states reach IPOPT's solution to ~1e-7 in 10-15; warm starts pass fewer); the
+        vehicle path's iteration cap (its solver stops on its tolerance, usually far earlier).
+      substeps: RK4 sub-steps per MPC step (2: h = 0.05 s, the plant's integration step).
     """
 
     horizon: int = 10
@@ -97,11 +103,16 @@ class MPCConfig(NamedTuple):
 
 
 DEFAULT_CONFIG = MPCConfig()
-"""H = 10 steps of 0.1 s (1 s), at most 15 iterations, 2 RK4 sub-steps."""
+"""H = 10 steps of 0.1 s (1 s), 15 iterations, 2 RK4 sub-steps."""
 
 
 class MPCWeights(NamedTuple):
-    """Cost weights (non-negative), as ``wbjax.mpc.MPCWeights``; see the module docstring."""
+    """Cost weights of both paths (non-negative; see the module docstring). The batch path
+    traces them (sweep or tune them without recompiling): its leaves may be arrays.
+
+    Units: q_y per m^2, q_psi per rad^2, q_v per (m/s)^2, r_a and s_a per (m/s^2)^2, r_delta and
+    s_delta per rad^2; terminal is dimensionless.
+    """
 
     q_y: float = 1.0
     q_psi: float = 1.0
@@ -161,7 +172,12 @@ def shift_warm_start(U: ArrayLike) -> np.ndarray:
 
 
 def _step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
-    """One ``bicycle_step`` in scalar floats (input already in the box)."""
+    """One ``bicycle_step`` in scalar floats (input already in the box): the same RK4 with the
+    stage speeds and headings written out (the speed is affine in time within a step), equal to
+    ``rt.dynamics.bicycle_step`` to rounding (tested in ``test_rt_mpc``). Kept apart from it on
+    purpose: replacing either by the other moves the SIL plant or the vehicle's MPC by up to
+    3.6e-15 m per step and changes existing results in their last bits (measured: ``wbjax sil``'s
+    summary distances)."""
     x, y, psi, v = s
     stops = False
     tau = dt

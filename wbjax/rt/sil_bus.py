@@ -48,6 +48,7 @@ __all__ = [
     "tick_frame",
     "parse_tick",
     "serve",
+    "sil_mcap",
 ]
 
 TICK_ID = 0x7F0
@@ -233,12 +234,18 @@ class TickBus(can.BusABC):
         self._bus.shutdown()
 
 
-def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: float = 60.0) -> int:
+def serve(
+    config_path: str | Path,
+    log_dir: str | Path | None = None,
+    idle_s: float = 60.0,
+    mcap_dir: str | Path | None = None,
+) -> int:
     """The vehicle side of a separate-process SIL: run ``VehicleLoop`` cycles on ticks.
 
     Opens the bus of ``[can]`` in the config, then for each tick: a fresh loop and controller on
-    :data:`TICK_NEW_RUN` (logged to ``log_dir/run_RRRR.jsonl`` when given), one cycle at
-    ``step / rate_hz``. Exits 0 on :data:`TICK_QUIT`, 1 after ``idle_s`` without a tick.
+    :data:`TICK_NEW_RUN` (logged to ``log_dir/run_RRRR.jsonl`` when given, and as MCAP to
+    ``mcap_dir/run_RRRR.mcap``, which needs ``wbjax[ros2]``), one cycle at ``step / rate_hz``.
+    Exits 0 on :data:`TICK_QUIT`, 1 after ``idle_s`` without a tick.
     """
     from wbjax.rt.loop import VehicleLoop, load_vehicle_config
 
@@ -248,7 +255,7 @@ def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: fl
         kw["bitrate"] = cfg.can.bitrate
     raw = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel, **kw)
     bus = TickBus(raw)
-    loop = None
+    loop = mcap = None
     period = 1.0 / cfg.loop.rate_hz
     # a hello frame: the simulator starts sending once it has seen one (the bus is joined)
     bus.send(can.Message(arbitration_id=HELLO_ID, data=b"wbjax", is_extended_id=False))
@@ -263,27 +270,61 @@ def serve(config_path: str | Path, log_dir: str | Path | None = None, idle_s: fl
             if flags & TICK_NEW_RUN or loop is None:
                 if loop is not None:
                     loop.close()
+                if mcap is not None:
+                    mcap.close()
                 log = None if log_dir is None else Path(log_dir) / f"run_{run:04d}.jsonl"
-                loop = VehicleLoop(cfg, bus=bus, log_path=log, simulated=True)
+                mcap = None if mcap_dir is None else sil_mcap(mcap_dir, run, cfg.loop.rate_hz)
+                loop = VehicleLoop(
+                    cfg,
+                    bus=bus,
+                    log_path=log,
+                    simulated=True,
+                    on_cycle=None if mcap is None else mcap.on_cycle,
+                )
             loop.cycle(now=step * period)
     finally:
         if loop is not None:
             loop.close()
+        if mcap is not None:
+            mcap.close()
         bus.shutdown()
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
+def sil_mcap(mcap_dir: str | Path, run: int, rate_hz: float):
+    """The MCAP log of SIL run ``run``: ``mcap_dir/run_RRRR.mcap``, stamps = simulated time."""
+    from wbjax.rt.ros2.mcap_log import McapLog
 
-    p = argparse.ArgumentParser(
-        prog="python -m wbjax.rt.sil_bus",
-        description="The vehicle side of `wbjax sil` in its own process (clocked by tick frames).",
+    return McapLog(Path(mcap_dir) / f"run_{run:04d}.mcap", origin_ns=0, rate_hz=rate_hz)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m wbjax.rt.sil_bus CONFIG [--log-dir DIR] [--idle S] [--mcap-dir DIR]``:
+    :func:`serve`.
+
+    The vehicle process that ``wbjax sil --transport process`` spawns (an internal entry with a
+    fixed command line, so its few words are read by hand: argparse belongs to ``wbjax.cli``).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    options: dict[str, str] = {}
+    for name in ("--log-dir", "--idle", "--mcap-dir"):
+        if name in args:
+            i = args.index(name)
+            if i + 1 >= len(args):
+                args = []
+                break
+            options[name] = args[i + 1]
+            del args[i : i + 2]
+    if len(args) != 1:
+        usage = "CONFIG [--log-dir DIR] [--idle S] [--mcap-dir DIR]"
+        print(f"usage: python -m wbjax.rt.sil_bus {usage}", file=sys.stderr)
+        return 2
+    log_dir, mcap_dir = options.get("--log-dir"), options.get("--mcap-dir")
+    return serve(
+        args[0],
+        None if log_dir is None else Path(log_dir),
+        float(options.get("--idle", 60.0)),
+        None if mcap_dir is None else Path(mcap_dir),
     )
-    p.add_argument("config", type=Path, help="vehicle.toml (its [can] names the bus)")
-    p.add_argument("--log-dir", type=Path, default=None, help="one JSON Lines log per run here")
-    p.add_argument("--idle", type=float, default=60.0, help="exit after this long without a tick")
-    args = p.parse_args(argv)
-    return serve(args.config, args.log_dir, args.idle)
 
 
 if __name__ == "__main__":

@@ -7,14 +7,19 @@ a scenario file that does not validate (the message names the file and the key).
 Imports nothing heavy at module level (``wbjax --help`` stays fast; no JAX here at all).
 """
 
+# (moved from wbjax/scenario_cli.py into the cli package by issue 19; the numbers take
+# wbjax.cli.flags' types, the rest is issue 16's as written)
+
 from __future__ import annotations
 
 import argparse
-import math
 import shlex
 import sys
 from pathlib import Path
 
+from wbjax.cli import flags
+
+NAME = "scenario"
 HELP = (
     "scenario files: import a CommonRoad XML scenario (wbjax scenario import FILE.xml ...), "
     "validate files (wbjax scenario check FILE.toml ...)"
@@ -27,16 +32,6 @@ DESCRIPTION = (
     "states, and visibility windows from line of sight (occlusion by the other road users and "
     "static obstacles). See docs/commonroad.md."
 )
-
-
-def _finite_positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
 def _retime(text: str) -> str:
@@ -55,15 +50,6 @@ def _route(text: str) -> tuple[int, ...]:
     if not ids:
         raise argparse.ArgumentTypeError("expected at least one lanelet id")
     return ids
-
-
-def _out_file(text: str) -> Path:
-    p = Path(text)
-    if p.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a directory; give the scenario file's path")
-    if p.parent.exists() and not p.parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{p.parent} is not a directory")
-    return p
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,11 +74,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     q.add_argument("file", type=Path, metavar="FILE.xml", help="the CommonRoad scenario")
     q.add_argument(
-        "--out", type=_out_file, required=True, metavar="SCENARIO.toml",
+        "--out", type=flags.out_file, required=True, metavar="SCENARIO.toml",
         help="the scenario file to write (replaced if it exists)",
     )  # fmt: skip
     q.add_argument(
-        "--ego-speed", type=_finite_positive, default=None, metavar="V",
+        "--ego-speed", type=flags.positive_float, default=None, metavar="V",
         help="the ego's start and reference speed, m/s (default: the planning problem's)",
     )  # fmt: skip
     q.add_argument(
@@ -101,12 +87,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "when the ego does; auto: the pedestrian or cyclist the ego meets first (default: none)",
     )  # fmt: skip
     q.add_argument(
-        "--time-to-collision", type=_finite_positive, default=None, metavar="S",
+        "--time-to-collision", type=flags.positive_float, default=None, metavar="S",
         help="with --retime: both reach the crossing S seconds from the start; the ego's start "
         "moves along the route (the paper's setup; default: the ego keeps its start)",
     )  # fmt: skip
     q.add_argument(
-        "--horizon", type=_finite_positive, default=None, metavar="S",
+        "--horizon", type=flags.positive_float, default=None, metavar="S",
         help="run length, s (default: to the goal's last time step, capped by the road ahead)",
     )  # fmt: skip
     q.add_argument(
@@ -118,6 +104,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     q.add_argument(
         "--sensing", default="scenario2", metavar="PRESET",
         help="the sensing preset written into the file (default: scenario2)",
+    )  # fmt: skip
+    q.add_argument(
+        "--plot", type=flags.out_file, default=None, metavar="FIG.png",
+        help="also draw the scenario over its lanelets: the route, the nominal ego, each "
+        "obstacle's track, solid where visible and dotted where hidden (default: no figure)",
     )  # fmt: skip
     q.add_argument(
         "--route", type=_route, default=None, metavar="ID,ID,...",
@@ -142,6 +133,7 @@ def _command(args: argparse.Namespace) -> str:
         ("--discs", None if args.discs == "auto" else args.discs),
         ("--sensing", None if args.sensing == "scenario2" else args.sensing),
         ("--route", None if args.route is None else ",".join(map(str, args.route))),
+        ("--plot", args.plot),
     ]
     for flag, value in flags:
         if value is not None:
@@ -182,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
         route=args.route,
     )
     try:
-        sc = si.import_commonroad(args.file, opts)
+        src = si.read(args.file)
+        sc = si.build(src, opts)
     except si.MissingExtraError as exc:
         return _error(str(exc))
     except si.ScenarioImportError as exc:
@@ -203,4 +196,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"    {kind} {oid}: visible {100 * frac:.0f}% of the steps")
     for note in sc.notes:
         print(f"  note: {note}")
+    if args.plot is not None:
+        from wbjax.scenario_import.plot import import_figure
+
+        try:
+            print(f"  figure: {import_figure(src, sc, args.plot)}")
+        except OSError as exc:
+            return _error(f"cannot write --plot {args.plot}: {exc}")
     return 0
