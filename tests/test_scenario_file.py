@@ -243,6 +243,23 @@ def test_cli_check_exit_status_and_messages(tmp_path, capsys):
     assert "ok, 3 obstacle(s)" in captured.out  # the good file is still checked
 
 
+def test_cli_check_plot_dir(tmp_path, capsys):
+    """``--plot-dir``: one PNG per file that validates (named after the scenario), none for a
+    bad one; a --plot-dir that is a file is a flag error (status 2)."""
+    from wbjax.cli import main
+
+    good = sf.shipped_path("ped-cyclist-curve")
+    bad = _write(tmp_path, GOOD.replace("[10.0, 32.0, -27.0]", "[0.0, 1.0, 2.0]"), "bad.toml")
+    figs = tmp_path / "figs"
+    assert main(["scenario", "check", str(good), str(bad), "--plot-dir", str(figs)]) == 2
+    assert [p.name for p in figs.iterdir()] == ["ped-cyclist-curve.png"]
+    assert (figs / "ped-cyclist-curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["scenario", "check", str(good), "--plot-dir", str(good)])
+    assert exc.value.code == 2 and "--plot-dir" in capsys.readouterr().err
+
+
 def test_loader_constants_match_the_library_and_loading_needs_no_jax():
     import subprocess
     import sys

@@ -67,6 +67,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "if any file does not validate; the message names the file and the key.",
     )
     c.add_argument("files", type=Path, nargs="+", metavar="FILE.toml", help="scenario files")
+    c.add_argument(
+        "--plot-dir", type=flags.out_dir, default=None, metavar="DIR",
+        help="also draw each file that validates into DIR/NAME.png: the road, the nominal ego "
+        "and each obstacle's track, solid where visible (default: no figures)",
+    )  # fmt: skip
     q = sub.add_parser(
         "import",
         help="convert a CommonRoad XML scenario into a scenario file (TOML)",
@@ -155,6 +160,17 @@ def check(args: argparse.Namespace) -> int:
             continue
         print(f"{path}: ok, {spec.n_obstacles} obstacle(s)")
         print(scenario_file.describe(spec))
+        if args.plot_dir is not None:
+            from wbjax.figures.scenario_file import scenario_figure
+
+            fig = Path(args.plot_dir) / f"{spec.name}.png"
+            try:
+                args.plot_dir.mkdir(parents=True, exist_ok=True)
+                print(f"  figure: {scenario_figure(spec, fig)}")
+            except OSError as exc:
+                print(f"wbjax scenario check: error: cannot write --plot-dir {fig}: {exc}",
+                      file=sys.stderr)  # fmt: skip
+                return 2
     return rc
 
 
