@@ -19,8 +19,8 @@ machine's load falls on every K alike:
 
 * ``cvar``: ``jit(vmap(wbjax.cvar_qp.solve))`` in float32 (the rollout's configuration, cold);
   K = 1 as the (N, 2) call;
-* ``gauss``: ``jit(vmap(wbjax.gauss_cbf.solve_gaussian_cvar))`` in float32 on the first-order row moments of the
-  same obstacles (``barrier_moments``);
+* ``gauss``: ``jit(vmap(wbjax.gauss_cbf.solve_gaussian_cvar))`` in float32 on the first-order row
+  moments of the same obstacles (``barrier_moments``);
 * ``rt``: the vehicle path's cutting planes, ``wbjax.rt.cvar_qp.solve_cuts``, one solve at a time
   on every scene (the median per category).
 

@@ -173,7 +173,9 @@ def test_k1_equals_main_bit_for_bit():
     args = [golden[f"gauss_in_{x}"] for x in ("mean", "cov", "u", "eps")]
 
     def one_axis(m, c, u, e):
-        return gauss_cbf.solve_gaussian_cvar(m[None], c[None], u, e, LO, HI, active=jnp.array([True]))
+        return gauss_cbf.solve_gaussian_cvar(
+            m[None], c[None], u, e, LO, HI, active=jnp.array([True])
+        )
 
     runs = [
         ("gauss64", _SOLVE, jnp.float64),
@@ -239,7 +241,9 @@ def k_scenes():
     return scenes, (M, C, U, E, act)
 
 
-_SOLVE_K = jax.jit(jax.vmap(lambda m, c, u, e, a: gauss_cbf.solve_gaussian_cvar(m, c, u, e, LO, HI, active=a)))
+_SOLVE_K = jax.jit(
+    jax.vmap(lambda m, c, u, e, a: gauss_cbf.solve_gaussian_cvar(m, c, u, e, LO, HI, active=a))
+)
 
 
 def _ipopt_k(k):
