@@ -53,6 +53,7 @@ import numpy as np
 from qp import histogram, machine_info
 
 from wbjax import cvar_qp, gauss_cbf
+from wbjax.precision import x64_scope
 from wbjax.rt import cbf as rt_cbf
 from wbjax.rt.cvar_qp import solve_cuts
 
@@ -91,20 +92,22 @@ def scenes(batch: int, seed: int = 0, i: int = 10, j: int = 10) -> dict:
 
 
 def gauss_moments(data: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Row moments (B, 8, 3), (B, 8, 3, 3) of every obstacle (float64, as the rollout builds)."""
-    jparams = rt_cbf.BarrierParams(*(jnp.asarray(x, jnp.float64) for x in PARAMS))
-    std = jnp.full(2, SIGMA_GPS, jnp.float64)
-    cov = jnp.eye(2, dtype=jnp.float64) * SIGMA_OBS**2
+    """Row moments (B, 8, 3), (B, 8, 3, 3) of every obstacle (float64, in JAX's 64-bit scope)."""
+    with x64_scope():
+        jparams = rt_cbf.BarrierParams(*(jnp.asarray(x, jnp.float64) for x in PARAMS))
+        std = jnp.full(2, SIGMA_GPS, jnp.float64)
+        cov = jnp.eye(2, dtype=jnp.float64) * SIGMA_OBS**2
 
-    def one(o, v_o, ego, u_nom):
-        return gauss_cbf.barrier_moments(jnp.zeros(2), std, o, cov, ego[0], ego[1], v_o, jparams,
-                                         jnp.asarray(2.7), u_nom[1])  # fmt: skip
+        def one(o, v_o, ego, u_nom):
+            return gauss_cbf.barrier_moments(jnp.zeros(2), std, o, cov, ego[0], ego[1], v_o,
+                                             jparams, jnp.asarray(2.7), u_nom[1])  # fmt: skip
 
-    per_scene = jax.vmap(one, in_axes=(0, 0, None, None))
-    m, c = jax.jit(jax.vmap(per_scene))(
-        *(jnp.asarray(data[f], jnp.float64) for f in ("obstacle", "velocity", "ego", "u_nom"))
-    )
-    return np.asarray(m), np.asarray(c)
+        per_scene = jax.vmap(one, in_axes=(0, 0, None, None))
+        m, c = jax.jit(jax.vmap(per_scene))(
+            *(jnp.asarray(data[f], jnp.float64) for f in ("obstacle", "velocity", "ego", "u_nom"))
+        )
+        assert m.dtype == jnp.float64
+        return np.asarray(m), np.asarray(c)
 
 
 def _timed(fn, args, repeats: int) -> tuple[list[float], list[float]]:
