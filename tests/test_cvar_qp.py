@@ -336,8 +336,9 @@ def test_batched_rule_equals_one_at_a_time_and_keeps_gradients():
     def loss_one(br, r):
         return jnp.sum(one(A[r], br, u_nom[r], eps[r], lo[r], hi[r], mask[r]).u ** 2)
 
+    grad_one = jax.jit(jax.grad(loss_one))  # one compilation for every r (r is traced)
     for r in range(0, len(insts), 5):
-        np.testing.assert_allclose(grad_b[r], jax.grad(loss_one)(b[r], r), atol=1e-10)
+        np.testing.assert_allclose(grad_b[r], grad_one(b[r], r), atol=1e-10)
     assert np.all(np.isfinite(grad_b))
 
 
