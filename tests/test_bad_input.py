@@ -31,6 +31,10 @@ def _files(tmp: Path) -> dict[str, Path]:
     f["LATIN1_SWEEP"].write_bytes((SWEEP + "# caf\xe9\n").encode("latin-1"))
     f["SWEEP"] = tmp / "sweep.toml"
     f["SWEEP"].write_text(SWEEP)
+    f["TINY_EPS_SWEEP"] = tmp / "tiny_eps.toml"  # eps = 0 in float32: a 100% of infeasible steps
+    f["TINY_EPS_SWEEP"].write_text(SWEEP + "[grid]\neps = [0.05, 1e-300]\n")
+    f["HUGE_BIAS_SWEEP"] = tmp / "huge_bias.toml"  # inf in float32
+    f["HUGE_BIAS_SWEEP"].write_text(SWEEP + "[grid]\nmu_v2x = [1e300]\n")
     f["LATIN1_VEHICLE"] = tmp / "latin1_vehicle.toml"
     f["LATIN1_VEHICLE"].write_bytes((VEHICLE + "# caf\xe9\n").encode("latin-1"))
     f["NODEV_VEHICLE"] = tmp / "nodev.toml"
@@ -96,9 +100,29 @@ CASES = [
     ("sil runs 0", ["sil", "--scenario", "2", "--runs", "0", "--out", OUT], ["--runs", ">= 1"]),
     ("vehicle duration 0", ["vehicle", "--config", "{FILE}", "--duration", "0"],
      ["--duration", "> 0"]),
+    # the ROS 2 and CommonRoad commands (issues 18, 16): the same flag types
+    ("bag run out under /proc", ["bag", "run", "{FILE}", "--topics", "{FILE}", "--out",
+     "/proc/wbjax.mcap"], ["--out", "/proc"]),
+    ("bag run log under a file", ["bag", "run", "{FILE}", "--topics", "{FILE}", "--out",
+     "{TMP}/o.mcap", "--log", "{FILE}/v.jsonl"], ["--log", "which is a file"]),
+    ("bag export negative start", ["bag", "export", "{FILE}", "--out", OUT, "--start-ns", "-1"],
+     ["--start-ns", ">= 0"]),
+    ("ros2-node duration 0", ["ros2-node", "--config", "{FILE}", "--duration", "0"],
+     ["--duration", "> 0"]),
+    ("ros2-node log under /proc", ["ros2-node", "--config", "{FILE}", "--log", "/proc/n.jsonl"],
+     ["--log", "/proc"]),
+    ("scenario import out under a file", ["scenario", "import", "{FILE}", "--out",
+     "{FILE}/s.toml"], ["--out", "which is a file"]),
+    ("scenario import ego-speed inf", ["scenario", "import", "{FILE}", "--out", "{TMP}/s.toml",
+     "--ego-speed", "inf"], ["--ego-speed", "finite"]),
     # the Dask scheduler
     ("empty scheduler address", ["sweep", "{SWEEP}", "--scheduler", "", "--out", OUT],
      ["--scheduler", "empty"]),
+    # sweep grid values the float32 closed loop cannot hold (they reported SR 100%)
+    ("sweep eps 1e-300", ["sweep", "{TINY_EPS_SWEEP}", "--out", OUT],
+     ["tiny_eps.toml", "[grid] eps", "underflows float32"]),
+    ("sweep mu_v2x 1e300", ["sweep", "{HUGE_BIAS_SWEEP}", "--out", OUT],
+     ["huge_bias.toml", "[grid] mu_v2x", "overflows float32"]),
     # config files that are not UTF-8
     ("sweep TOML not UTF-8", ["sweep", "{LATIN1_SWEEP}", "--out", OUT],
      ["latin1.toml", "not UTF-8"]),
@@ -168,5 +192,6 @@ def test_the_cases_run_before_jax_is_imported(files, tmp_path):
 
 def test_table_covers_the_commands():
     commands = {c[1][0] for c in CASES}
-    assert {"reproduce", "demo", "tune", "sweep", "crossval", "sil", "vehicle"} <= commands
+    assert {"reproduce", "demo", "tune", "sweep", "crossval", "sil", "vehicle", "replay", "bag",
+            "ros2-node", "scenario"} <= commands  # fmt: skip
     assert json.dumps(CASES)  # (plain data)
