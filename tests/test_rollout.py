@@ -304,10 +304,10 @@ def test_k1_closed_loop_equals_main_bit_for_bit(runs):
 def test_paper_scenario_file_runs_bit_for_bit_as_the_preset(runs):
     """wbjax/data/scenarios/paper2.toml through the closed loop: the preset's runs, bit for bit,
     for every method (the preset's own runs are the `runs` fixture)."""
-    from wbjax import scenario_file
+    from wbjax import scenario_build, scenario_file
 
     keys, by_name = runs
-    scen, timing = scenario_file.to_scenario(scenario_file.shipped("paper2"))
+    scen, timing = scenario_build.to_scenario(scenario_file.shipped("paper2"))
     assert timing == CFG.timing
     for name in rollout.METHODS:
         _assert_tree_equal(_run(scen, name, keys), by_name[name])
@@ -318,7 +318,7 @@ def test_curved_road_file_is_followed(tmp_path):
     MPC alone follows the road (centre within 0.3 m of the polyline, heading along it), with the
     obstacle standing far off the road (never in the way)."""
     from wbjax import road as road_lib
-    from wbjax import scenario_file
+    from wbjax import scenario_build, scenario_file
 
     phi = np.linspace(0.0, 2.0, 41)
     pts = np.stack([40 * np.sin(phi), 40 * (1 - np.cos(phi))], axis=1)
@@ -337,7 +337,7 @@ waypoints = [[0.0, -50.0, -50.0]]
 """
     (tmp_path / "bend.toml").write_text(text)
     spec = scenario_file.load(tmp_path / "bend.toml")
-    scen, _ = scenario_file.to_scenario(spec)
+    scen, _ = scenario_build.to_scenario(spec)
     _, traj = _run(scen, "none", rollout.run_keys(0, N))
     xy = np.asarray(traj.state)[:, :, :2].astype(float)
     off = [[road_lib.project(spec.road, p)[1] for p in run] for run in xy]

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from wbjax import road as road_lib
+from wbjax import scenario_build as sb
 from wbjax import scenario_file as sf
 from wbjax import scenarios
 
@@ -49,7 +50,7 @@ def _write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("k", scenarios.PAPER_SCENARIOS)
 def test_paper_files_equal_the_presets_bit_for_bit(k, dtype):
-    got, timing = sf.to_scenario(sf.shipped(f"paper{k}"), dtype=dtype)
+    got, timing = sb.to_scenario(sf.shipped(f"paper{k}"), dtype=dtype)
     ref = scenarios.paper_scenario(k, dtype=dtype)
     assert timing == scenarios.Timing()
     assert jax.tree.structure(got) == jax.tree.structure(ref)
@@ -82,9 +83,9 @@ def test_every_shipped_file_loads_and_the_k_spec_has_the_part_b_shapes():
 
 def test_k_obstacle_files_are_refused_by_the_one_obstacle_builder():
     with pytest.raises(sf.ScenarioFileError, match=r"two-crossing.toml: .*2 obstacles.*part B"):
-        sf.to_scenario(sf.shipped("two-crossing"))
+        sb.to_scenario(sf.shipped("two-crossing"))
     with pytest.raises(sf.ScenarioFileError, match=r"ped-stops.toml: .*visible.*part B"):
-        sf.to_scenario(sf.shipped("ped-stops"))
+        sb.to_scenario(sf.shipped("ped-stops"))
 
 
 # ----------------------------------------------------------------------------- tracks
@@ -97,7 +98,7 @@ def test_waypoints_are_linear_in_time_and_held_outside():
     np.testing.assert_array_equal(p, [[0, 0], [0, 0], [2, 1], [4, 2], [4, 2], [4, 2], [4, 2]])
     # velocity: segment i from t_i on (right-continuous), the last one closed, 0 outside
     np.testing.assert_array_equal(v, [[0, 0], [2, 1], [2, 1], [0, 0], [0, 0], [0, 0], [0, 0]])
-    jp, jv = sf.obstacle_track(ob, jnp.asarray(t))
+    jp, jv = sb.obstacle_track(ob, jnp.asarray(t))
     np.testing.assert_allclose(np.asarray(jp), p, atol=0)
     np.testing.assert_allclose(np.asarray(jv), v, atol=0)
     one = sf.ObstacleSpec("s", 0.5, np.array([[2.0, 5.0, -1.0]]))  # a single waypoint: standing
@@ -149,7 +150,7 @@ def test_a_curved_k1_file_builds_a_reference_along_the_road(tmp_path):
     pts = _arc(60.0, 1.2, 2.0)
     text = GOOD.replace("[[0.0, 0.0], [100.0, 0.0]]", str(pts.tolist()))
     spec = sf.load(_write(tmp_path, text))
-    scen, timing = sf.to_scenario(spec, dtype=jnp.float64)
+    scen, timing = sb.to_scenario(spec, dtype=jnp.float64)
     ref = scen.reference
     t = (np.arange(len(ref.x)) + 1) * 0.1
     x, y = road_lib.point_at(spec.road, 8.0 * t)
@@ -212,7 +213,7 @@ def test_good_file_and_unreadable_path(tmp_path):
     with pytest.raises(sf.ScenarioFileError, match=r"absent.toml: cannot read the file"):
         sf.load(tmp_path / "absent.toml")
     table = GOOD.replace('sensing = "scenario2"', "[sensing]\npreset = 'scenario3'\nsigma_v2x = 2")
-    suite = sf.suite_of(sf.load(_write(tmp_path, table, "t.toml")))
+    suite = sb.suite_of(sf.load(_write(tmp_path, table, "t.toml")))
     ref = scenarios.paper_scenario(3).suite
     np.testing.assert_array_equal(suite.obstacle.std[2], [2.0, 2.0])
     np.testing.assert_array_equal(suite.obstacle.bias, ref.obstacle.bias)
