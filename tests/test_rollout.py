@@ -294,11 +294,21 @@ def test_k1_closed_loop_equals_main_bit_for_bit(runs):
     6 runs of scenario 2 (tests/data/make_k1_golden.py, main at 4a784e6)."""
     golden = np.load(Path(__file__).parent / "data" / "k1_golden.npz")
     _, by_name = runs
+    compared = 0
     for name, (metrics, traj) in by_name.items():
-        for f, v in metrics._asdict().items():
+        # every method and field main had (those added since, e.g. by issue 14, have no golden)
+        fields = [k[len(f"loop_{name}_") :] for k in golden.files if k.startswith(f"loop_{name}_")]
+        fields = [f for f in fields if f not in ("u_safe", "feasible")]
+        if not fields:
+            continue
+        compared += 1
+        assert set(fields) <= set(metrics._fields), (name, fields)
+        for f in fields:
+            v = getattr(metrics, f)
             np.testing.assert_array_equal(np.asarray(v), golden[f"loop_{name}_{f}"], err_msg=name)
         np.testing.assert_array_equal(traj.u_safe, golden[f"loop_{name}_u_safe"], err_msg=name)
         np.testing.assert_array_equal(traj.feasible, golden[f"loop_{name}_feasible"], err_msg=name)
+    assert compared == 8  # the eight methods of main at 4a784e6 (none included)
 
 
 def test_paper_scenario_file_runs_bit_for_bit_as_the_preset(runs):
