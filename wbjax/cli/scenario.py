@@ -1,7 +1,9 @@
-"""``wbjax scenario import``: a CommonRoad XML file into a wbjax scenario file (TOML).
+"""``wbjax scenario import``: a CommonRoad XML file into a wbjax scenario file (TOML);
+``wbjax scenario check``: validate scenario files (``wbjax.scenario_file``, issue 15).
 
 Thin edge over :mod:`wbjax.scenario_import`: flags are validated while parsing; a file that
-cannot be imported, or a missing ``commonroad-io``, is a message on stderr and exit status 2.
+cannot be imported, or a missing ``commonroad-io``, is a message on stderr and exit status 2; so is
+a scenario file that does not validate (the message names the file and the key).
 Imports nothing heavy at module level (``wbjax --help`` stays fast; no JAX here at all).
 """
 
@@ -18,7 +20,10 @@ from pathlib import Path
 from wbjax.cli import flags
 
 NAME = "scenario"
-HELP = "scenario files: import a CommonRoad XML scenario (wbjax scenario import FILE.xml ...)"
+HELP = (
+    "scenario files: import a CommonRoad XML scenario (wbjax scenario import FILE.xml ...), "
+    "validate files (wbjax scenario check FILE.toml ...)"
+)
 DESCRIPTION = (
     "Scenario files. `wbjax scenario import FILE.xml --out SCENARIO.toml` converts a CommonRoad "
     "scenario (needs the extra: pip install \"wbjax[commonroad]\"): the ego's start (CommonRoad's "
@@ -48,11 +53,24 @@ def _route(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """``wbjax scenario ACTION``; today one action, ``import``."""
+    """``wbjax scenario ACTION``: ``import`` and ``check``."""
     sub = p.add_subparsers(
         dest="scenario_action", metavar="ACTION", required=True,
-        help="import: convert a CommonRoad XML file (`wbjax scenario import --help`; no "
-        "default: the action is required)",
+        help="import: convert a CommonRoad XML file (`wbjax scenario import --help`); check: "
+        "validate scenario files (no default: the action is required)",
+    )  # fmt: skip
+    c = sub.add_parser(
+        "check",
+        help="validate scenario files (TOML) and say what they hold",
+        description="Validate scenario files (the format of docs/scenarios.md) and print what "
+        "each holds: run length, sensing, road (length, curvature), obstacles. Exit status 2 "
+        "if any file does not validate; the message names the file and the key.",
+    )
+    c.add_argument("files", type=Path, nargs="+", metavar="FILE.toml", help="scenario files")
+    c.add_argument(
+        "--plot-dir", type=flags.out_dir, default=None, metavar="DIR",
+        help="also draw each file that validates into DIR/NAME.png: the road, the nominal ego "
+        "and each obstacle's track, solid where visible (default: no figures)",
     )  # fmt: skip
     q = sub.add_parser(
         "import",
@@ -128,8 +146,38 @@ def _command(args: argparse.Namespace) -> str:
     return shlex.join([*words, "--out", str(args.out)])
 
 
+def check(args: argparse.Namespace) -> int:
+    """Validates every file of ``args.files``; 2 if any fails (each failure on stderr)."""
+    from wbjax import scenario_file
+
+    rc = 0
+    for path in args.files:
+        try:
+            spec = scenario_file.load(path)
+        except scenario_file.ScenarioFileError as exc:
+            print(f"wbjax scenario check: error: {exc}", file=sys.stderr)
+            rc = 2
+            continue
+        print(f"{path}: ok, {spec.n_obstacles} obstacle(s)")
+        print(scenario_file.describe(spec))
+        if args.plot_dir is not None:
+            from wbjax.figures.scenario_file import scenario_figure
+
+            fig = Path(args.plot_dir) / f"{spec.name}.png"
+            try:
+                args.plot_dir.mkdir(parents=True, exist_ok=True)
+                print(f"  figure: {scenario_figure(spec, fig)}")
+            except OSError as exc:
+                print(f"wbjax scenario check: error: cannot write --plot-dir {fig}: {exc}",
+                      file=sys.stderr)  # fmt: skip
+                return 2
+    return rc
+
+
 def run(args: argparse.Namespace) -> int:
     """Imports ``args.file`` and writes ``args.out``; prints what the import decided."""
+    if args.scenario_action == "check":
+        return check(args)
     from wbjax import scenario_import as si
 
     opts = si.ImportOptions(
