@@ -6,7 +6,10 @@ its help texts, its flags and the call into the library, nothing else:
 * ``NAME``, ``HELP`` (one line) and ``DESCRIPTION`` (its ``--help``);
 * ``add_arguments(parser)`` declares its flags (every help text ends with its default), typed
   with :mod:`wbjax.cli.flags` (the argparse face of :mod:`wbjax.config_types`);
-* ``run(args) -> int`` calls the library with plain keywords and returns the exit status.
+* ``run(args) -> int`` calls the library with plain keywords and returns the exit status;
+* ``COMPILES = True`` (optional) when it compiles with JAX: it then gets ``--cache-dir`` and
+  ``--no-cache`` (:mod:`wbjax.cli.cache`) and runs inside JAX's persistent compilation cache
+  (:mod:`wbjax.compile_cache`), set up by :func:`main` before ``run`` and undone after it.
 
 Flags are checked while parsing, so a bad flag exits with status 2 and a message naming it
 before any work starts and before JAX is imported: the modules of this package import only the
@@ -20,6 +23,7 @@ Adding a sub-command: a module with the five names above, imported and listed in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -28,6 +32,7 @@ from typing import NamedTuple
 from wbjax import __version__
 from wbjax.cli import (
     bag,
+    cache,
     crossval,
     demo,
     presets,
@@ -54,6 +59,7 @@ class Command(NamedTuple):
     run: Run
     help: str
     description: str
+    compiles: bool = False
 
 
 COMMANDS: dict[str, Command] = {}
@@ -77,16 +83,26 @@ COMMAND_MODULES = (
 
 
 def register(
-    name: str, add_arguments: AddArguments, run: Run, *, help: str, description: str
+    name: str,
+    add_arguments: AddArguments,
+    run: Run,
+    *,
+    help: str,
+    description: str,
+    compiles: bool = False,
 ) -> None:
-    """Registers the sub-command ``name`` (``help``: one line; ``description``: its --help)."""
+    """Registers the sub-command ``name`` (``help``: one line; ``description``: its --help;
+    ``compiles``: it compiles with JAX, so it gets the compilation-cache flags)."""
     if name in COMMANDS:
         raise ValueError(f"sub-command {name!r} is already registered")
-    COMMANDS[name] = Command(add_arguments, run, help, description)
+    COMMANDS[name] = Command(add_arguments, run, help, description, compiles)
 
 
 for _m in COMMAND_MODULES:
-    register(_m.NAME, _m.add_arguments, _m.run, help=_m.HELP, description=_m.DESCRIPTION)
+    register(
+        _m.NAME, _m.add_arguments, _m.run, help=_m.HELP, description=_m.DESCRIPTION,
+        compiles=getattr(_m, "COMPILES", False),
+    )  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,18 +119,28 @@ def build_parser() -> argparse.ArgumentParser:
     for name, cmd in COMMANDS.items():
         p = sub.add_parser(name, help=cmd.help, description=cmd.description)
         cmd.add_arguments(p)
-        p.set_defaults(_run=cmd.run)
+        if cmd.compiles:
+            cache.add_arguments(p)
+        p.set_defaults(_run=cmd.run, _compiles=cmd.compiles)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs ``wbjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
 
-    Bad flags raise ``SystemExit(2)`` from argparse with a message on stderr.
+    Bad flags raise ``SystemExit(2)`` from argparse with a message on stderr; a bad
+    ``WBJAX_CACHE_DIR`` (or a cache root that cannot be created) returns 2 with a message.
     """
     args = build_parser().parse_args(argv)
     try:
-        return int(args._run(args))
+        with contextlib.ExitStack() as stack:
+            if args._compiles:
+                try:
+                    cache.enter(cache.choose(args), stack, args.command)
+                except cache.CacheError as e:
+                    print(f"wbjax {args.command}: error: {e}", file=sys.stderr)
+                    return 2
+            return int(args._run(args))
     except BrokenPipeError:  # stdout closed early (e.g. piped into head): stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1

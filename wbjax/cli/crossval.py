@@ -10,6 +10,7 @@ from wbjax.cli import sensing as sensing_flags
 from wbjax.methods import REFERENCE_METHODS
 
 NAME = "crossval"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "cross-validate the JAX batch path against the paper's IPOPT stack, run by run"
 DESCRIPTION = (
     "Run the JAX batch closed loop (rollout.batch_simulator, float64 with x64 on) and the "

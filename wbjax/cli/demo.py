@@ -8,6 +8,7 @@ from pathlib import Path
 from wbjax.cli import flags
 
 NAME = "demo"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "fuse the paper's sensor readings of a fixed obstacle and score each fusion"
 DESCRIPTION = (
     "Fusion demo. For one scenario preset, a fixed true obstacle at (10, 2) m and the AV at "

@@ -11,6 +11,7 @@ from wbjax.cli import flags
 from wbjax.cli import sensing as sensing_flags
 
 NAME = "reproduce"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = (
     "the paper's Monte Carlo study: 3 scenarios x (none, CBF, WB-CBF, WB-CVaR-CBF), "
     "i.i.d. or realistic sensing"

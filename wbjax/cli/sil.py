@@ -10,6 +10,7 @@ from wbjax.cli import sensing as sensing_flags
 from wbjax.methods import VEHICLE_METHODS
 
 NAME = "sil"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "software-in-the-loop: the vehicle loop on a CAN bus vs the JAX rollout, same noise"
 DESCRIPTION = (
     "Play the paper's scenario K as a simulator (true motion, sensor readings from the JAX "

@@ -8,6 +8,7 @@ from pathlib import Path
 from wbjax.cli import flags
 
 NAME = "sweep"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "sweep eps, sensor weights, noise, ... over a grid of cells (one process or Dask)"
 DESCRIPTION = (
     "Run a sweep described by a TOML file (sweeps/README.md): scenarios x methods x the "

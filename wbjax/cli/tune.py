@@ -11,6 +11,7 @@ from wbjax.cli import flags
 from wbjax.cli import sensing as sensing_flags
 
 NAME = "tune"
+COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "tune the sensor weights (and eps, the barrier gains) by gradient descent through the loop"
 DESCRIPTION = (
     "Gradient-based tuning through the differentiable closed loop. Minimises a smooth surrogate "
