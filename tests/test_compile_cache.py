@@ -240,19 +240,32 @@ def test_a_root_that_cannot_be_made_is_an_error_if_named_a_warning_if_default(
 # ----------------------------------------------------------------------------- JAX's state
 
 
-def test_the_cache_block_restores_jax_settings(tmp_path):
+def test_the_cache_block_restores_jax_settings_and_the_environment(tmp_path, monkeypatch):
     names = ("jax_compilation_cache_dir", *compile_cache.SETTINGS)
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2.5")  # the user's own
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     before = {n: getattr(jax.config, n) for n in names}
+    env_before = {n.upper(): os.environ.get(n.upper()) for n in names}
     with compile_cache.persistent_cache(tmp_path / "c") as d:
         assert d == tmp_path / "c" and d.is_dir()
         assert jax.config.jax_compilation_cache_dir == str(d)
         assert {n: getattr(jax.config, n) for n in compile_cache.SETTINGS} == (
             compile_cache.SETTINGS
         )
+        # for the worker processes the block starts (JAX reads these at import)
+        assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(d)
+        assert os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0.0"
+        code = "import jax; print(jax.config.jax_compilation_cache_dir)"
+        child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               timeout=120, check=True)  # fmt: skip
+        assert child.stdout.strip() == str(d)
     assert {n: getattr(jax.config, n) for n in names} == before
+    assert {n.upper(): os.environ.get(n.upper()) for n in names} == env_before
     with compile_cache.persistent_cache(None):
         assert jax.config.jax_enable_compilation_cache is False
+        assert os.environ["JAX_ENABLE_COMPILATION_CACHE"] == "False"
     assert {n: getattr(jax.config, n) for n in names} == before
+    assert {n.upper(): os.environ.get(n.upper()) for n in names} == env_before
 
 
 def test_importing_the_module_changes_no_jax_setting():

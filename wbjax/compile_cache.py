@@ -138,7 +138,8 @@ def persistent_cache(directory: str | Path | None) -> Iterator[Path | None]:
     JAX reads its cache settings when it first compiles; the block resets JAX's cache object on
     entry and on exit, so the settings take effect even in a process that compiled before
     (``wbjax.cli.main`` called twice in one process, as the tests do) and the caller's own cache
-    settings hold again afterwards.
+    settings hold again afterwards. The same settings are in ``os.environ`` (``JAX_...``) for the
+    block, so that worker processes it starts (``wbjax sweep --local-cluster``) use them too.
 
     Raises:
         OSError: ``directory`` cannot be created or written.
@@ -149,6 +150,7 @@ def persistent_cache(directory: str | Path | None) -> Iterator[Path | None]:
         if not os.access(directory, os.W_OK | os.X_OK):
             raise PermissionError(13, "Permission denied", str(directory))
     before = {name: getattr(jax.config, name) for name in _NAMES}
+    env_before = {name.upper(): os.environ.get(name.upper()) for name in _NAMES}
     wanted = (
         {"jax_compilation_cache_dir": str(directory), **SETTINGS}
         if directory is not None
@@ -157,9 +159,15 @@ def persistent_cache(directory: str | Path | None) -> Iterator[Path | None]:
     try:
         for name, value in wanted.items():
             jax.config.update(name, value)
+            os.environ[name.upper()] = str(value)
         _jax_cache.reset_cache()
         yield directory
     finally:
         for name, value in before.items():
             jax.config.update(name, value)
+        for name, value in env_before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
         _jax_cache.reset_cache()
