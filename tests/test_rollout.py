@@ -356,3 +356,38 @@ waypoints = [[0.0, -50.0, -50.0]]
     assert s_end > 40.0  # it went round the bend, not straight on
     psi = np.asarray(traj.state)[0, -1, 2]
     assert abs(psi - road_lib.heading_at(spec.road, s_end)) < 0.05
+
+
+def _scan_eqn(jaxpr):
+    """The closed loop's scan (the 120-step one) in a traced batch program."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive is lax.scan_p and eqn.params["length"] == CFG.timing.n_steps:
+            return eqn
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", None)  # a ClosedJaxpr's jaxpr (e.g. pjit's)
+            found = _scan_eqn(inner) if inner is not None else None
+            if found is not None:
+                return found
+    return None
+
+
+def test_batched_carry_gives_the_plain_vmaps_program(scen2):
+    """``batch_simulator`` hands the loop its carry already batched (``_carry_batch_axes``), so
+    vmapping the scan batches the step once instead of iterating to the fixed point: the scan it
+    builds, batched step included, is the plain ``vmap(simulate)``'s, equation for equation,
+    with the same operands batched (the lowered body then is the same program: same bits)."""
+    keys = rollout.run_keys(0, 3)
+    method, ctrl = rollout.method("WB-CVaR-CBF"), rollout.DEFAULT_CONTROLLER_PARAMS
+
+    def plain(scenario, method, keys, controller):
+        return jax.vmap(lambda k: rollout.simulate(scenario, method, k, CFG, controller))(keys)
+
+    ours = BATCH.trace(scen2, method, keys, ctrl).jaxpr.jaxpr
+    theirs = jax.jit(plain).trace(scen2, method, keys, ctrl).jaxpr.jaxpr
+    a, b = _scan_eqn(ours), _scan_eqn(theirs)
+    assert a is not None and b is not None
+    assert str(a.params["jaxpr"]) == str(b.params["jaxpr"])
+    assert {k: v for k, v in a.params.items() if k != "jaxpr"} == {
+        k: v for k, v in b.params.items() if k != "jaxpr"
+    }
+    assert [v.aval for v in a.invars] == [v.aval for v in b.invars]  # batched the same way

@@ -357,6 +357,42 @@ def _cross_track(state: VehicleState, reference, plan_index: Array) -> Array:
     return cross_track_error(state.x, state.y, xr, yr, pr)
 
 
+def _initial_carry(scenario: Scenario, config: RolloutConfig) -> _Carry:
+    """The loop's carry at k = 0 (the same for every run of a batch)."""
+    dtype = jnp.asarray(scenario.obstacle).dtype
+    zero_i = jnp.zeros((), jnp.int32)
+    # The first plan is made at k = 0 from U = 0 with the warm budget (one MPC in the compiled
+    # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
+    return _Carry(
+        state=VehicleState(*(jnp.asarray(x, dtype) for x in scenario.start)),
+        plan=zero_solution(config.mpc.horizon, dtype),
+        u_prev=jnp.zeros((2,), dtype),
+        tracker=tracker_lib.init(dtype),
+        sensing=sensing_init(config.timing.n_steps, dtype),
+        held=jnp.zeros((3, 2), dtype),
+        held_time=jnp.zeros((3,), dtype),
+        has_reading=jnp.zeros((3,), bool),
+        min_distance=jnp.asarray(jnp.inf, dtype),
+        t_min=jnp.zeros((), dtype),
+        filter_steps=zero_i,
+        active_steps=zero_i,
+        infeasible_steps=zero_i,
+        max_decel=jnp.zeros((), dtype),
+        max_lateral=jnp.zeros((), dtype),
+        true_cbc_violations=zero_i,
+    )
+
+
+def _carry_batch_axes(carry: _Carry):
+    """The batch axes of the carry in a batch of runs: 0 (per run) for every leaf but the plan's
+    ``grad_norm``, which the loop never makes run-dependent (None). These are the leaves that
+    vmapping the scan makes batched anyway (``lax.scan``'s batching rule iterates its body to
+    that fixed point, re-batching the whole step at each pass); handing the carry in batched
+    from the start leaves one pass. Tested: the same batched program, bit for bit."""
+    axes = jax.tree.map(lambda _: 0, carry)
+    return axes._replace(plan=axes.plan._replace(grad_norm=None))
+
+
 def simulate(
     scenario: Scenario,
     method: Method,
@@ -369,6 +405,18 @@ def simulate(
     Returns:
         RunMetrics, and the Trajectory too when ``config.record``.
     """
+    return _simulate(scenario, method, key, config, controller, _initial_carry(scenario, config))
+
+
+def _simulate(
+    scenario: Scenario,
+    method: Method,
+    key: Array,
+    config: RolloutConfig,
+    controller: ControllerParams,
+    carry0: _Carry,
+) -> RunMetrics | tuple[RunMetrics, Trajectory]:
+    """:func:`simulate` from the carry ``carry0`` (:func:`_initial_carry`)."""
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
     u_min, u_max = input_box(params, dtype)
@@ -534,29 +582,6 @@ def simulate(
         return new, record
 
     start = VehicleState(*(jnp.asarray(x, dtype) for x in scenario.start))
-    u0 = jnp.zeros((2,), dtype)
-    # The first plan is made at k = 0 from U = 0 with the warm budget (one MPC in the compiled
-    # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
-    plan0 = zero_solution(H, dtype)
-    zero_i = jnp.zeros((), jnp.int32)
-    carry0 = _Carry(
-        state=start,
-        plan=plan0,
-        u_prev=u0,
-        tracker=tracker_lib.init(dtype),
-        sensing=sensing_init(timing.n_steps, dtype),
-        held=jnp.zeros((3, 2), dtype),
-        held_time=jnp.zeros((3,), dtype),
-        has_reading=jnp.zeros((3,), bool),
-        min_distance=jnp.asarray(jnp.inf, dtype),
-        t_min=jnp.zeros((), dtype),
-        filter_steps=zero_i,
-        active_steps=zero_i,
-        infeasible_steps=zero_i,
-        max_decel=jnp.zeros((), dtype),
-        max_lateral=jnp.zeros((), dtype),
-        true_cbc_violations=zero_i,
-    )
     steps = jnp.arange(timing.n_steps)
     last, records = lax.scan(step, carry0, steps)
 
@@ -595,7 +620,15 @@ def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     """
 
     def batch(scenario, method, keys, controller):
-        return jax.vmap(lambda k: simulate(scenario, method, k, config, controller))(keys)
+        carry0 = _initial_carry(scenario, config)
+        axes = _carry_batch_axes(carry0)
+        n = keys.shape[0]
+        carry0 = jax.tree.map(
+            lambda a, x: x if a is None else jnp.broadcast_to(x, (n, *jnp.shape(x))),
+            axes, carry0, is_leaf=lambda a: a is None,
+        )  # fmt: skip
+        run = functools.partial(_simulate, scenario, method, config=config, controller=controller)
+        return jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
 
     return jax.jit(batch)
 
