@@ -1,0 +1,130 @@
+"""Wall time of ``wbjax reproduce`` without the persistent compilation cache, cold and warm.
+
+Each invocation is a fresh process (``python -m wbjax reproduce ...``), timed from start to
+exit, in this order: ``--no-cache`` (the behaviour before the cache), an empty cache directory
+(cold: compiles and writes), the same directory again (warm: loads). Two studies:
+
+* ``paper``: the paper's 900-run study of ``bench/reproduce.py`` (3 scenarios x the 3 paper
+  methods x 100 runs, no figures): ``--runs 100 --methods CBF,WB-CBF,WB-CVaR-CBF
+  --trajectories 0``;
+* ``default``: ``wbjax reproduce --runs 100`` as it stands (the ``none`` rows too, and the
+  trajectory figures, which compile the recording loop as well).
+
+Per invocation it records the process's wall seconds, the study's own "s wall" line (after
+imports), the load average at start and end, and the cache's entries and bytes; and it checks
+that the three invocations of a study wrote the same ``summary.csv`` and ``runs.parquet``, bit
+for bit. Prints a table and writes ``bench/results/compile_cache.json``::
+
+    python bench/compile_cache.py                  # both studies
+    python bench/compile_cache.py --studies paper --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pandas as pd
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+STUDIES = {
+    "paper": ["--runs", "100", "--methods", "CBF,WB-CBF,WB-CVaR-CBF", "--trajectories", "0"],
+    "default": ["--runs", "100"],
+}
+
+
+def _entries(root: Path) -> tuple[int, int]:
+    files = [p for p in root.rglob("*") if p.is_file()] if root.exists() else []
+    return len(files), sum(p.stat().st_size for p in files)
+
+
+def _invoke(study: str, mode: str, cache: Path, out: Path) -> dict:
+    argv = [sys.executable, "-m", "wbjax", "reproduce", *STUDIES[study], "--no-progress",
+            "--out", str(out), "--force"]  # fmt: skip
+    argv += ["--no-cache"] if mode == "no-cache" else ["--cache-dir", str(cache)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("WBJAX_CACHE_DIR", None)
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=REPO, check=False)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-3000:])
+    found = re.search(r"; ([0-9.]+) s wall", proc.stdout)
+    n, size = _entries(cache)
+    return {
+        "study": study,
+        "mode": mode,
+        "process_wall_s": wall,
+        "study_wall_s": float(found.group(1)) if found else None,
+        "load_average_start": load0,
+        "load_average_end": os.getloadavg(),
+        "cache_files": n if mode != "no-cache" else None,
+        "cache_bytes": size if mode != "no-cache" else None,
+        "command": " ".join(argv[1:]),
+    }
+
+
+def _same(a: Path, b: Path) -> bool:
+    for name, read in (("summary.csv", pd.read_csv), ("runs.parquet", pd.read_parquet)):
+        try:
+            pd.testing.assert_frame_equal(read(a / name), read(b / name), check_exact=True)
+        except AssertionError:
+            return False
+    return True
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--studies", default="paper,default", help="default: paper,default")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds; default: 1")
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "compile_cache.json")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="wbjax-cache-bench-"))
+    rows = []
+    try:
+        for r in range(args.repeats):
+            for study in args.studies.split(","):
+                cache = tmp / f"cache-{study}-{r}"
+                outs = {}
+                for mode in ("no-cache", "cold", "warm"):
+                    outs[mode] = tmp / f"out-{study}-{r}-{mode}"
+                    row = _invoke(study, mode, cache, outs[mode])
+                    row["round"] = r + 1
+                    rows.append(row)
+                    print(
+                        f"round {r + 1} {study:<8} {mode:<9} {row['process_wall_s']:7.1f} s "
+                        f"(study {row['study_wall_s']} s) load {row['load_average_start'][0]:.1f}"
+                        f"-{row['load_average_end'][0]:.1f}",
+                        flush=True,
+                    )
+                same = all(_same(outs["no-cache"], outs[m]) for m in ("cold", "warm"))
+                for row in rows[-3:]:
+                    row["results_identical_to_no_cache"] = same
+                print(f"  results of the three bit for bit identical: {same}", flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    record = {
+        "rows": rows,
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
