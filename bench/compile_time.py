@@ -18,6 +18,12 @@ Stage compile times do not add up to the loop's: XLA optimises the loop as one p
     python bench/compile_time.py                    # -> bench/results/compile_time.json
     python bench/compile_time.py --batch 100 --no-stages
 
+``--trace-only`` stops after lowering (no XLA): with ``PYTHONPATH`` pointing at another
+checkout (a ``git worktree`` of an older commit; run from outside this tree), the trace of two
+versions of the code side by side, as in the README::
+
+    cd /tmp && PYTHONPATH=OLD_TREE python NEW_TREE/bench/compile_time.py --trace-only --out old.json
+
 Run in a fresh process (nothing compiled before); the load average is recorded.
 """
 
@@ -148,7 +154,7 @@ def _count_eqns(jaxpr) -> int:
     return n
 
 
-def measure(batch: int, stages: bool) -> dict:
+def measure(batch: int, stages: bool, trace_only: bool = False) -> dict:
     scenario = scenarios.paper_scenario(2)
     method = rollout.method("WB-CVaR-CBF")
     keys = rollout.run_keys(0, batch)
@@ -163,10 +169,13 @@ def measure(batch: int, stages: bool) -> dict:
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()
-    compiled = lowered.compile()
-    t3 = time.perf_counter()
-    jax.block_until_ready(compiled(scenario, method, keys, controller))
-    t4 = time.perf_counter()
+    if trace_only:
+        t3 = t4 = t2
+    else:
+        compiled = lowered.compile()
+        t3 = time.perf_counter()
+        jax.block_until_ready(compiled(scenario, method, keys, controller))
+        t4 = time.perf_counter()
     result = {
         "batch": batch,
         "loop": {
@@ -196,9 +205,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batch", type=int, default=100, help="runs per batch; default: 100")
     ap.add_argument("--no-stages", action="store_true", help="the whole loop only")
+    ap.add_argument("--trace-only", action="store_true", help="trace and lower, no XLA, no stages")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "compile_time.json")
     args = ap.parse_args()
-    result = measure(args.batch, not args.no_stages)
+    result = measure(args.batch, not (args.no_stages or args.trace_only), args.trace_only)
+    result["wbjax_imported_from"] = str(Path(rollout.__file__).resolve().parent)
     result.update(
         machine=platform.machine(),
         cpu_count=os.cpu_count(),
