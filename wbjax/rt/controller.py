@@ -83,7 +83,7 @@ import numpy as np
 from wbjax.methods import COMPENSATED_METHODS, VEHICLE_METHODS
 from wbjax.rt import cbf, fusion
 from wbjax.rt import messages as msgs
-from wbjax.rt.cvar_qp import CvarCuts, QPSolution, solve
+from wbjax.rt.cvar_qp import CvarCuts, QPSolution, cvar, solve
 from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams, input_box
 from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
 from wbjax.rt.mpc import MPC, MPCConfig, MPCProgress, MPCWeights, predict, straight_lane
@@ -105,6 +105,8 @@ __all__ = [
 _CVAR_METHODS = ("WB-CVaR-CBF", *COMPENSATED_METHODS)
 _COMPENSATED = COMPENSATED_METHODS
 _EYE2 = ((1.0, 0.0), (0.0, 1.0))  # the covariance slot of an absent sensor (masked out)
+MAX_TRACKS = 1024
+"""The largest ``max_tracks`` a config may ask for."""
 
 
 class ControllerConfig(NamedTuple):
@@ -127,6 +129,13 @@ class ControllerConfig(NamedTuple):
       stop_decel: deceleration of the cautious stop, m/s^2 (> 0).
       accel_std, v0_std, track_timeout: tracker's white-acceleration std (m/s^2), initial speed
         std (m/s) and restart timeout (s).
+      track_max_age: an object (its stored detections and track) not refreshed by a detection
+        for this long (s) is dropped; None (the default): ``max_age + track_timeout``, after
+        which nothing of it could be used again (its detections are stale and its track would
+        be restarted), so dropping it changes no command.
+      max_tracks: the most objects (ids) kept at once; a detection of a new id beyond it is
+        rejected and counted (``Detection.track_cap``), so that a flood of ids cannot grow the
+        state.
       seed: seed of the sample draws.
       mpc_warm_iterations: iteration cap of a warm MPC replan (2; the batch path's DDP runs 4,
         a different iteration); 0: no cap below ``mpc.iterations``.
@@ -157,6 +166,8 @@ class ControllerConfig(NamedTuple):
     accel_std: float = 1.0
     v0_std: float = 5.0
     track_timeout: float = 1.0
+    track_max_age: float | None = None
+    max_tracks: int = 16
     seed: int = 0
     mpc_warm_iterations: int = 2
     mpc_plan_ahead: bool = True
@@ -264,6 +275,9 @@ def config_from_dict(table: dict[str, Any], where: str = "controller") -> Contro
     rate_ok = c.steer_rate is None or (math.isfinite(c.steer_rate) and c.steer_rate > 0)
     checks.append(("steer_rate", rate_ok, "finite and > 0 (or absent)"))
     checks.append(("mpc_warm_iterations", c.mpc_warm_iterations >= 0, ">= 0"))
+    checks.append(("max_tracks", 1 <= c.max_tracks <= MAX_TRACKS, f"in [1, {MAX_TRACKS}]"))
+    age_ok = c.track_max_age is None or (math.isfinite(c.track_max_age) and c.track_max_age > 0)
+    checks.append(("track_max_age", age_ok, "finite and > 0 (or absent)"))
     for key in ("eps", "max_age", "gnss_max_age", "feedback_max_age", "future_tolerance"):
         if not math.isfinite(getattr(c, key)):
             raise ValueError(f"{where}.{key}: must be finite, got {getattr(c, key)!r}")
@@ -310,18 +324,54 @@ class PlanAhead(NamedTuple):
     progress: MPCProgress
 
 
+class ObjectState(NamedTuple):
+    """One obstacle (one ``object_id``): its newest valid detection per sensor and its track."""
+
+    detections: dict[str, Detection]
+    track: Track | None = None
+
+    @property
+    def last_seen(self) -> float:
+        """The stamp of its newest detection (what "refreshed" means for ``track_max_age``)."""
+        return max(d.stamp for d in self.detections.values())
+
+
 class ControllerState(NamedTuple):
-    """What a step carries to the next (besides the MPC's and the filter's warm starts)."""
+    """What a step carries to the next (besides the MPC's and the filter's warm starts).
+
+    ``objects`` maps each live ``object_id`` to its :class:`ObjectState`; ``detections`` and
+    ``track`` are object 0's (the single obstacle of messages without an id)."""
 
     k: int
-    detections: dict[str, Detection]
+    objects: dict[int, ObjectState]
     gnss: GnssFix | None
     feedback: VehicleFeedback | None
-    track: Track | None
     u_prev: tuple[float, float]
     rejected: dict[str, int]
     plan: np.ndarray | None = None
     plan_time: float = -np.inf
+
+    @property
+    def detections(self) -> dict[str, Detection]:
+        o = self.objects.get(0)
+        return {} if o is None else o.detections
+
+    @property
+    def track(self) -> Track | None:
+        o = self.objects.get(0)
+        return None if o is None else o.track
+
+
+class ObjectRecord(NamedTuple):
+    """One seen object of a step (for the log): its id, sensors present, the method's fused
+    Gaussian, the tracker's velocity and its CVaR at ``u_safe`` (None for a stop)."""
+
+    object_id: int
+    present: tuple[bool, bool, bool]
+    fused_mean: np.ndarray
+    fused_cov: np.ndarray
+    obstacle_velocity: np.ndarray
+    cvar: float | None = None
 
 
 class StepRecord(NamedTuple):
@@ -345,6 +395,8 @@ class StepRecord(NamedTuple):
     timings_ms: dict[str, float]
     command: Command
     steer_box: tuple[float, float] | None = None
+    objects: tuple[ObjectRecord, ...] = ()
+    tracks_refused: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (arrays as lists)."""
@@ -354,8 +406,13 @@ class StepRecord(NamedTuple):
                 return v.tolist()
             return v
 
-        d = {k: conv(v) for k, v in self._asdict().items() if k not in ("qp", "command")}
+        skip = ("qp", "command", "objects")
+        d = {k: conv(v) for k, v in self._asdict().items() if k not in skip}
         d["present"] = list(self.present)
+        d["objects"] = [
+            {k: conv(v) for k, v in o._asdict().items()} | {"present": list(o.present)}
+            for o in self.objects
+        ]
         d["qp"] = (
             None
             if self.qp is None
@@ -398,7 +455,12 @@ class Controller:
         w = np.asarray(config.weights, float)
         self.weights = w / w.sum()
         self.normals = normals
-        self.state = ControllerState(0, {}, None, None, None, (0.0, 0.0), {})
+        self.state = ControllerState(0, {}, None, None, (0.0, 0.0), {})
+        self.track_max_age = (
+            config.max_age + config.track_timeout
+            if config.track_max_age is None
+            else config.track_max_age
+        )
         self.ahead: PlanAhead | None = None  # the replan begun a step early (with the MPC's state)
         self._last_time: float | None = None
         self.used_ahead = False  # this step's plan was begun a step early
@@ -409,11 +471,18 @@ class Controller:
 
     # ------------------------------------------------------------------ stages
 
-    def _absorb(self, inputs: StepInputs) -> ControllerState:
-        """Step 1: keep the newest valid message of each kind; count the rejected."""
+    def _absorb(self, inputs: StepInputs) -> tuple[ControllerState, int]:
+        """Step 1: keep the newest valid message of each kind (detections: per object and
+        sensor); count the rejected. Objects not refreshed for ``track_max_age`` are dropped
+        first; a detection of a new id when ``max_tracks`` objects are kept is rejected
+        (``Detection.track_cap``). Returns the state and the number of those refused."""
         s, t = self.state, float(inputs.time)
-        dets, gnss, fb = dict(s.detections), s.gnss, s.feedback
+        gnss, fb = s.gnss, s.feedback
+        objects = {
+            i: o for i, o in s.objects.items() if not t - o.last_seen > self.track_max_age
+        }
         rejected = dict(s.rejected)
+        refused = 0
 
         def ok(m) -> bool:
             reason = msgs.reject_reason(m, self.limits)
@@ -431,26 +500,40 @@ class Controller:
             if not ok(d):
                 continue
             if lag.get(d.sensor, 0.0) != 0.0:  # stamped on receipt: back to the measurement time
-                d = Detection(d.sensor, d.stamp - lag[d.sensor], d.position, d.covariance)
+                d = Detection(
+                    d.sensor, d.stamp - lag[d.sensor], d.position, d.covariance, d.object_id
+                )
+            o = objects.get(d.object_id)
+            if o is None:
+                if len(objects) >= self.config.max_tracks:
+                    rejected["Detection.track_cap"] = rejected.get("Detection.track_cap", 0) + 1
+                    refused += 1
+                    continue
+                o = ObjectState({})
+            dets = o.detections
             if d.sensor not in dets or d.stamp >= dets[d.sensor].stamp:
-                dets[d.sensor] = d
+                objects[d.object_id] = o._replace(detections={**dets, d.sensor: d})
+            else:
+                objects[d.object_id] = o
         if inputs.gnss is not None and ok(inputs.gnss):
             if gnss is None or inputs.gnss.stamp >= gnss.stamp:
                 gnss = inputs.gnss
         if inputs.feedback is not None and ok(inputs.feedback):
             if fb is None or inputs.feedback.stamp >= fb.stamp:
                 fb = inputs.feedback
-        return s._replace(detections=dets, gnss=gnss, feedback=fb, rejected=rejected)
+        s = s._replace(objects=objects, gnss=gnss, feedback=fb, rejected=rejected)
+        return s, refused
 
     def _fresh(self, stamp: float, t: float, max_age: float) -> bool:
         """Step 2: ``0 <= t - stamp <= max_age``, a stamp up to ``future_tolerance`` ahead
         counting as now."""
         return -self.config.future_tolerance <= t - stamp <= max_age
 
-    def _present(self, s: ControllerState, t: float) -> tuple[bool, bool, bool]:
-        """Step 2: which sensors have a fresh detection (at most ``max_age`` old)."""
+    def _present(self, obj: ObjectState, t: float) -> tuple[bool, bool, bool]:
+        """Step 2: which sensors have a fresh detection of ``obj`` (at most ``max_age`` old)."""
+        dets = obj.detections
         return tuple(
-            name in s.detections and self._fresh(s.detections[name].stamp, t, self.config.max_age)
+            name in dets and self._fresh(dets[name].stamp, t, self.config.max_age)
             for name in msgs.SENSORS
         )
 
@@ -488,7 +571,7 @@ class Controller:
         self._last_time = None
         cmd = self._stop(f"clock:{fault}")
         cmd = Command(t, cmd.accel, cmd.steer, cmd.brake, cmd.enable, cmd.feasible, cmd.status)
-        self.state = ControllerState(s.k + 1, {}, None, None, None, s.u_prev, rejected)
+        self.state = ControllerState(s.k + 1, {}, None, None, s.u_prev, rejected)
         self.last = StepRecord(
             k=s.k,
             time=t,
@@ -521,12 +604,13 @@ class Controller:
         return lo, hi
 
     def _fuse(
-        self, s: ControllerState, present, t: float, track: Track | None
+        self, obj: ObjectState, present, t: float, track: Track | None
     ) -> tuple[fusion.Gaussian, fusion.Gaussian]:
-        """Step 3: (barycenter, the method's obstacle Gaussian)."""
+        """Step 3 for one object: (barycenter, the method's obstacle Gaussian)."""
         c = self.config
         dets = [
-            s.detections[n] if on else None for n, on in zip(msgs.SENSORS, present, strict=True)
+            obj.detections[n] if on else None
+            for n, on in zip(msgs.SENSORS, present, strict=True)
         ]
         means = np.array([(0.0, 0.0) if d is None else d.position for d in dets])
         covs = np.array([_EYE2 if d is None else d.covariance for d in dets])
@@ -552,22 +636,43 @@ class Controller:
             status=f"stop:{why}",
         )
 
-    def _samples(self, k: int, gps: np.ndarray, sigma: float, obstacle: fusion.Gaussian):
-        """Step 6's draws (I, 2) and (J, 2), from the step's own generator."""
+    def _normals(self, k: int, ids: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Step 6's standard normals: (I, 2) for the AV and (J, 2) per object of ``ids``.
+
+        The step's generator draws the AV's first, then one (J, 2) block per object in the order
+        of ``ids`` (ascending): one object draws exactly what the single-obstacle controller
+        drew. ``normals(k)`` gives ``(z_av, z_obs)`` with ``z_obs`` (J, 2) (one object) or
+        (M, J, 2), object ``i`` taking ``z_obs[i]``."""
         c = self.config
-        if self.normals is not None:
-            z_av, z_ob = (np.asarray(z, float) for z in self.normals(k))
-            if z_av.shape != (c.n_av, 2) or z_ob.shape != (c.n_obs, 2):
-                raise ValueError(
-                    f"normals({k}) gave shapes {z_av.shape}, {z_ob.shape}; expected "
-                    f"({c.n_av}, 2), ({c.n_obs}, 2)"
-                )
-        else:
+        if self.normals is None:
             rng = np.random.Generator(np.random.PCG64([c.seed, k]))
             z_av = rng.standard_normal((c.n_av, 2))
-            z_ob = rng.standard_normal((c.n_obs, 2))
-        L = np.linalg.cholesky(obstacle.cov)
-        return gps + sigma * z_av, obstacle.mean + z_ob @ L.T
+            return z_av, [rng.standard_normal((c.n_obs, 2)) for _ in ids]
+        z_av, z_ob = (np.asarray(z, float) for z in self.normals(k))
+        if z_av.shape != (c.n_av, 2) or z_ob.shape[-2:] != (c.n_obs, 2) or z_ob.ndim not in (2, 3):
+            raise ValueError(
+                f"normals({k}) gave shapes {z_av.shape}, {z_ob.shape}; expected "
+                f"({c.n_av}, 2), ({c.n_obs}, 2) or (M, {c.n_obs}, 2)"
+            )
+        if z_ob.ndim == 2:
+            if len(ids) > 1:
+                raise ValueError(f"normals({k}) gave one obstacle's draws for objects {ids}")
+            return z_av, [z_ob for _ in ids]
+        if max(ids, default=0) >= z_ob.shape[0]:
+            raise ValueError(f"normals({k}) gave {z_ob.shape[0]} obstacles' draws; ids {ids}")
+        return z_av, [z_ob[i] for i in ids]
+
+    def _samples(
+        self, k: int, gps: np.ndarray, sigma: float, obstacles: dict[int, fusion.Gaussian]
+    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Step 6's samples: the AV's (I, 2) and each object's (J, 2), ``m + chol(S) z``."""
+        ids = tuple(obstacles)
+        z_av, z_obs = self._normals(k, ids)
+        out = {}
+        for i, z_ob in zip(ids, z_obs, strict=True):
+            L = np.linalg.cholesky(obstacles[i].cov)
+            out[i] = obstacles[i].mean + z_ob @ L.T
+        return gps + sigma * z_av, out
 
     def nominal(self, s: ControllerState, t: float, gps: np.ndarray, heading: float):
         """Step 5: ``(u_nom, plan, plan_time, mpc_iters)`` from the state ``s`` at time ``t``.
@@ -626,6 +731,32 @@ class Controller:
 
     # ------------------------------------------------------------------ the step
 
+    def _objects(
+        self, s: ControllerState, t: float
+    ) -> tuple[dict[int, ObjectState], dict[int, tuple[bool, bool, bool]]]:
+        """Steps 2 and 4 per object: the tracks restarted after ``track_timeout`` without a
+        measurement, and each object's present sensors (the seen objects: any present)."""
+        c = self.config
+        objects, seen = {}, {}
+        for i in sorted(s.objects):
+            o = s.objects[i]
+            if o.track is not None and t - o.track.t > c.track_timeout:
+                o = o._replace(track=None)
+            objects[i] = o
+            present = self._present(o, t)
+            if any(present):
+                seen[i] = present
+        return objects, seen
+
+    def _track(self, obj: ObjectState, present, t: float):
+        """Steps 3-4 for one object: ``(obstacle Gaussian, updated object)``."""
+        c = self.config
+        wb, obstacle = self._fuse(obj, present, t, obj.track)
+        track = track_update(obj.track, wb.mean, wb.cov, t, c.accel_std, c.v0_std)
+        return obstacle, obj._replace(track=track)
+
+    # ------------------------------------------------------------------ the step
+
     def step(self, inputs: StepInputs) -> Command:
         """One control step; returns the :class:`Command` (see the module docstring)."""
         c, t = self.config, float(inputs.time)
@@ -634,9 +765,10 @@ class Controller:
         if fault is not None:
             return self._fault_step(inputs, t, fault, t0)
         self._t_prev = t
-        s = self._absorb(inputs)
+        s, refused = self._absorb(inputs)
         k = s.k
-        present = self._present(s, t)
+        objects, seen = self._objects(s, t)
+        present = tuple(any(p[j] for p in seen.values()) for j in range(len(msgs.SENSORS)))
         timings: dict[str, float] = {}
         rec = dict(
             k=k,
@@ -651,6 +783,7 @@ class Controller:
             qp=None,
             mpc_iters=0,
             mpc_planned_ahead=False,
+            tracks_refused=refused,
         )
         gnss_ok = s.gnss is not None and self._fresh(s.gnss.stamp, t, c.gnss_max_age)
         fb_ok = s.feedback is not None and self._fresh(s.feedback.stamp, t, c.feedback_max_age)
@@ -659,9 +792,6 @@ class Controller:
             heading = s.feedback.heading
         elif gnss_ok and s.gnss.heading is not None:
             heading = s.gnss.heading
-        track = s.track
-        if track is not None and t - track.t > c.track_timeout:
-            track = None
 
         why = None
         if not fb_ok:
@@ -670,7 +800,7 @@ class Controller:
             why = "no_gnss"
         elif heading is None:
             why = "no_heading"
-        elif not any(present):
+        elif not seen:
             why = "no_obstacle_sensor"
         if why is not None:
             cmd = self._stop(why)
@@ -681,9 +811,10 @@ class Controller:
             plan, plan_time = None, -np.inf
         else:
             t1 = time.perf_counter()
-            wb, obstacle = self._fuse(s, present, t, track)
-            track = track_update(track, wb.mean, wb.cov, t, c.accel_std, c.v0_std)
-            v_o = track.x[2:].copy()
+            gaussians = {}
+            for i in seen:
+                gaussians[i], objects[i] = self._track(objects[i], seen[i], t)
+            v_o = {i: objects[i].track.x[2:].copy() for i in seen}
             timings["fusion_ms"] = 1e3 * (time.perf_counter() - t1)
 
             t1 = time.perf_counter()
@@ -700,19 +831,26 @@ class Controller:
             t1 = time.perf_counter()
             sigma = c.sigma_gps if s.gnss.std is None else s.gnss.std
             if c.method in _CVAR_METHODS:
-                av, ob = self._samples(k, gps, sigma, obstacle)
+                av, obs = self._samples(k, gps, sigma, gaussians)
             else:
-                av, ob = gps[None], obstacle.mean[None]
-            A, b = cbf.barrier_rows(
-                av,
-                ob,
-                heading,
-                s.feedback.speed,
-                v_o,
-                c.barrier,
-                c.vehicle.wheelbase,
-                delta_lin=float(u_nom[1]),
-            )
+                av, obs = gps[None], {i: g.mean[None] for i, g in gaussians.items()}
+            rows = [
+                cbf.barrier_rows(
+                    av,
+                    obs[i],
+                    heading,
+                    s.feedback.speed,
+                    v_o[i],
+                    c.barrier,
+                    c.vehicle.wheelbase,
+                    delta_lin=float(u_nom[1]),
+                )
+                for i in seen
+            ]
+            if len(rows) == 1:  # one obstacle: the (N, 2) call, exactly as before
+                A, b = rows[0]
+            else:  # one CVaR constraint per seen object
+                A, b = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
             if c.method in _CVAR_METHODS:
                 qp = self.filter.solve(A, b, u_nom, c.eps, lo, hi)
                 if not qp.converged:  # the cut cap: the validated entry point falls back to OSQP
@@ -723,16 +861,28 @@ class Controller:
             u_safe, feasible = qp.u, qp.feasible
             status = "ok" if feasible else "infeasible"
             cmd = Command(0.0, float(u_safe[0]), float(u_safe[1]), False, True, feasible, status)
+            first = next(iter(seen))
             rec.update(
-                fused_mean=obstacle.mean,
-                fused_cov=obstacle.cov,
-                obstacle_velocity=v_o,
+                fused_mean=gaussians[first].mean,
+                fused_cov=gaussians[first].cov,
+                obstacle_velocity=v_o[first],
                 av_samples=av if c.method in _CVAR_METHODS else None,
-                obstacle_samples=ob if c.method in _CVAR_METHODS else None,
+                obstacle_samples=obs[first] if c.method in _CVAR_METHODS else None,
                 u_nom=u_nom,
                 qp=qp,
                 mpc_iters=mpc_iters,
                 mpc_planned_ahead=self.used_ahead,
+                objects=tuple(
+                    ObjectRecord(
+                        i,
+                        seen[i],
+                        gaussians[i].mean,
+                        gaussians[i].cov,
+                        v_o[i],
+                        cvar(A_i @ qp.u + b_i, c.eps) if len(rows) > 1 else qp.cvar,
+                    )
+                    for i, (A_i, b_i) in zip(seen, rows, strict=True)
+                ),
             )
         cmd = Command(t, cmd.accel, cmd.steer, cmd.brake, cmd.enable, cmd.feasible, cmd.status)
         if why is None:
@@ -748,7 +898,7 @@ class Controller:
         else:
             self._last_time = t
         self.state = s._replace(
-            k=k + 1, track=track, u_prev=(cmd.accel, cmd.steer), plan=plan, plan_time=plan_time
+            k=k + 1, objects=objects, u_prev=(cmd.accel, cmd.steer), plan=plan, plan_time=plan_time
         )
         timings["step_ms"] = 1e3 * (time.perf_counter() - t0)
         self.last = StepRecord(

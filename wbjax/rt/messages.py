@@ -9,7 +9,8 @@ its values are usable, and the controller drops and counts those that are not.
 Checks (:data:`LIMITS`): every number finite; ``|position| <= 1e5 m`` per axis; covariance
 symmetric and positive definite, per-axis std at most 1 km; speed in [-1, 100] m/s; steering
 within ``|delta| <= 1.5 rad``; ``|heading| <= 1e3 rad``; ``|yaw rate| <= 10 rad/s``; a known
-sensor name. The stamp's freshness is the controller's business (it knows the time).
+sensor name; a detection's ``object_id`` an integer in ``[0, 2^31 - 1]`` (``bad_object_id``).
+The stamp's freshness is the controller's business (it knows the time).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class Limits(NamedTuple):
     heading: float = 1.0e3
     yaw_rate: float = 10.0
     stamp: float = 1.0e10
+    object_id: int = 2**31 - 1
 
 
 LIMITS = Limits()
@@ -78,6 +80,15 @@ def _vec2(name: str, x: Any) -> tuple[float, float]:
     return seq[0], seq[1]
 
 
+def _object_id(x: Any) -> Any:
+    """An int as is; an integral finite float as its int; other numbers kept (rejected later)."""
+    if isinstance(x, bool) or isinstance(x, int):
+        return x
+    if isinstance(x, float):
+        return int(x) if math.isfinite(x) and x == int(x) else x
+    raise InvalidMessage("bad_type", f"object_id must be an integer, got {x!r}")
+
+
 def _mat2(name: str, x: Any) -> tuple[tuple[float, float], tuple[float, float]]:
     try:
         rows = [list(r) for r in x]
@@ -98,24 +109,31 @@ class Detection:
       stamp: measurement time, s (the controller's clock).
       position: (x, y) ENU, m.
       covariance: 2x2, m^2 (symmetric positive definite).
+      object_id: which obstacle, a non-negative integer kept by the perception (or V2X) across
+        frames; the controller keeps one track per id. 0 (the default) is the id of messages and
+        logs without one: the single obstacle of before.
     """
 
     sensor: str
     stamp: float
     position: tuple[float, float]
     covariance: tuple[tuple[float, float], tuple[float, float]]
+    object_id: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sensor", str(self.sensor))
         object.__setattr__(self, "stamp", _float("stamp", self.stamp))
         object.__setattr__(self, "position", _vec2("position", self.position))
         object.__setattr__(self, "covariance", _mat2("covariance", self.covariance))
+        object.__setattr__(self, "object_id", _object_id(self.object_id))
 
     @classmethod
-    def isotropic(cls, sensor: str, stamp: float, position, std: float) -> Detection:
+    def isotropic(
+        cls, sensor: str, stamp: float, position, std: float, object_id: int = 0
+    ) -> Detection:
         """Detection with covariance ``std^2 I``."""
         v = _float("std", std) ** 2
-        return cls(sensor, stamp, position, ((v, 0.0), (0.0, v)))
+        return cls(sensor, stamp, position, ((v, 0.0), (0.0, v)), object_id)
 
 
 @dataclass(frozen=True)
@@ -222,6 +240,9 @@ def reject_reason(
     if isinstance(msg, Detection):
         if msg.sensor not in SENSORS:
             return "unknown_sensor"
+        oid = msg.object_id
+        if isinstance(oid, bool) or not isinstance(oid, int) or not 0 <= oid <= lim.object_id:
+            return "bad_object_id"
         return _check_position(msg.position, lim) or _check_cov(msg.covariance, lim)
     if isinstance(msg, GnssFix):
         if not _finite(msg.std, msg.heading):
