@@ -478,9 +478,7 @@ class Controller:
         (``Detection.track_cap``). Returns the state and the number of those refused."""
         s, t = self.state, float(inputs.time)
         gnss, fb = s.gnss, s.feedback
-        objects = {
-            i: o for i, o in s.objects.items() if not t - o.last_seen > self.track_max_age
-        }
+        objects = {i: o for i, o in s.objects.items() if not t - o.last_seen > self.track_max_age}
         rejected = dict(s.rejected)
         refused = 0
 
@@ -609,8 +607,7 @@ class Controller:
         """Step 3 for one object: (barycenter, the method's obstacle Gaussian)."""
         c = self.config
         dets = [
-            obj.detections[n] if on else None
-            for n, on in zip(msgs.SENSORS, present, strict=True)
+            obj.detections[n] if on else None for n, on in zip(msgs.SENSORS, present, strict=True)
         ]
         means = np.array([(0.0, 0.0) if d is None else d.position for d in dets])
         covs = np.array([_EYE2 if d is None else d.covariance for d in dets])
