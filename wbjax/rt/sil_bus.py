@@ -81,7 +81,9 @@ class SimPeer:
     Report signals are ``signal = (field - offset) / scale`` (the inverse of the adapter's
     decoding) through the one clamp (``rt.can.signals.fit``; clamps are counted in ``clamps``);
     valid signals are set, rolling counters advanced (one sequence per message, or per value of
-    the counter's ``per`` signal) with their complements, checksums filled. Commands: ``accel``
+    the counter's ``per`` signals) with their complements, checksums filled. A detection of
+    object 0 goes onto the detection messages without an ``object_id`` signal (where the mapping
+    has any: the frames of before object ids), any other id onto those with one. Commands: ``accel``
     if the mapping sends it, else ``throttle / throttle_per_accel`` or ``-brake_decel``;
     steering from ``steer`` or ``steering_wheel_angle / steering_ratio``.
     """
@@ -103,6 +105,23 @@ class SimPeer:
         self._counters: dict[tuple, int] = {}
         self.clamps: dict[str, int] = {}
 
+    def _detection_messages(self, object_id: int) -> list:
+        """The detection messages that carry ``object_id``: object 0 goes onto those without
+        an ``object_id`` signal where the mapping has any (as before object ids), every other
+        id onto those with one."""
+        with_id = [
+            m for m in self.mapping.detection if any(s.field == "object_id" for s in m.signals)
+        ]
+        plain = [m for m in self.mapping.detection if m not in with_id]
+        if object_id == 0 and plain:
+            return plain
+        if not with_id:
+            raise ValueError(
+                f"{self.mapping.path}: object id {object_id} needs a [[detection]] message with "
+                "an object_id signal (the shipped 'wbjax' mapping has WBJAX_OBJECT)"
+            )
+        return with_id
+
     def _frame(self, mm, fields: dict[str, float]) -> can.Message | None:
         msg = mm.dbc
         data: dict[str, Any] = {s.name: 0 for s in msg.signals}
@@ -123,7 +142,7 @@ class SimPeer:
             data[mm.valid] = 1
         c = mm.counter_spec
         if c is not None:
-            seq = (mm.key, None if c.per is None else data[c.per])
+            seq = (mm.key, None if c.per is None else tuple(data[p] for p in c.per))
             value = self._counters.get(seq, 0)
             self._counters[seq] = (value + 1) % (1 << c.width)
             data[c.signal] = value
@@ -152,7 +171,8 @@ class SimPeer:
             std = math.sqrt(0.5 * (d.covariance[0][0] + d.covariance[1][1]))
             f = {"sensor": self._sensor_ids[d.sensor], "x": d.position[0], "y": d.position[1]}
             f["std"] = std
-            frames += [self._frame(m, f) for m in self.mapping.detection]
+            f["object_id"] = d.object_id
+            frames += [self._frame(m, f) for m in self._detection_messages(d.object_id)]
         if gnss is not None:
             f = {"x": gnss.position[0], "y": gnss.position[1], "std": gnss.std}
             f["heading"] = gnss.heading

@@ -15,6 +15,9 @@ or ignores it, counting why in ``counts``: ``error_frame`` (error and remote fra
 11-bit mapping), ``malformed`` (wrong length, undecodable), ``bad_checksum``, ``bad_counter``,
 ``bad_complement``, ``not_valid`` (the message's valid signal is 0), ``invalid_value`` (a
 sentinel or a validity signal marks a value as invalid: that value is treated as missing),
+``bad_object_id`` (a detection's object id outside its signal's DBC range ``[minimum, maximum]``
+or above ``messages.LIMITS.object_id``; a detection of a message without ``object_id`` is
+object 0),
 ``decode_error`` (anything else: nothing escapes). Feedback may be spread over several reports:
 :meth:`CanAdapter.feedback` assembles a ``VehicleFeedback`` from the newest value of each field
 (stamped with the oldest of the parts used). Report signals with a role (an actuator's override
@@ -31,6 +34,7 @@ limited angle is what the ``steer`` field reports too.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -40,8 +44,8 @@ import can
 from wbjax.rt.can import engage
 from wbjax.rt.can.integrity import CHECKSUMS, complement, counter_ok
 from wbjax.rt.can.mapping import ENABLE_FIELDS, Mapping, MessageMap
-from wbjax.rt.can.signals import fit
-from wbjax.rt.messages import SENSORS, Command, Detection, GnssFix, VehicleFeedback
+from wbjax.rt.can.signals import fit, signal_range
+from wbjax.rt.messages import LIMITS, SENSORS, Command, Detection, GnssFix, VehicleFeedback
 
 __all__ = ["CanAdapter", "SendFailed", "send_frames", "bus_is_off"]
 
@@ -109,6 +113,13 @@ class _Rx:
     def __init__(self, kind: str, mm: MessageMap) -> None:
         self.kind, self.mm, self.msg = kind, mm, mm.dbc
         self.signals = [(s, self.msg.get_signal_by_name(s.signal)) for s in mm.signals]
+        # the accepted object ids: the DBC range of the object_id signal, within messages.LIMITS
+        self.object_id: tuple[int, int] | None = None
+        for s, sig in self.signals:
+            if s.field == "object_id":
+                r = signal_range(sig)
+                lo, hi = max(math.ceil(r.lo), 0), min(math.floor(r.hi), LIMITS.object_id)
+                self.object_id = (lo, hi)
         self.roles: list[tuple[str, str, int, Any]] = []  # (actuator, role, index, RoleSignal)
         self.requests: list[tuple[int, Any]] = []
 
@@ -298,7 +309,7 @@ class CanAdapter:
         c = mm.counter_spec
         if c is not None:
             value = int(raw[c.signal])
-            seq = (key, None if c.per is None else int(raw[c.per]))
+            seq = (key, None if c.per is None else tuple(int(raw[p]) for p in c.per))
             last, candidate = self._sequences.get(seq, (None, None))
             if counter_ok(last, value, c.width, c.max_delta) or (
                 candidate is not None and counter_ok(candidate, value, c.width, c.max_delta)
@@ -346,9 +357,18 @@ class CanAdapter:
         if kind == "detection":
             if not {"sensor", "x", "y", "std"} <= fields.keys():
                 return None  # (counted as invalid_value above, or a mapping without them)
+            object_id = 0
+            if rx.object_id is not None:
+                if "object_id" not in fields:
+                    return None  # (an invalid id: counted as invalid_value above)
+                object_id = int(fields["object_id"])
+                if not rx.object_id[0] <= object_id <= rx.object_id[1]:
+                    self._count("bad_object_id")
+                    return None
             i = int(round(fields["sensor"]))
             sensor = SENSORS[i] if 0 <= i < len(SENSORS) else f"sensor{i}"
-            return Detection.isotropic(sensor, now, (fields["x"], fields["y"]), fields["std"])
+            pos = (fields["x"], fields["y"])
+            return Detection.isotropic(sensor, now, pos, fields["std"], object_id)
         if not {"x", "y"} <= fields.keys():
             return None
         return GnssFix(now, (fields["x"], fields["y"]), fields.get("std"), fields.get("heading"))

@@ -53,12 +53,15 @@ rad, after the rate limit), ``steering_wheel_angle`` (``steer * steering_ratio``
 three enable fields of an actuator's messages are 0 unless the actuator is engaged.
 **Report fields:** feedback ``speed``, ``steering`` (road wheel), ``steering_wheel_angle``
 (divided by the ratio), ``heading``, ``yaw_rate``; detection ``sensor`` (index into
-``messages.SENSORS``), ``x``, ``y``, ``std``; gnss ``x``, ``y``, ``std``, ``heading``; status
-none (its signals serve the actuators' roles).
+``messages.SENSORS``), ``x``, ``y``, ``std``, ``object_id`` (optional: which obstacle; an
+unsigned integer signal of scale 1 mapped without scale or offset; a frame whose id lies outside
+the signal's DBC range is rejected, ``bad_object_id``; without it a detection is object 0);
+gnss ``x``, ``y``, ``std``, ``heading``; status none (its signals serve the actuators' roles).
 
 **Integrity** (``rt.can.integrity``): ``counter`` (any width and position; ``start`` the first
-value; on reports ``max_delta``, default 1, and ``per = "SIGNAL"``: one sequence per value of that
-signal, e.g. per sensor), ``complement``, ``checksum`` (``sum8``, ``xor8``, ``crc8`` SAE J1850,
+value; on reports ``max_delta``, default 1, and ``per = "SIGNAL"`` or ``per = ["SIGNAL", ...]``:
+one sequence per value of that signal, or of those signals together, e.g. per sensor and
+object), ``complement``, ``checksum`` (``sum8``, ``xor8``, ``crc8`` SAE J1850,
 or a registered one) over the frame's other bytes. The loop fills them on commands and verifies
 them on reports: a frame that fails is rejected and counted (``bad_counter``,
 ``bad_complement``, ``bad_checksum``).
@@ -129,7 +132,7 @@ ENABLE_FIELDS = ("enable", "throttle_enable", "brake_enable")
 """Command fields gated by an actuator's engage state."""
 REPORT_FIELDS = {
     "feedback": ("speed", "steering", "steering_wheel_angle", "heading", "yaw_rate"),
-    "detection": ("sensor", "x", "y", "std"),
+    "detection": ("sensor", "x", "y", "std", "object_id"),
     "gnss": ("x", "y", "std", "heading"),
     "status": (),
 }
@@ -159,13 +162,13 @@ class SignalMap(NamedTuple):
 
 class Counter(NamedTuple):
     """A rolling counter: signal, width (bits), first value, accepted advance on receipt, and the
-    signal whose value keeps separate sequences (None: one per message)."""
+    signals whose values together key separate sequences (None: one per message)."""
 
     signal: str
     width: int
     start: int = 0
     max_delta: int = 1
-    per: str | None = None
+    per: tuple[str, ...] | None = None
 
 
 class MessageMap(NamedTuple):
@@ -369,6 +372,10 @@ def _message(where: str, table: dict, db, kind: str, ranges) -> MessageMap:
         if scale == 0:
             raise MappingError(f"{key}.scale: must not be 0")
         offset = _number(f"{key}.offset", spec.get("offset", 0.0))
+        if fld == "object_id":
+            _integer_signal(key, dbc_sig)
+            if scale != 1.0 or offset != 0.0:
+                raise MappingError(f"{key}: object_id is mapped as it is (no scale or offset)")
         invalid, valid, valid_values = (), None, None
         if kind == "command":
             lo, hi = ranges[fld]
@@ -404,7 +411,13 @@ def _message(where: str, table: dict, db, kind: str, ranges) -> MessageMap:
         max_delta = _integer(f"{where}.counter.max_delta", c.get("max_delta", 1), 1, max(top, 1))
         per = None
         if "per" in c:
-            per = signal("counter.per", c["per"]).name
+            names = c["per"] if isinstance(c["per"], list) else [c["per"]]
+            if not names:
+                raise MappingError(f"{where}.counter.per: expected a signal or a non-empty list")
+            per = tuple(
+                signal(f"counter.per[{i}]" if isinstance(c["per"], list) else "counter.per", n).name
+                for i, n in enumerate(names)
+            )
         counter = Counter(cs.name, cs.length, start, max_delta, per)
     complement = None
     if "complement" in table:
