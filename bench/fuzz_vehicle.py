@@ -244,7 +244,8 @@ def fuzz(
             t_sane = now
         if sent is not None and not sent.brake:  # computed: only from after the last fault
             s = loop.controller.state
-            used = [s.gnss, s.feedback, *s.detections.values()]
+            used = [s.gnss, s.feedback]
+            used += [d for o in s.objects.values() for d in o.detections.values()]
             if any(m is not None and m.stamp < last_fault for m in used if m is not None):
                 violate(f"cycle {cycles}: {sent.status} from messages older than the fault")
         world.advance((sent.accel, sent.steer) if sent is not None else (0.0, 0.0))
