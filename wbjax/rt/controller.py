@@ -13,12 +13,17 @@ are thin callers. Per step, in order:
    is sane again (the next step later than this one) and fresh messages have arrived: nothing
    from before the fault counts.
 1. **Edge checks.** Every message goes through ``messages.reject_reason``; rejected ones are
-   dropped and counted by reason. The newest valid detection per sensor, GNSS fix and feedback
-   are kept.
+   dropped and counted by reason. The newest valid detection per object (``object_id``; 0 for
+   messages without one) and sensor, GNSS fix and feedback are kept. **Objects**: one
+   :class:`ObjectState` per id; one whose newest detection is older than ``track_max_age`` is
+   dropped (default ``max_age + track_timeout``: nothing of it could be used again), and a
+   detection of a new id when ``max_tracks`` objects are kept is rejected
+   (``Detection.track_cap``, ``StepRecord.tracks_refused``). Steps 2-4 run on each object
+   with the same code; an object is *seen* when one of its sensors is present.
 2. **Freshness.** A message is fresh when ``0 <= t - stamp <= max_age`` (a stamp up to
    ``future_tolerance`` ahead counts as now); a sensor is present when its newest detection is
    fresh; the fusion weights are renormalised over the present ones (``mask`` of
-   ``rt.fusion``). No fresh fix, feedback or heading, or no obstacle sensor at all: a
+   ``rt.fusion``). No fresh fix, feedback or heading, or no object seen at all: a
    **cautious stop** (``a = -stop_decel``, steering held, ``brake=True``, status
    ``"stop:<why>"``).
 3. **Fusion.** ``WB-CVaR-CBF`` and ``WB-CBF``: the W2 barycenter ``N(m, S)``; ``CBF``: the plain
@@ -58,7 +63,10 @@ are thin callers. Per step, in order:
    depend on the history, so a log replays step by step; ``Controller(normals=...)`` replaces
    them, e.g. by the batch path's ``step_noise``), every pair one row of ``rt.cbf``;
    the one-row methods use (gps, m). ``tan(delta)`` is linearised at the nominal steering.
-7. **Filter.** ``rt.cvar_qp`` (cutting planes, warm-started; OSQP fallback) at risk ``eps``; if
+   Several seen objects: J samples each (drawn after the AV's, in ascending id order), their
+   rows one block each.
+7. **Filter.** ``rt.cvar_qp`` (cutting planes, warm-started; OSQP fallback) at risk ``eps``,
+   one CVaR constraint per seen object (A (K, N, 2); one object: the (N, 2) call); if
    infeasible, the least-violation command (status ``"infeasible"``, ``feasible=False``).
    **Actuator feedback** (``steer_rate``, rad/s at the road wheels; None: off, the default):
    the filter's box for the steering is the interval the actuator can reach in one
@@ -375,7 +383,12 @@ class ObjectRecord(NamedTuple):
 
 
 class StepRecord(NamedTuple):
-    """Everything one step computed (for the log). Arrays are numpy; None where skipped."""
+    """Everything one step computed (for the log). Arrays are numpy; None where skipped.
+
+    ``present`` is the sensors present for any object; ``fused_mean``, ``fused_cov``,
+    ``obstacle_velocity`` and ``obstacle_samples`` are the lowest seen id's (the one obstacle
+    of before); ``objects`` has every seen object; ``tracks_refused`` the detections of new ids
+    rejected at the ``max_tracks`` cap in this step."""
 
     k: int
     time: float
