@@ -82,11 +82,12 @@ class Reference:
             dets = {d.sensor: d for d in inputs.detections if d.object_id == i}
             means = np.array([dets[s].position for s in SENSORS])
             covs = np.array([dets[s].covariance for s in SENSORS])
-            fused[i] = fusion.barycenter(means, covs, self.w)
+            wb = fusion.barycenter(means, covs, self.w)
             self.tracks[i] = track_update(
-                self.tracks.get(i), fused[i].mean, fused[i].cov, t, c.accel_std, c.v0_std
+                self.tracks.get(i), wb.mean, wb.cov, t, c.accel_std, c.v0_std
             )
             v_o[i] = self.tracks[i].x[2:]
+            fused[i] = fusion.mean_fusion(means, covs, self.w) if c.method == "CBF" else wb
         if self.normals is None:
             rng = np.random.Generator(np.random.PCG64([c.seed, k]))
             z_av = rng.standard_normal((c.n_av, 2))
@@ -95,10 +96,12 @@ class Reference:
             z_av, z = self.normals(k)
             z_ob = {i: z[i] for i in ids}
         gps = np.asarray(inputs.gnss.position)
-        av = gps + inputs.gnss.std * z_av
+        one_row = c.method in ("WB-CBF", "CBF")  # the rows of (gps, m)
+        av = gps[None] if one_row else gps + inputs.gnss.std * z_av
         rows = []
         for i in ids:
             ob = fused[i].mean + z_ob[i] @ np.linalg.cholesky(fused[i].cov).T
+            ob = fused[i].mean[None] if one_row else ob
             fb = inputs.feedback
             args = (fb.heading, fb.speed, v_o[i], c.barrier, c.vehicle.wheelbase)
             rows.append(cbf.barrier_rows(av, ob, *args, delta_lin=float(u_nom[1])))
@@ -115,9 +118,12 @@ def _normals_table(config: ControllerConfig, steps: int):
     return lambda k: (z_av[k], z_ob[k])
 
 
-@pytest.mark.parametrize("draws", ["generator", "normals"])
-def test_two_objects_equal_the_filter_called_with_both_constraints(draws):
-    config = ControllerConfig()
+@pytest.mark.parametrize(
+    "method, draws",
+    [("WB-CVaR-CBF", "generator"), ("WB-CVaR-CBF", "normals"), ("WB-CBF", "-"), ("CBF", "-")],
+)
+def test_two_objects_equal_the_filter_called_with_both_constraints(method, draws):
+    config = ControllerConfig(method=method)
     normals = _normals_table(config, 60) if draws == "normals" else None
     ctl, ref = Controller(config, normals=normals), Reference(config, normals)
     w, steer, second_binds = TwoObjects(seed=3), 0.0, 0
@@ -342,6 +348,24 @@ def test_can_object_frames_decode_with_their_id_and_bad_ids_are_rejected():
     (old,) = peer.report_frames((Detection.isotropic("lidar", 0.0, (1.0, 2.0), 0.1),), None, None)
     assert old.arbitration_id == 0x300
     assert a.decode(old, 2.0).object_id == 0
+
+
+def test_counter_sequences_of_a_flood_of_ids_are_bounded(monkeypatch):
+    """A DBC whose object ids are wide would give a sequence per id: at most MAX_SEQUENCES are
+    kept (here patched to 8), the least recently heard forgotten, and its next frame accepted
+    as a first one."""
+    from wbjax.rt.can import adapter as adapter_module
+
+    monkeypatch.setattr(adapter_module, "MAX_SEQUENCES", 8)
+    a = CanAdapter(load_mapping("wbjax"))
+    db = a.mapping.db
+    for c in range(3):
+        for i in range(20):
+            assert isinstance(a.decode(_object_frame(db, 1, i, c), 0.0), Detection)
+            assert len(a._sequences) <= 8
+    assert set(a._sequences) == {((0x302, False), (1, i)) for i in range(12, 20)}
+    # a remembered sequence still rejects a repeat
+    assert a.decode(_object_frame(db, 1, 19, 2), 0.0) is None and a.counts == {"bad_counter": 1}
 
 
 def test_sim_peer_sends_ids_on_the_object_frame_and_they_decode_back():

@@ -17,7 +17,8 @@ or ignores it, counting why in ``counts``: ``error_frame`` (error and remote fra
 sentinel or a validity signal marks a value as invalid: that value is treated as missing),
 ``bad_object_id`` (a detection's object id outside its signal's DBC range ``[minimum, maximum]``
 or above ``messages.LIMITS.object_id``; a detection of a message without ``object_id`` is
-object 0),
+object 0; the counter sequences of ``per`` signals are kept for at most :data:`MAX_SEQUENCES`
+keys, so a flood of ids cannot grow the adapter's memory),
 ``decode_error`` (anything else: nothing escapes). Feedback may be spread over several reports:
 :meth:`CanAdapter.feedback` assembles a ``VehicleFeedback`` from the newest value of each field
 (stamped with the oldest of the parts used). Report signals with a role (an actuator's override
@@ -47,7 +48,12 @@ from wbjax.rt.can.mapping import ENABLE_FIELDS, Mapping, MessageMap
 from wbjax.rt.can.signals import fit, signal_range
 from wbjax.rt.messages import LIMITS, SENSORS, Command, Detection, GnssFix, VehicleFeedback
 
-__all__ = ["CanAdapter", "SendFailed", "send_frames", "bus_is_off"]
+__all__ = ["CanAdapter", "MAX_SEQUENCES", "SendFailed", "send_frames", "bus_is_off"]
+
+MAX_SEQUENCES = 4096
+"""The most rolling-counter sequences remembered (``per`` signals such as an object id can make
+many); beyond it the one heard from least recently is forgotten, and its next frame starts it
+again (accepted as a first frame)."""
 
 
 class SendFailed(RuntimeError):
@@ -310,7 +316,9 @@ class CanAdapter:
         if c is not None:
             value = int(raw[c.signal])
             seq = (key, None if c.per is None else tuple(int(raw[p]) for p in c.per))
-            last, candidate = self._sequences.get(seq, (None, None))
+            last, candidate = self._sequences.pop(seq, (None, None))  # (re-inserted: newest)
+            if len(self._sequences) >= MAX_SEQUENCES:  # a flood of ids: forget the stalest
+                del self._sequences[next(iter(self._sequences))]
             if counter_ok(last, value, c.width, c.max_delta) or (
                 candidate is not None and counter_ok(candidate, value, c.width, c.max_delta)
             ):
