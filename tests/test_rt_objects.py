@@ -299,6 +299,8 @@ def test_object_id_at_the_message_edge_and_in_old_logs():
     assert message_from_dict(old) == d
     five = Detection.isotropic("lidar", 1.0, (2.0, 3.0), 0.5, object_id=5.0)  # integral float
     assert five.object_id == 5 and isinstance(five.object_id, int)
+    for x in (np.int64(5), np.uint8(5), np.float32(5.0)):  # numpy's numbers: the same int
+        assert Detection.isotropic("lidar", 1.0, (2.0, 3.0), 0.5, object_id=x) == five
     assert message_from_dict(json.loads(json.dumps(message_to_dict(five)))) == five
     for bad in (-1, 2**31, 1.5, math.nan, True):
         det = Detection.isotropic("lidar", 1.0, (2.0, 3.0), 0.5, object_id=bad)

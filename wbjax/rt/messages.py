@@ -16,6 +16,7 @@ The stamp's freshness is the controller's business (it knows the time).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
@@ -81,10 +82,14 @@ def _vec2(name: str, x: Any) -> tuple[float, float]:
 
 
 def _object_id(x: Any) -> Any:
-    """An int as is; an integral finite float as its int; other numbers kept (rejected later)."""
-    if isinstance(x, bool) or isinstance(x, int):
+    """An integer (numpy's too) as an int; an integral finite float as its int; other numbers
+    (and bools) kept, to be rejected by :func:`reject_reason`."""
+    if isinstance(x, bool):
         return x
-    if isinstance(x, float):
+    if isinstance(x, numbers.Integral):
+        return int(x)
+    if isinstance(x, numbers.Real):
+        x = float(x)
         return int(x) if math.isfinite(x) and x == int(x) else x
     raise InvalidMessage("bad_type", f"object_id must be an integer, got {x!r}")
 
