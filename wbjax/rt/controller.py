@@ -739,7 +739,7 @@ class Controller:
         self.mpc.advance(progress, 1)
         return PlanAhead(t_replan, 0.5 * period, tuple(u_applied), progress)
 
-    # ------------------------------------------------------------------ the step
+    # ------------------------------------------------------------------ per object
 
     def _objects(
         self, s: ControllerState, t: float
