@@ -15,7 +15,7 @@ from wbjax.dynamics import VehicleState as JState
 from wbjax.reference.mpc import solve_mpc_ipopt
 from wbjax.rt import mpc
 from wbjax.rt.dynamics import DEFAULT_PARAMS as P
-from wbjax.rt.dynamics import VehicleState, bicycle_step
+from wbjax.rt.dynamics import VehicleState, bicycle_derivative, bicycle_step, clip_input
 
 CFG = mpc.MPCConfig()
 W = mpc.MPCWeights()
@@ -186,9 +186,29 @@ def test_prefix_sum_sensitivities_equal_the_recursion(substeps):
         np.testing.assert_allclose(G.reshape(H + 1, 4, 2 * H), Gs, rtol=0, atol=1e-13)
 
 
-def test_predict_equals_bicycle_step():
-    """``predict`` (the rollout's scalar step) against ``rt.dynamics.bicycle_step``, braking to a
-    stop and inputs outside the box included: 1e-12."""
+def _generic_rk4(s, u, dt, params, substeps):
+    """Independent reference: textbook RK4 on the vector field ``bicycle_derivative`` with the
+    input clipped to the box and the stop time ``t_s = -v / a`` (no reversing)."""
+    u = clip_input(u, params)
+    t_s = -s[3] / u[0] if u[0] < 0 else np.inf
+    tau = max(t_s, 0.0) if t_s < dt else dt
+    h, x = tau / substeps, np.asarray(s, dtype=float)
+    f = lambda z: bicycle_derivative(z, u, params)  # noqa: E731
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    if t_s < dt:
+        x[3] = 0.0
+    return x
+
+
+def test_one_integrator_against_generic_rk4():
+    """``predict`` and ``bicycle_step`` (both ``rt.dynamics.rk4_step``, the one numpy
+    integrator) against a textbook RK4 on ``bicycle_derivative``, braking to a stop and inputs
+    outside the box included: 1e-12."""
     rng = np.random.default_rng(4)
     for case in range(30):
         s = VehicleState(rng.normal(), rng.normal(), 0.3 * rng.normal(), rng.uniform(0, 12))
@@ -196,8 +216,9 @@ def test_predict_equals_bicycle_step():
         if case % 5 == 0:
             s, u = s._replace(v=0.2), np.array([-5.0, 0.1])
         dt = rng.uniform(0.01, 0.1)
-        got = mpc.predict(s, u, dt, P, CFG.substeps)
-        np.testing.assert_allclose(got, bicycle_step(s, u, dt, P), rtol=0, atol=1e-12)
+        ref = _generic_rk4(s, u, dt, P, CFG.substeps)
+        np.testing.assert_allclose(mpc.predict(s, u, dt, P, CFG.substeps), ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(bicycle_step(s, u, dt, P, CFG.substeps), ref, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("max_iter", [2, None])

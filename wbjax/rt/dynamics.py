@@ -6,6 +6,7 @@ sub-steps, integration stopped at ``t_s = -v / a`` when braking would reverse th
 v = 0 exactly). Obstacles move at constant velocity.
 """
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -68,6 +69,42 @@ def bicycle_derivative(state: ArrayLike, u: ArrayLike, params: BicycleParams) ->
     return np.array([v * np.cos(psi), v * np.sin(psi), v * np.tan(delta) / params.wheelbase, a])
 
 
+def rk4_step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
+    """The one numpy integrator: ``(x, y, psi, v)`` after ``dt`` s under the held input
+    ``(a, d)`` (already in the box), ``inv_l = 1 / L``, in scalar floats.
+
+    Classical RK4 on ``substeps`` sub-steps of the bicycle ``(v cos psi, v sin psi, v w, a)``,
+    ``w = tan(d) / L``, with the stage speeds and headings written out (the speed is affine in
+    time within a step); integration stops at ``t_s = -v / a`` when braking would reverse the car
+    (then ``v = 0`` exactly). Used by the plant (``bicycle_step``) and by the vehicle's MPC
+    (``rt.mpc.predict`` and its rollout); equal to the JAX ``wbjax.dynamics.bicycle_step`` to
+    rounding (``tests/test_dynamics.py``)."""
+    x, y, psi, v = s
+    stops = False
+    tau = dt
+    if a < 0.0:
+        t_s = -v / a
+        if t_s < dt:
+            stops, tau = True, max(t_s, 0.0)
+    h = tau / substeps
+    w = math.tan(d) * inv_l
+    for _ in range(substeps):
+        c1, s1 = math.cos(psi), math.sin(psi)
+        v2 = v + 0.5 * h * a
+        p2 = psi + 0.5 * h * v * w
+        c2, s2 = math.cos(p2), math.sin(p2)
+        p3 = psi + 0.5 * h * v2 * w
+        c3, s3 = math.cos(p3), math.sin(p3)
+        v4 = v + h * a
+        p4 = psi + h * v2 * w
+        c4, s4 = math.cos(p4), math.sin(p4)
+        x += h / 6.0 * (v * c1 + 2.0 * v2 * c2 + 2.0 * v2 * c3 + v4 * c4)
+        y += h / 6.0 * (v * s1 + 2.0 * v2 * s2 + 2.0 * v2 * s3 + v4 * s4)
+        psi += h / 6.0 * w * (v + 4.0 * v2 + v4)
+        v = v4
+    return (x, y, psi, 0.0 if stops else v)
+
+
 def bicycle_step(
     state: VehicleState,
     u: ArrayLike,
@@ -75,23 +112,11 @@ def bicycle_step(
     params: BicycleParams = DEFAULT_PARAMS,
     substeps: int = SUBSTEPS,
 ) -> VehicleState:
-    """One control period: clip, zero-order hold, RK4, stop at ``t_s = -v / a`` (no reversing)."""
-    u = clip_input(u, params)
-    a = u[0]
-    t_s = -state.v / a if a < 0 else np.inf
-    stops = t_s < dt
-    tau = max(t_s, 0.0) if stops else dt
-    h = tau / substeps
-    s = np.asarray(state, dtype=float)
-    for _ in range(substeps):
-        k1 = bicycle_derivative(s, u, params)
-        k2 = bicycle_derivative(s + h / 2 * k1, u, params)
-        k3 = bicycle_derivative(s + h / 2 * k2, u, params)
-        k4 = bicycle_derivative(s + h * k3, u, params)
-        s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    if stops:
-        s[3] = 0.0
-    return VehicleState(*(float(c) for c in s))
+    """One control period: clip ``u`` to the box, then ``rk4_step`` (zero-order hold, RK4,
+    stop at ``t_s = -v / a``, no reversing)."""
+    a, d = (float(c) for c in clip_input(u, params))
+    s = tuple(float(c) for c in state)
+    return VehicleState(*rk4_step(s, a, d, float(dt), 1.0 / params.wheelbase, substeps))
 
 
 def obstacle_position(track: ObstacleTrack, t: ArrayLike) -> np.ndarray:

@@ -53,13 +53,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from wbjax.rt.dynamics import DEFAULT_PARAMS, SUBSTEPS, BicycleParams
+from wbjax.rt.dynamics import DEFAULT_PARAMS, SUBSTEPS, BicycleParams, rk4_step
 
 __all__ = [
     "DEFAULT_CONFIG",
@@ -171,39 +170,6 @@ def shift_warm_start(U: ArrayLike) -> np.ndarray:
 # ----------------------------------------------------------------------------- rollout
 
 
-def _step(s: tuple, a: float, d: float, dt: float, inv_l: float, substeps: int) -> tuple:
-    """One ``bicycle_step`` in scalar floats (input already in the box): the same RK4 with the
-    stage speeds and headings written out (the speed is affine in time within a step), equal to
-    ``rt.dynamics.bicycle_step`` to rounding (tested in ``test_rt_mpc``). Kept apart from it on
-    purpose: replacing either by the other moves the SIL plant or the vehicle's MPC by up to
-    3.6e-15 m per step and changes existing results in their last bits (measured: ``wbjax sil``'s
-    summary distances)."""
-    x, y, psi, v = s
-    stops = False
-    tau = dt
-    if a < 0.0:
-        t_s = -v / a
-        if t_s < dt:
-            stops, tau = True, max(t_s, 0.0)
-    h = tau / substeps
-    w = math.tan(d) * inv_l
-    for _ in range(substeps):
-        c1, s1 = math.cos(psi), math.sin(psi)
-        v2 = v + 0.5 * h * a
-        p2 = psi + 0.5 * h * v * w
-        c2, s2 = math.cos(p2), math.sin(p2)
-        p3 = psi + 0.5 * h * v2 * w
-        c3, s3 = math.cos(p3), math.sin(p3)
-        v4 = v + h * a
-        p4 = psi + h * v2 * w
-        c4, s4 = math.cos(p4), math.sin(p4)
-        x += h / 6.0 * (v * c1 + 2.0 * v2 * c2 + 2.0 * v2 * c3 + v4 * c4)
-        y += h / 6.0 * (v * s1 + 2.0 * v2 * s2 + 2.0 * v2 * s3 + v4 * s4)
-        psi += h / 6.0 * w * (v + 4.0 * v2 + v4)
-        v = v4
-    return (x, y, psi, 0.0 if stops else v)
-
-
 def predict(
     state: ArrayLike,
     u: ArrayLike,
@@ -212,11 +178,11 @@ def predict(
     substeps: int = SUBSTEPS,
 ) -> tuple[float, float, float, float]:
     """The state ``(x, y, psi, v)`` after ``dt`` s under the held input ``u`` (clipped to the
-    box): ``rt.dynamics.bicycle_step`` in floats (the rollout's step; equal to rounding)."""
+    box): ``rt.dynamics.rk4_step``, the plant's own integrator (``rt.dynamics.bicycle_step``)."""
     a = min(max(float(u[0]), params.a_min), params.a_max)
     d = min(max(float(u[1]), params.delta_min), params.delta_max)
     s = tuple(float(x) for x in state)
-    return _step(s, a, d, float(dt), 1.0 / params.wheelbase, substeps)
+    return rk4_step(s, a, d, float(dt), 1.0 / params.wheelbase, substeps)
 
 
 def rollout(
@@ -227,7 +193,7 @@ def rollout(
     inv_l = 1.0 / params.wheelbase
     out = [s]
     for a, d in np.asarray(U, dtype=float).tolist():
-        s = _step(s, a, d, dt, inv_l, substeps)
+        s = rk4_step(s, a, d, dt, inv_l, substeps)
         out.append(s)
     return np.array(out)
 
