@@ -81,11 +81,22 @@ def test_every_shipped_file_loads_and_the_k_spec_has_the_part_b_shapes():
     assert stops.tracks()[0][-1, 0, 1] == 0.5
 
 
-def test_k_obstacle_files_are_refused_by_the_one_obstacle_builder():
-    with pytest.raises(sf.ScenarioFileError, match=r"two-crossing.toml: .*2 obstacles.*part B"):
-        sb.to_scenario(sf.shipped("two-crossing"))
-    with pytest.raises(sf.ScenarioFileError, match=r"ped-stops.toml: .*visible.*part B"):
-        sb.to_scenario(sf.shipped("ped-stops"))
+def test_k_obstacle_files_build_the_k_form_and_the_one_obstacle_form_refuses_them():
+    """K > 1 or visibility windows: the K form, its arrays those of the spec (float64); asking
+    for the one-obstacle form of such a file is a clear error naming the file."""
+    for name in ("two-crossing", "ped-stops"):
+        spec = sf.shipped(name)
+        scen, timing = sb.to_scenario(spec, dtype=jnp.float64)
+        tracks, vel = spec.tracks()
+        np.testing.assert_array_equal(np.asarray(scen.obstacle), tracks)
+        np.testing.assert_array_equal(np.asarray(scen.obstacle_velocity), vel)
+        np.testing.assert_array_equal(np.asarray(scen.visible), spec.visibility())
+        np.testing.assert_array_equal(np.asarray(scen.barrier.clearance), spec.clearances())
+        np.testing.assert_array_equal(np.asarray(scen.contact), spec.clearances() - spec.safety)
+        np.testing.assert_array_equal(np.asarray(scen.ids), np.arange(spec.n_obstacles))
+        assert timing.n_steps == spec.steps
+        with pytest.raises(sf.ScenarioFileError, match=rf"{name}.toml: \[\[obstacle\]\]"):
+            sb.to_scenario(spec, multi=False)
 
 
 # ----------------------------------------------------------------------------- tracks

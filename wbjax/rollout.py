@@ -63,7 +63,7 @@ from jax.typing import ArrayLike, DTypeLike
 from wbjax import config_types
 from wbjax import fusion as fusion_lib
 from wbjax import tracker as tracker_lib
-from wbjax.cbf import barrier_row, barrier_rows
+from wbjax.cbf import BarrierParams, barrier_row, barrier_rows
 from wbjax.cvar_qp import DEFAULT_OPTIONS, SolverOptions, solve, solve_halfspace
 from wbjax.dynamics import DEFAULT_PARAMS, BicycleParams, VehicleState, bicycle_step, input_box
 from wbjax.gauss_cbf import barrier_moments, solve_gaussian_cvar
@@ -98,11 +98,16 @@ __all__ = [
     "StepNoise",
     "step_noise",
     "RunMetrics",
+    "ObstacleMetrics",
+    "KRunMetrics",
     "Trajectory",
+    "obstacle_key",
+    "complete_obstacles",
     "simulate",
     "run_keys",
     "batch_simulator",
 ]
+
 
 class Method(NamedTuple):
     """A method as traced data (see the module docstring).
@@ -297,8 +302,45 @@ class RunMetrics(NamedTuple):
     true_cbc_violations: Array
 
 
+class ObstacleMetrics(NamedTuple):
+    """Per-obstacle figures of a K-obstacle run (each (K,) per run; stacked over a batch).
+
+    Attributes:
+        min_distance: the smallest true centre distance AV-obstacle k over the run, m.
+        t_min_distance: when it occurred, s.
+        contact: ``min_distance <= contact distance`` (``Scenario.contact``: ``R_v + R_o,k``).
+        margin_violation: ``min_distance < D_k``, obstacle k's barrier margin.
+    """
+
+    min_distance: Array
+    t_min_distance: Array
+    contact: Array
+    margin_violation: Array
+
+
+class KRunMetrics(NamedTuple):
+    """What a K-obstacle run returns (a scenario with ``obstacle`` (T + 1, K, 2)).
+
+    Attributes:
+        run: the run-level :class:`RunMetrics`: ``min_distance`` the smallest over the obstacles
+            (``t_min_distance`` its time), ``success`` no contact with any obstacle,
+            ``margin_violation`` any obstacle's; the filter counts over the run (a step counts
+            once whatever the number of obstacles); ``true_cbc_violations``: active steps at
+            which some obstacle whose constraint was active has a negative true barrier
+            condition.
+        obstacles: :class:`ObstacleMetrics`, one entry per obstacle.
+    """
+
+    run: RunMetrics
+    obstacles: ObstacleMetrics
+
+
 class Trajectory(NamedTuple):
-    """Per-step records of one run (leading axis n_steps), with ``config.record``."""
+    """Per-step records of one run (leading axis n_steps), with ``config.record``.
+
+    With a K-obstacle scenario the per-obstacle fields have a K axis after the step axis:
+    obstacle, readings, present, fused, velocity, distance, age and true_cbc ((T, K, ...)).
+    """
 
     state: Array  # (T, 4) the AV state (x, y, psi, v) at the start of each step
     obstacle: Array  # (T, 2) the true obstacle position
@@ -331,10 +373,9 @@ def _fuse(code: Array, wb: fusion_lib.FusionResult, means, covs, weights, mask):
     return lax.switch(code, branches, means, covs, weights, mask)
 
 
-class _Carry(NamedTuple):
-    state: VehicleState
-    plan: MPCSolution  # the MPC's current plan (inputs, predicted states, feedback gains)
-    u_prev: Array  # (2,) the input applied at the previous step
+class _Seen(NamedTuple):
+    """What the loop carries per obstacle (stacked on a leading K axis)."""
+
     tracker: tracker_lib.Tracker
     sensing: SensorState  # the sensor processes' state (GPS error, history)
     held: Array  # (3, 2) each obstacle sensor's last delivered reading
@@ -342,6 +383,13 @@ class _Carry(NamedTuple):
     has_reading: Array  # (3,) bool: delivered at least once
     min_distance: Array
     t_min: Array
+
+
+class _Carry(NamedTuple):
+    state: VehicleState
+    plan: MPCSolution  # the MPC's current plan (inputs, predicted states, feedback gains)
+    u_prev: Array  # (2,) the input applied at the previous step
+    seen: _Seen  # per obstacle, (K, ...)
     filter_steps: Array
     active_steps: Array
     infeasible_steps: Array
@@ -357,17 +405,115 @@ def _cross_track(state: VehicleState, reference, plan_index: Array) -> Array:
     return cross_track_error(state.x, state.y, xr, yr, pr)
 
 
+def _per_obstacle(f, *args):
+    """``f`` (written for one obstacle) over the leading K axis of ``args``.
+
+    K = 1 calls ``f`` on the single obstacle and restores the axis, so the one-obstacle loop runs
+    exactly the operations it ran before K obstacles existed (the same bits); K > 1 vmaps.
+    """
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        return jax.tree.map(lambda x: x[None], f(*jax.tree.map(lambda x: x[0], args)))
+    return jax.vmap(f)(*args)
+
+
+def obstacle_key(key: Array, obstacle_id: Array) -> Array:
+    """The key of obstacle ``obstacle_id``'s draws in the run with key ``key``: the run's key for
+    id 0 (so a one-obstacle run draws what it drew before K obstacles existed), else
+    ``fold_in(key, id)``. Draws follow the obstacle's identity, not its position in the list."""
+    return jnp.where(obstacle_id == 0, key, jax.random.fold_in(key, obstacle_id))
+
+
+_HALFSPACE_K = SolverOptions(max_iters=10, cuts=6, var_steps=1)
+"""The point filter with K rows (one sample per constraint: its CVaR is the row itself)."""
+
+
+class _Obstacles(NamedTuple):
+    """A scenario's obstacles in the K form the loop runs on (see :func:`simulate`)."""
+
+    track: Array  # (T + 1, K, 2)
+    velocity: Array  # (T + 1, K, 2)
+    clearance: Array  # (K,) barrier margins D_k
+    ids: Array  # (K,) int32 identities (the key of each obstacle's draws)
+    visible: Array | None  # (T + 1, K) bool, or None: always
+    contact: Array | None  # (K,) contact distances R_v + R_o,k, or None: CLEARANCE_SUCCESS
+
+
+def _obstacles(scenario: Scenario) -> tuple[_Obstacles, bool]:
+    """The K form of the scenario's obstacles, and whether it is the one-obstacle form."""
+    track = jnp.asarray(scenario.obstacle)
+    single = track.ndim == 2
+    if single:
+        for name in ("visible", "contact", "ids"):
+            if getattr(scenario, name) is not None:
+                raise ValueError(f"Scenario.{name} needs obstacle (T + 1, K, 2), got {track.shape}")
+        return _Obstacles(
+            track[:, None, :], jnp.asarray(scenario.obstacle_velocity)[:, None, :],
+            jnp.reshape(scenario.barrier.clearance, (1,)), jnp.zeros((1,), jnp.int32), None, None,
+        ), True  # fmt: skip
+    if track.ndim != 3 or track.shape[-1] != 2:
+        raise ValueError(
+            f"Scenario.obstacle must be (T + 1, 2) or (T + 1, K, 2), got {track.shape}"
+        )
+    n = track.shape[1]
+    clearance = jnp.broadcast_to(scenario.barrier.clearance, (n,))
+    ids = jnp.arange(n, dtype=jnp.int32) if scenario.ids is None else jnp.asarray(scenario.ids)
+    return _Obstacles(
+        track, jnp.asarray(scenario.obstacle_velocity), clearance, ids, scenario.visible,
+        scenario.contact,
+    ), False  # fmt: skip
+
+
+def complete_obstacles(scenario: Scenario) -> Scenario:
+    """A K-obstacle scenario with every optional field set to its default where None
+    (``visible`` all True, ``contact`` ``CLEARANCE_SUCCESS``, ``ids`` ``0 .. K - 1``): the same
+    runs, and one pytree structure, so every K-obstacle scenario of one K shares one compilation
+    (``wbjax.scenario_build.to_scenario`` sets them all). The one-obstacle form is returned as is.
+    """
+    track = jnp.asarray(scenario.obstacle)
+    if track.ndim == 2:
+        return scenario
+    n_steps, n = track.shape[0], track.shape[1]
+    return scenario._replace(
+        visible=jnp.ones((n_steps, n), bool) if scenario.visible is None else scenario.visible,
+        contact=(
+            jnp.full((n,), CLEARANCE_SUCCESS, track.dtype)
+            if scenario.contact is None
+            else scenario.contact
+        ),
+        ids=jnp.arange(n, dtype=jnp.int32) if scenario.ids is None else scenario.ids,
+    )
+
+
 def simulate(
     scenario: Scenario,
     method: Method,
     key: Array,
     config: RolloutConfig = DEFAULT_ROLLOUT,
     controller: ControllerParams = DEFAULT_CONTROLLER_PARAMS,
-) -> RunMetrics | tuple[RunMetrics, Trajectory]:
+) -> RunMetrics | KRunMetrics | tuple:
     """One closed-loop run (see the module docstring); vmap over ``key`` for a batch.
 
+    **K obstacles.** ``scenario.obstacle`` is (T + 1, 2) (one obstacle: today's loop, results and
+    return types) or (T + 1, K, 2) with ``obstacle_velocity`` alike, ``barrier.clearance`` () or
+    (K,), and optionally ``visible`` (T + 1, K), ``contact`` (K,) and ``ids`` (K,)
+    (``wbjax.scenarios.Scenario``). Each obstacle sensor reads each obstacle separately, with its
+    own noise (the draws of obstacle ``id`` come from :func:`obstacle_key`; the GPS and the
+    AV-position samples are the run's): the obstacles' identities are known to the sensors, as
+    V2X messages and tracked detections provide, so there is no data association. Each obstacle
+    has its own held readings, fusion and tracker (vmapped over K). An obstacle outside its
+    visibility windows is never within ``detect_range``: no reading is made of it, none held.
+    The filter has one constraint per obstacle that has been seen (fused now and tracked): the
+    CVaR filter one CVaR constraint over that obstacle's I x J pairs (the AV samples shared, the
+    obstacle samples its own), the Gaussian filter one Gaussian-CVaR constraint, the point filter
+    one row; the others are masked out (``active``: traced, no recompilation), and with none the
+    filter passes ``u_nom``. The compiled loop is shaped by K only: one compilation per K for
+    scenarios of one structure (:func:`complete_obstacles` sets the optional fields; the
+    scenario files' scenarios have them all). K = 1 gives the one-obstacle form's results bit
+    for bit.
+
     Returns:
-        RunMetrics, and the Trajectory too when ``config.record``.
+        RunMetrics (one-obstacle form) or :class:`KRunMetrics` (K form), and the Trajectory too
+        when ``config.record``.
     """
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
@@ -376,6 +522,13 @@ def simulate(
     gps_std = suite.gps.std
     weights = controller.mpc_weights
     H = cfg_mpc.horizon
+    obs, single = _obstacles(scenario)
+    n_obs = obs.track.shape[1]
+    one = n_obs == 1
+    barrier = scenario.barrier
+
+    def barrier_of(clearance):
+        return BarrierParams(clearance, barrier.alpha1, barrier.alpha2)
 
     def plan_mpc(state, previous: MPCSolution, u_prev, plan_index):
         ref = reference_window(scenario.reference, plan_index, H)
@@ -387,35 +540,67 @@ def simulate(
 
     def make_filters(u_min, u_max):
         """The four filters on the box ``[u_min, u_max]`` (the input box, or with
-        ``config.steer_rate`` the step's reachable one)."""
+        ``config.steer_rate`` the step's reachable one); per-obstacle arguments have a K axis,
+        ``active`` (K,) masks the obstacles not seen."""
 
-        def filt_none(u_nom, gps, fused, v_o, state, u_prev, noise):
+        def filt_none(u_nom, gps, fused, v_o, active, state, u_prev, z_av, z_obs):
             return u_nom, jnp.asarray(True)
 
-        def filt_point(u_nom, gps, fused, v_o, state, u_prev, noise):
-            a, b = barrier_row(
-                gps, state.psi, state.v, fused.mean, v_o, scenario.barrier, params.wheelbase,
-                u_nom[1],
-            )  # fmt: skip
-            sol = solve_halfspace(a, b, u_nom, u_min, u_max)
+        def filt_point(u_nom, gps, fused, v_o, active, state, u_prev, z_av, z_obs):
+            def row(mean, v, clearance):
+                return barrier_row(
+                    gps, state.psi, state.v, mean, v, barrier_of(clearance), params.wheelbase,
+                    u_nom[1],
+                )  # fmt: skip
+
+            a, b = _per_obstacle(row, fused.mean, v_o, obs.clearance)
+            if one:
+                sol = solve_halfspace(a[0], b[0], u_nom, u_min, u_max)
+            else:
+                a = jnp.where(active[:, None], a, 0.0)
+                b = jnp.where(active, b, 1.0)
+                sol = solve(a[:, None, :], b[:, None], u_nom, 0.5, u_min, u_max, active=active,
+                            options=_HALFSPACE_K)  # fmt: skip
             return sol.u, sol.feasible
 
-        def filt_cvar(u_nom, gps, fused, v_o, state, u_prev, noise):
-            av = gps[None, :] + gps_std[None, :] * noise.av
-            chol = jnp.linalg.cholesky(fused.cov)
-            obs = fused.mean[None, :] + noise.obstacle @ chol.T
-            A, b = barrier_rows(
-                av, obs, state.psi, state.v, v_o, scenario.barrier, params.wheelbase, u_nom[1]
-            )
-            sol = solve(A, b, u_nom, method.eps, u_min, u_max, warm_u=u_prev, options=config.qp)
+        def filt_cvar(u_nom, gps, fused, v_o, active, state, u_prev, z_av, z_obs):
+            av = gps[None, :] + gps_std[None, :] * z_av
+
+            def rows(mean, cov, z, v, clearance):
+                chol = jnp.linalg.cholesky(cov)
+                samples = mean[None, :] + z @ chol.T
+                return barrier_rows(
+                    av, samples, state.psi, state.v, v, barrier_of(clearance), params.wheelbase,
+                    u_nom[1],
+                )  # fmt: skip
+
+            A, b = _per_obstacle(rows, fused.mean, fused.cov, z_obs, v_o, obs.clearance)
+            if one:
+                sol = solve(
+                    A[0], b[0], u_nom, method.eps, u_min, u_max, warm_u=u_prev, options=config.qp
+                )
+            else:  # an unseen obstacle's rows are made finite (they are masked out anyway)
+                A = jnp.where(active[:, None, None], A, 0.0)
+                b = jnp.where(active[:, None], b, 1.0)
+                sol = solve(A, b, u_nom, method.eps, u_min, u_max, warm_u=u_prev, active=active,
+                            options=config.qp)  # fmt: skip
             return sol.u, sol.feasible
 
-        def filt_gauss(u_nom, gps, fused, v_o, state, u_prev, noise):
-            mean, cov = barrier_moments(
-                gps, gps_std, fused.mean, fused.cov, state.psi, state.v, v_o,
-                scenario.barrier, params.wheelbase, u_nom[1],
-            )  # fmt: skip
-            sol = solve_gaussian_cvar(mean, cov, u_nom, method.eps, u_min, u_max)
+        def filt_gauss(u_nom, gps, fused, v_o, active, state, u_prev, z_av, z_obs):
+            def moments(mean, cov, v, clearance):
+                return barrier_moments(
+                    gps, gps_std, mean, cov, state.psi, state.v, v, barrier_of(clearance),
+                    params.wheelbase, u_nom[1],
+                )  # fmt: skip
+
+            mean, cov = _per_obstacle(moments, fused.mean, fused.cov, v_o, obs.clearance)
+            if one:
+                sol = solve_gaussian_cvar(mean[0], cov[0], u_nom, method.eps, u_min, u_max)
+            else:
+                mean = jnp.where(active[:, None], mean, 1.0)
+                cov = jnp.where(active[:, None, None], cov, 0.0)
+                sol = solve_gaussian_cvar(mean, cov, u_nom, method.eps, u_min, u_max,
+                                          active=active)  # fmt: skip
             return sol.u, sol.feasible
 
         return [filt_none, filt_point, filt_cvar, filt_gauss]
@@ -425,37 +610,57 @@ def simulate(
     def step(carry: _Carry, k: Array):
         s = carry.state
         pos = jnp.stack([s.x, s.y])
-        obstacle = scenario.obstacle[k]
-        distance = jnp.linalg.norm(pos - obstacle)
+        obstacle = obs.track[k]  # (K, 2)
+        distance = _per_obstacle(lambda o: jnp.linalg.norm(pos - o), obstacle)
         noise = step_noise(key, k, config.samples, dtype)
         t = k.astype(dtype) * timing.dt
-
-        readings, sensing = sense(
-            carry.sensing, suite, key, k, noise.sensors, pos, distance, scenario.obstacle,
-            scenario.detect_range, timing.dt,
-        )  # fmt: skip
-        in_range = distance <= scenario.detect_range
-        delivered = readings.delivered
-        held = jnp.where(delivered[:, None], readings.obstacle, carry.held)
-        held_time = jnp.where(delivered, readings.stamp, carry.held_time)
-        has_reading = carry.has_reading | delivered
-        # fixed weights hold a dropped-out sensor's last reading; adaptive fuses the fresh ones
-        present = jnp.where(method.hold, in_range & has_reading, delivered)
-        observed = jnp.where(method.hold, held, readings.obstacle)
-        age = t - jnp.where(method.hold, held_time, readings.stamp)
-        pred = tracker_lib.predict(carry.tracker, timing.dt, controller.accel_std)
-        # latency compensation: each reading moved to now by its age with the tracked velocity
-        v_prior, Pvv_prior = tracker_lib.prior(pred, controller.init_speed_std)
-        moved, inflated = tracker_lib.compensate(
-            observed, readings.cov, age, v_prior, Pvv_prior, controller.accel_std
+        # an obstacle outside its visibility windows is never sensed: its distance, as the
+        # sensors take it, is NaN, never within detect_range (not even an infinite one)
+        sensed_distance = (
+            distance if obs.visible is None else jnp.where(obs.visible[k], distance, jnp.nan)
         )
-        observed = jnp.where(method.compensate, moved, observed)
-        covs = jnp.where(method.compensate, inflated, readings.cov)
-        args = (observed, covs, method.weights, present)
-        # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
-        wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
-        fused = _fuse(method.fusion, wb, *args)
-        tracker = tracker_lib.update(pred, wb.mean, wb.cov, wb.valid, controller.init_speed_std)
+
+        def perceive(seen: _Seen, track, obstacle_id, distance_k):
+            """Sensors, hold, fusion and tracker of one obstacle (module docstring, 1-3)."""
+            key_k = obstacle_key(key, obstacle_id)
+            own = step_noise(key_k, k, config.samples, dtype)
+            readings, sensing = sense(
+                seen.sensing, suite, key_k, k, own.sensors._replace(gps=noise.sensors.gps), pos,
+                distance_k, track, scenario.detect_range, timing.dt,
+            )  # fmt: skip
+            in_range = distance_k <= scenario.detect_range
+            delivered = readings.delivered
+            held = jnp.where(delivered[:, None], readings.obstacle, seen.held)
+            held_time = jnp.where(delivered, readings.stamp, seen.held_time)
+            has_reading = seen.has_reading | delivered
+            # fixed weights hold a dropped-out sensor's last reading; adaptive fuses the fresh
+            present = jnp.where(method.hold, in_range & has_reading, delivered)
+            observed = jnp.where(method.hold, held, readings.obstacle)
+            age = t - jnp.where(method.hold, held_time, readings.stamp)
+            pred = tracker_lib.predict(seen.tracker, timing.dt, controller.accel_std)
+            # latency compensation: each reading moved to now by its age with the tracked velocity
+            v_prior, Pvv_prior = tracker_lib.prior(pred, controller.init_speed_std)
+            moved, inflated = tracker_lib.compensate(
+                observed, readings.cov, age, v_prior, Pvv_prior, controller.accel_std
+            )
+            observed = jnp.where(method.compensate, moved, observed)
+            covs = jnp.where(method.compensate, inflated, readings.cov)
+            args = (observed, covs, method.weights, present)
+            # the velocity for Lf h: one tracker on the W2 barycenter, the same for every method
+            wb = fusion_lib.fuse(_fusion_rule("wb", config.fusion_iters), *args)
+            fused = _fuse(method.fusion, wb, *args)
+            tracker = tracker_lib.update(pred, wb.mean, wb.cov, wb.valid, controller.init_speed_std)
+            kept = seen._replace(
+                tracker=tracker, sensing=sensing, held=held, held_time=held_time,
+                has_reading=has_reading,
+            )  # fmt: skip
+            return kept, readings, present, age, fused, own.obstacle
+
+        seen, readings, present, age, fused, z_obs = _per_obstacle(
+            perceive, carry.seen, jnp.swapaxes(obs.track, 0, 1), obs.ids, sensed_distance
+        )
+        tracker = seen.tracker
+        gps = readings.gps[0]  # the same GPS reading for every obstacle
 
         plan_index = k // timing.replan_every
         replan = k % timing.replan_every == 0
@@ -471,39 +676,42 @@ def simulate(
             lo = u_min.at[1].set(jnp.maximum(u_min[1], d_prev - reach))
             hi = u_max.at[1].set(jnp.minimum(u_max[1], d_prev + reach))
             step_filters = make_filters(lo, hi)
+        watched = fused.valid & tracker.ready  # (K,): seen, with a velocity: a constraint
         u_filt, feasible = lax.switch(
-            method.filter, step_filters, u_nom, readings.gps, fused, tracker.v, s, carry.u_prev,
-            noise,
+            method.filter, step_filters, u_nom, gps, fused, tracker.v, watched, s, carry.u_prev,
+            noise.av, z_obs,
         )  # fmt: skip
-        on = (method.filter > 0) & fused.valid & tracker.ready
+        on = (method.filter > 0) & jnp.any(watched)
         feasible = jnp.where(on, feasible, True)
         naive = ~feasible & jnp.asarray(controller.nominal_fallback, bool)
         u_safe = jnp.where(on & ~naive, u_filt, u_nom)
         if config.steer_rate is not None:  # the actuator: what it reaches is what is applied
             u_safe = jnp.clip(u_safe, lo, hi)
         active = on & (jnp.max(jnp.abs(u_safe - u_nom)) > 1e-3)
+
         # the filter's barrier condition (tan delta linearised at u_nom's steering, as the filter
         # has it) at the true positions and obstacle velocity, at u_safe
-        a_true, b_true = barrier_row(
-            pos, s.psi, s.v, obstacle, scenario.obstacle_velocity[k], scenario.barrier,
-            params.wheelbase, u_nom[1],
-        )  # fmt: skip
-        true_cbc = a_true @ u_safe + b_true
+        def true_condition(o, v_o, clearance):
+            a_true, b_true = barrier_row(
+                pos, s.psi, s.v, o, v_o, barrier_of(clearance), params.wheelbase, u_nom[1]
+            )
+            return a_true @ u_safe + b_true
+
+        true_cbc = _per_obstacle(true_condition, obstacle, obs.velocity[k], obs.clearance)
+        violated = jnp.any(watched & (true_cbc < 0))
 
         s_next = bicycle_step(s, u_safe, timing.dt, params, cfg_mpc.substeps)
         t = k.astype(dtype) * timing.dt
-        closer = distance < carry.min_distance
+        closer = distance < seen.min_distance
+        seen = seen._replace(
+            min_distance=jnp.where(closer, distance, seen.min_distance),
+            t_min=jnp.where(closer, t, seen.t_min),
+        )
         new = _Carry(
             state=s_next,
             plan=plan,
             u_prev=u_safe,
-            tracker=tracker,
-            sensing=sensing,
-            held=held,
-            held_time=held_time,
-            has_reading=has_reading,
-            min_distance=jnp.where(closer, distance, carry.min_distance),
-            t_min=jnp.where(closer, t, carry.t_min),
+            seen=seen,
             filter_steps=carry.filter_steps + on,
             active_steps=carry.active_steps + active,
             infeasible_steps=carry.infeasible_steps + ~feasible,
@@ -511,14 +719,14 @@ def simulate(
             max_lateral=jnp.maximum(
                 carry.max_lateral, jnp.abs(_cross_track(s, scenario.reference, plan_index))
             ),
-            true_cbc_violations=carry.true_cbc_violations + (active & (true_cbc < 0)),
+            true_cbc_violations=carry.true_cbc_violations + (active & violated),
         )
         record = None
         if config.record:
             record = Trajectory(
                 state=jnp.stack(s),
                 obstacle=obstacle,
-                gps=readings.gps,
+                gps=gps,
                 readings=readings.obstacle,
                 present=present,
                 fused=fused.mean,
@@ -539,10 +747,7 @@ def simulate(
     # loop, not two): exact in the paper's scenarios, which start on the reference at v_ref.
     plan0 = zero_solution(H, dtype)
     zero_i = jnp.zeros((), jnp.int32)
-    carry0 = _Carry(
-        state=start,
-        plan=plan0,
-        u_prev=u0,
+    seen0 = _Seen(
         tracker=tracker_lib.init(dtype),
         sensing=sensing_init(timing.n_steps, dtype),
         held=jnp.zeros((3, 2), dtype),
@@ -550,6 +755,12 @@ def simulate(
         has_reading=jnp.zeros((3,), bool),
         min_distance=jnp.asarray(jnp.inf, dtype),
         t_min=jnp.zeros((), dtype),
+    )
+    carry0 = _Carry(
+        state=start,
+        plan=plan0,
+        u_prev=u0,
+        seen=jax.tree.map(lambda x: jnp.broadcast_to(x, (n_obs, *x.shape)), seen0),
         filter_steps=zero_i,
         active_steps=zero_i,
         infeasible_steps=zero_i,
@@ -562,16 +773,23 @@ def simulate(
 
     # the distance at the final state counts too
     end = last.state
-    end_distance = jnp.linalg.norm(jnp.stack([end.x, end.y]) - scenario.obstacle[timing.n_steps])
-    closer = end_distance < last.min_distance
-    min_distance = jnp.where(closer, end_distance, last.min_distance)
-    t_min = jnp.where(closer, jnp.asarray(timing.n_steps * timing.dt, dtype), last.t_min)
+    end_pos = jnp.stack([end.x, end.y])
+    end_distance = _per_obstacle(lambda o: jnp.linalg.norm(end_pos - o), obs.track[timing.n_steps])
+    closer = end_distance < last.seen.min_distance
+    min_k = jnp.where(closer, end_distance, last.seen.min_distance)
+    t_end = jnp.asarray(timing.n_steps * timing.dt, dtype)
+    t_min_k = jnp.where(closer, t_end, last.seen.t_min)
+    nearest = jnp.argmin(min_k)
+    min_distance, t_min = min_k[nearest], t_min_k[nearest]
+    contact_at = jnp.asarray(CLEARANCE_SUCCESS, dtype) if obs.contact is None else obs.contact
+    contact = jnp.broadcast_to(min_k <= contact_at, min_k.shape)
+    margin_k = min_k < obs.clearance
     psi0 = scenario.reference.psi[0]
     progress = jnp.cos(psi0) * (end.x - start.x) + jnp.sin(psi0) * (end.y - start.y)
     metrics = RunMetrics(
         min_distance=min_distance,
         t_min_distance=t_min,
-        success=min_distance > CLEARANCE_SUCCESS,
+        success=min_distance > CLEARANCE_SUCCESS if single else ~jnp.any(contact),
         filter_steps=last.filter_steps,
         active_steps=last.active_steps,
         infeasible_steps=last.infeasible_steps,
@@ -579,10 +797,23 @@ def simulate(
         max_lateral=last.max_lateral,
         progress=progress,
         final_speed=end.v,
-        margin_violation=min_distance < scenario.barrier.clearance,
+        margin_violation=(
+            min_distance < scenario.barrier.clearance if single else jnp.any(margin_k)
+        ),
         true_cbc_violations=last.true_cbc_violations,
     )
+    if single:  # the one-obstacle form: today's outputs, without the K axis
+        records = None if records is None else records._replace(**{
+            f: getattr(records, f)[:, 0] for f in _PER_OBSTACLE_FIELDS
+        })  # fmt: skip
+    else:
+        metrics = KRunMetrics(metrics, ObstacleMetrics(min_k, t_min_k, contact, margin_k))
     return (metrics, records) if config.record else metrics
+
+
+_PER_OBSTACLE_FIELDS = (
+    "obstacle", "readings", "present", "fused", "velocity", "distance", "age", "true_cbc"
+)  # fmt: skip
 
 
 @functools.cache

@@ -1,8 +1,10 @@
 """The rollout's ``wbjax.scenarios.Scenario`` from a scenario file (``wbjax.scenario_file``).
 
-:func:`to_scenario` builds today's one-obstacle ``Scenario`` from a K = 1 spec (the paper's
-three scenarios as files give their presets bit for bit); a spec with K > 1, or with visibility
-windows that hide the obstacle, needs the K-obstacle rollout (issue 15, part B). Apart from
+:func:`to_scenario` builds the rollout's ``Scenario``: from a K = 1 spec whose obstacle is always
+visible today's one-obstacle form (the paper's three scenarios as files give their presets bit for
+bit), from any other spec (K > 1, or visibility windows) the K-obstacle form (obstacles
+(T + 1, K, 2), ``visible``, ``contact``, per-obstacle barrier margins; ``wbjax.rollout.simulate``)
+; ``multi=True`` gives the K form for any spec. Apart from
 :mod:`wbjax.scenario_file` because this needs JAX and the loader does not (the vehicle path reads
 the files).
 """
@@ -40,32 +42,34 @@ def suite_of(spec: ScenarioSpec, dtype=None):
     return sensors.make_suite(**base, dtype=dtype)
 
 
-def to_scenario(spec: ScenarioSpec, *, mpc_config=None, dtype=None):
-    """Today's one-obstacle ``wbjax.scenarios.Scenario`` (and its ``Timing``) from a K = 1 spec.
+def to_scenario(spec: ScenarioSpec, *, mpc_config=None, dtype=None, multi: bool | None = None):
+    """The rollout's ``wbjax.scenarios.Scenario`` (and its ``Timing``) from a spec.
 
     The reference is the road at ``s(t) = s0 + speed t`` for the MPC's grid ``t = (j + 1)
-    mpc.dt`` (position on the polyline, heading interpolated), speed ``speed``; the obstacle is
-    its waypoint track on the control grid; the barrier margin ``R_v + R_o + d_s``.
+    mpc.dt`` (position on the polyline, heading interpolated), speed ``speed``; each obstacle is
+    its waypoint track on the control grid; the barrier margins ``D_k = R_v + R_o,k + d_s``.
+
+    Args:
+        multi: the K-obstacle form (obstacle (T + 1, K, 2), ``visible`` (T + 1, K), ``contact``
+            (K,) ``= R_v + R_o,k``, ``ids`` ``0 .. K - 1``, clearance (K,)); default: unless the
+            spec has one obstacle that is always visible (then the one-obstacle form, today's).
 
     Returns:
         ``(scenario, timing)``.
 
     Raises:
-        ScenarioFileError: K != 1, or visibility windows that hide the obstacle during the run
-            (both need the K-obstacle rollout of issue 15 part B).
+        ScenarioFileError: ``multi=False`` for a spec that needs the K form.
     """
     mpc_config = DEFAULT_CONFIG if mpc_config is None else mpc_config
     dtype = jnp.float32 if dtype is None else dtype
     where = spec.path or spec.name
-    if spec.n_obstacles != 1:
+    simple = spec.n_obstacles == 1 and bool(spec.visibility().all())
+    if multi is None:
+        multi = not simple
+    if not multi and not simple:
         raise ScenarioFileError(
-            f"{where}: [[obstacle]]: {spec.n_obstacles} obstacles; the rollout takes one "
-            "obstacle until the multi-obstacle runs of issue 15 part B"
-        )
-    if not spec.visibility().all():
-        raise ScenarioFileError(
-            f"{where}: [[obstacle]] #1: visible: windows that hide the obstacle during the run "
-            "need the multi-obstacle rollout of issue 15 part B (use detect_range for now)"
+            f"{where}: [[obstacle]]: {spec.n_obstacles} obstacle(s) with visibility windows: "
+            "the one-obstacle form takes one always-visible obstacle (use multi=True)"
         )
     np_dtype = np.dtype(dtype)
     replan = round(mpc_config.dt / spec.dt)
@@ -77,18 +81,27 @@ def to_scenario(spec: ScenarioSpec, *, mpc_config=None, dtype=None):
     psi = road_lib.heading_at(spec.road, s, np_dtype)
     ones = np.ones((n_ref,), np_dtype)
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    ob = spec.obstacles[0]
-    track, velocity = obstacle_track(ob, jnp.arange(spec.steps + 1, dtype=dtype) * spec.dt)
-    clearance = spec.ego_radius + ob.radius + spec.safety
+    grid = jnp.arange(spec.steps + 1, dtype=dtype) * spec.dt
+    tracks = [obstacle_track(ob, grid) for ob in spec.obstacles]
+    clearance = [spec.ego_radius + ob.radius + spec.safety for ob in spec.obstacles]
     scenario = Scenario(
         suite=suite_of(spec, dtype),
         start=VehicleState(*(f(v) for v in spec.ego_start)),
         reference=Reference(x=f(x), y=f(y), psi=f(psi), v=f(np_dtype.type(spec.speed) * ones)),
-        obstacle=track.astype(dtype),
-        obstacle_velocity=velocity.astype(dtype),
+        obstacle=tracks[0][0].astype(dtype),
+        obstacle_velocity=tracks[0][1].astype(dtype),
         detect_range=f(spec.detect_range),
-        barrier=BarrierParams(f(clearance), f(spec.gains[0]), f(spec.gains[1])),
+        barrier=BarrierParams(f(clearance[0]), f(spec.gains[0]), f(spec.gains[1])),
     )
+    if multi:
+        scenario = scenario._replace(
+            obstacle=jnp.stack([p for p, _ in tracks], axis=1).astype(dtype),
+            obstacle_velocity=jnp.stack([v for _, v in tracks], axis=1).astype(dtype),
+            barrier=scenario.barrier._replace(clearance=f(clearance)),
+            visible=jnp.asarray(spec.visibility()),
+            contact=f([spec.ego_radius + ob.radius for ob in spec.obstacles]),
+            ids=jnp.arange(spec.n_obstacles, dtype=jnp.int32),
+        )
     return scenario, timing
 
 

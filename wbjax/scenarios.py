@@ -73,6 +73,16 @@ class Scenario(NamedTuple):
         detect_range: the sensors see the obstacle only within this distance of the AV, metres
             (``inf``: always, the paper's setting).
         barrier: BarrierParams (clearance D and the class-K gains).
+        visible: K obstacles only: (n_steps + 1, K) bool, the sensors can see obstacle k at
+            step j (visibility windows; ``detect_range`` comes on top); None: always.
+        contact: K obstacles only: (K,) centre distances at which the AV touches obstacle k,
+            ``R_v + R_o,k`` (a run's success: no contact); None: ``CLEARANCE_SUCCESS``.
+        ids: K obstacles only: (K,) int32 obstacle identities, the key of each one's sensor
+            draws (``wbjax.rollout.obstacle_key``); None: ``0 .. K - 1``.
+
+    **K obstacles** (``wbjax.rollout.simulate``): ``obstacle`` and ``obstacle_velocity`` are
+    (n_steps + 1, K, 2) and ``barrier.clearance`` is () or (K,) (``D_k = R_v + R_o,k + d_s``);
+    ``visible``, ``contact`` and ``ids`` belong to that form only.
     """
 
     suite: SensorSuite
@@ -82,6 +92,9 @@ class Scenario(NamedTuple):
     obstacle_velocity: Array
     detect_range: Array
     barrier: BarrierParams
+    visible: Array | None = None
+    contact: Array | None = None
+    ids: Array | None = None
 
 
 PAPER_SCENARIOS = (1, 2, 3)
