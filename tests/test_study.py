@@ -168,3 +168,103 @@ def test_study_spec_validation():
         study.evaluate(
             SCEN, rollout.method("CBF"), n_runs=1, config=rollout.RolloutConfig(record=True)
         )
+
+
+_TWO = """
+name = "two-tiny"
+steps = 20
+sensing = "scenario2"
+[ego]
+start = [0.0, 0.0, 0.0, 8.0]
+[road]
+centerline = [[0.0, 0.0], [60.0, 0.0]]
+speed = 8.0
+[[obstacle]]
+name = "north"
+radius = 0.5
+waypoints = [[0.0, 12.0, 4.0], [4.0, 12.0, -8.0]]
+[[obstacle]]
+name = "south"
+radius = 0.8
+waypoints = [[0.0, 15.0, -5.0], [4.0, 15.0, 7.0]]
+visible = [[0.5, 4.0]]
+"""
+
+
+def test_reproduce_runs_a_scenario_file_with_two_obstacles(tmp_path):
+    """A two-obstacle file through ``--scenario-file``: cells named by the file, the run-level
+    and per-obstacle figures, and the same runs as the library's evaluate of its scenario."""
+    from wbjax import scenario_build, scenario_file
+
+    path = tmp_path / "two.toml"
+    path.write_text(_TWO)
+    out = tmp_path / "rep"
+    argv = ["reproduce", "--runs", "2", "--scenario-file", str(path), "--methods"]
+    argv += ["none,WB-CVaR-CBF", "--trajectories", "0", "--no-progress", "--out", str(out)]
+    assert cli.main(argv) == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert summary[["scenario", "method"]].values.tolist() == [
+        ["two-tiny", "none"], ["two-tiny", "WB-CVaR-CBF"]
+    ]  # fmt: skip
+    runs = pd.read_parquet(out / "runs.parquet")
+    assert (out / "cells" / "two-tiny_WB-CVaR-CBF.parquet").exists()
+    per = runs[["min_distance_0", "min_distance_1"]].to_numpy()
+    np.testing.assert_array_equal(runs["min_distance"], per.min(axis=1))
+    np.testing.assert_array_equal(runs["success"], ~runs[["contact_0", "contact_1"]].any(axis=1))
+    meta = json.loads((out / "study.json").read_text())
+    assert meta["spec"]["scenario_files"] == [str(path)] and meta["spec"]["scenarios"] == []
+    spec = scenario_file.load(path)
+    scen, timing = scenario_build.to_scenario(spec)
+    config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
+    again = study.evaluate(scen, rollout.method("WB-CVaR-CBF"), n_runs=2, seed=0, config=config)
+    mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
+    pd.testing.assert_frame_equal(mine.reset_index(drop=True), again, check_dtype=False)
+
+
+def test_the_paper_file_reproduces_the_paper_scenario(tmp_path):
+    """``--scenario-file paper2.toml`` gives scenario 2's runs bit for bit (4 runs: the batch
+    shape the other tests compiled), labelled by the file's name."""
+    from wbjax import scenario_file
+
+    out = tmp_path / "rep"
+    argv = [
+        "reproduce",
+        "--runs",
+        "4",
+        "--scenario-file",
+        str(scenario_file.shipped_path("paper2")),
+    ]
+    argv += ["--methods", "WB-CVaR-CBF", "--trajectories", "0", "--no-progress", "--out", str(out)]
+    assert cli.main(argv) == 0
+    runs = pd.read_parquet(out / "runs.parquet")
+    assert set(runs["scenario"]) == {"paper2"}
+    again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=0)
+    mine = runs.drop(columns=["scenario", "method"]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(mine, again, check_dtype=False, check_exact=True)
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (("steps = 20", "steps = 20\nspeed = 3"), "top level: unknown key"),
+        (("[4.0, 12.0, -8.0]", "[0.0, 12.0, -8.0]"), "[[obstacle]] #1: waypoints: times"),
+        (("radius = 0.8", 'radius = "big"'), "[[obstacle]] #2: radius"),
+        (("[[0.0, 0.0], [60.0, 0.0]]", "[]"), "[road] centerline"),
+    ],
+)
+def test_a_bad_scenario_file_exits_2_naming_the_file_and_the_key(tmp_path, capsys, edit, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(_TWO.replace(*edit))
+    out = tmp_path / "never"
+    assert cli.main(["reproduce", "--scenario-file", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--scenario-file" in err and str(path) in err and key in err, err
+    assert not out.exists()
+
+
+def test_two_scenarios_of_one_name_are_refused(tmp_path, capsys):
+    path = tmp_path / "two.toml"
+    path.write_text(_TWO)
+    argv = ["reproduce", "--scenario-file", str(path), "--scenario-file", str(path)]
+    assert cli.main([*argv, "--out", str(tmp_path / "never")]) == 2
+    assert "name: 'two-tiny' is already a scenario" in capsys.readouterr().err

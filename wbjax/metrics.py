@@ -213,10 +213,18 @@ def degenerate(runs: pd.DataFrame) -> str | None:
     return None
 
 
+def _paper_number(scenario) -> int | None:
+    """The paper scenario number of a ``scenario`` label (``2`` or ``"2"``), None for a name."""
+    try:
+        return int(scenario)
+    except ValueError:
+        return None
+
+
 def paper_frame(summary: pd.DataFrame) -> pd.DataFrame:
     """``summary`` with the paper's SR and MDP beside ours (NaN where the paper has no entry)."""
     paper = [
-        PAPER_TABLE.get((int(s), m), (math.nan, math.nan))
+        PAPER_TABLE.get((_paper_number(s), m), (math.nan, math.nan))
         for s, m in zip(summary["scenario"], summary["method"], strict=True)
     ]
     out = summary[

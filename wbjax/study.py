@@ -8,8 +8,9 @@ device count, to the last bit, for a given ``chunk_size``). Run r always has the
 ``fold_in(PRNGKey(seed), r)``: the same for every method and scenario (common random numbers).
 
 ``reproduce`` is the paper's study (``wbjax reproduce``): the three scenarios times the paper's
-three methods plus ``none``, each cell's per-run figures written to ``DIR/cells/`` as soon as the
-cell is done, and ``summary.csv`` rewritten after every cell, every file atomically and
+three methods plus ``none``, and any scenario files (``StudySpec.scenario_files``: a scenario by
+name, K obstacles, its own run length), each cell's per-run figures written to ``DIR/cells/`` as
+soon as the cell is done, and ``summary.csv`` rewritten after every cell, every file atomically and
 ``study.json`` first, so an interrupted study keeps what it computed and ``resume`` finishes it.
 """
 
@@ -27,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from wbjax import methods, metrics, outputs, rollout, scenarios, sensors
+from wbjax import methods, metrics, outputs, rollout, scenario_build, scenarios, sensors
+from wbjax import scenario_file as scenario_files_lib
 from wbjax.figures import trajectories
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
 
@@ -40,6 +42,8 @@ __all__ = [
     "spec_record",
     "REPRODUCE_METHODS",
     "study_scenario",
+    "StudyScenario",
+    "study_scenarios",
 ]
 
 REPRODUCE_METHODS = ("none", *methods.PAPER_METHODS)
@@ -98,13 +102,20 @@ def evaluate(
         if sharding is not None:
             keys = jax.device_put(keys, sharding)
         out = jax.device_get(batch(scenario, method, keys, controller))
+        per_obstacle = {}
+        if isinstance(out, rollout.KRunMetrics):  # K obstacles: the run's and each obstacle's
+            out, obstacles = out
+            for f, v in obstacles._asdict().items():
+                for j in range(np.shape(v)[1]):
+                    per_obstacle[f"{f}_{j}"] = np.asarray(v)[:count, j]
         part = {f: np.asarray(v)[:count] for f, v in out._asdict().items()}
         part["run"] = np.arange(start, start + count)
-        parts.append(pd.DataFrame(part))
+        parts.append(pd.DataFrame({**part, **per_obstacle}))
         if on_chunk is not None:
             on_chunk(count)
     frame = pd.concat(parts, ignore_index=True)
-    return frame[["run", *rollout.RunMetrics._fields]]
+    extra = [c for c in frame.columns if c not in ("run", *rollout.RunMetrics._fields)]
+    return frame[["run", *rollout.RunMetrics._fields, *extra]]
 
 
 def record_runs(
@@ -116,7 +127,8 @@ def record_runs(
     config: rollout.RolloutConfig = rollout.DEFAULT_ROLLOUT,
     controller: rollout.ControllerParams = rollout.DEFAULT_CONTROLLER_PARAMS,
 ) -> tuple[rollout.RunMetrics, rollout.Trajectory]:
-    """Full trajectories of the given run indices (same keys, hence the same runs as evaluate)."""
+    """Full trajectories of the given run indices (same keys, hence the same runs as evaluate);
+    for a K-obstacle scenario the metrics are ``rollout.KRunMetrics``."""
     config = config._replace(record=True)
     base = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(list(runs)))
@@ -139,6 +151,10 @@ class StudySpec:
         trajectories: runs recorded per scenario for the trajectory figure.
         sensing: the sensor processes (``wbjax.rt.sensors.SensingSpec``; default the paper's
             i.i.d. model, ``SENSING_PRESETS["realistic"]`` for ``--sensing realistic``).
+        scenario_files: scenario files (``wbjax.scenario_file``) run after the paper scenarios,
+            each under its ``name`` (unique, not ``scenario1`` .. ``scenario3``), with its own run
+            length, obstacles and sensing (the sensor processes of ``sensing`` on top, and
+            ``detect_range`` instead of the file's when finite).
     """
 
     runs: int = 1000
@@ -150,12 +166,13 @@ class StudySpec:
     chunk_size: int = 2048
     trajectories: int = 8
     sensing: SensingSpec = DEFAULT_SENSING
+    scenario_files: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.runs < 1:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
         bad = [k for k in self.scenarios if k not in scenarios.PAPER_SCENARIOS]
-        if bad or not self.scenarios:
+        if bad or not (self.scenarios or self.scenario_files):
             raise ValueError(f"scenarios must be a non-empty subset of (1, 2, 3), got {bad}")
         unknown = [m for m in self.methods if m not in methods.METHODS]
         if unknown or not self.methods:
@@ -166,8 +183,21 @@ class StudySpec:
             raise ValueError("chunk_size must be >= 1 and trajectories >= 0")
         if not isinstance(self.sensing, SensingSpec):
             raise ValueError(f"sensing must be a SensingSpec, got {self.sensing!r}")
-        timing = rollout.DEFAULT_ROLLOUT.timing
-        self.sensing.check_run(timing.n_steps, timing.dt)
+        if self.scenarios:
+            timing = rollout.DEFAULT_ROLLOUT.timing
+            self.sensing.check_run(timing.n_steps, timing.dt)
+        names = [f"scenario{k}" for k in self.scenarios]
+        for path in self.scenario_files:  # ScenarioFileError (a ValueError) names file and key
+            spec = scenario_files_lib.load(path)
+            if spec.name in names:
+                raise scenario_files_lib.ScenarioFileError(
+                    f"{path}: name: {spec.name!r} is already a scenario of this study"
+                )
+            names.append(spec.name)
+            try:
+                self.sensing.check_run(spec.steps, spec.dt)
+            except ValueError as e:
+                raise scenario_files_lib.ScenarioFileError(f"{path}: steps: {e}") from None
 
 
 def study_scenario(k: int, spec: StudySpec) -> scenarios.Scenario:
@@ -178,8 +208,44 @@ def study_scenario(k: int, spec: StudySpec) -> scenarios.Scenario:
     return scenarios.paper_scenario(k, detect_range=spec.detect_range, suite=suite)
 
 
-def _cell_path(out: Path, k: int, name: str) -> Path:
-    return out / "cells" / f"scenario{k}_{name}.parquet"
+@dataclasses.dataclass(frozen=True)
+class StudyScenario:
+    """One scenario of a study: its label (``scenario`` column), the cell key's prefix, the
+    rollout scenario and config."""
+
+    label: int | str
+    key: str
+    scenario: scenarios.Scenario
+    config: rollout.RolloutConfig
+
+
+def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
+    """The study's scenarios in order: the paper's (label ``k``, key ``scenario{k}``), then the
+    files' (label and key the file's ``name``; with files the paper labels are ``str(k)``, so
+    that the ``scenario`` column has one type)."""
+    text = bool(spec.scenario_files)
+    out = [
+        StudyScenario(
+            str(k) if text else k, f"scenario{k}", study_scenario(k, spec), rollout.DEFAULT_ROLLOUT
+        )  # fmt: skip
+        for k in spec.scenarios
+    ]
+    for path in spec.scenario_files:
+        file_spec = scenario_files_lib.load(path)
+        scen, timing = scenario_build.to_scenario(file_spec)
+        if not spec.sensing.is_default:
+            scen = scen._replace(suite=sensors.with_sensing(scen.suite, spec.sensing))
+        if math.isfinite(spec.detect_range):
+            scen = scen._replace(
+                detect_range=jnp.asarray(spec.detect_range, scen.detect_range.dtype)
+            )
+        config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
+        out.append(StudyScenario(file_spec.name, file_spec.name, scen, config))
+    return out
+
+
+def _cell_path(out: Path, key: str, name: str) -> Path:
+    return out / "cells" / f"{key}_{name}.parquet"
 
 
 MANIFEST = "study.json"
@@ -189,15 +255,14 @@ MANIFEST = "study.json"
 def spec_record(spec: StudySpec) -> dict:
     """The JSON form of ``spec`` that ``study.json`` holds (``detect_range`` as a string,
     tuples as lists: what reading the manifest back gives)."""
-    return json.loads(
-        json.dumps(
-            {
-                **dataclasses.asdict(spec),
-                "detect_range": str(spec.detect_range),
-                "sensing": spec.sensing.to_json(),
-            }
-        )
-    )
+    record = {
+        **dataclasses.asdict(spec),
+        "detect_range": str(spec.detect_range),
+        "sensing": spec.sensing.to_json(),
+    }
+    if not spec.scenario_files:  # the manifest of a paper study, as before scenario files
+        del record["scenario_files"]
+    return json.loads(json.dumps(record))
 
 
 def check_out(spec: StudySpec, out: str | Path, *, resume: bool = False, force: bool = False):
@@ -254,10 +319,10 @@ def reproduce(
         log(f"resume: {len(record['seconds_per_cell'])} cells already written in {out}")
     controller = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=spec.nominal_fallback)
     frames = []
-    for k in spec.scenarios:
-        scen = study_scenario(k, spec)
+    study = study_scenarios(spec)
+    for cell in study:
         for name in spec.methods:
-            key, path = f"scenario{k}/{name}", _cell_path(out, k, name)
+            key, path = f"{cell.key}/{name}", _cell_path(out, cell.key, name)
             if key in record["seconds_per_cell"] and path.exists():
                 frames.append(pd.read_parquet(path))
                 if progress is not None:
@@ -265,16 +330,17 @@ def reproduce(
                 continue
             t0 = time.perf_counter()
             runs = evaluate(
-                scen,
+                cell.scenario,
                 rollout.method(name),
                 n_runs=spec.runs,
                 seed=spec.seed,
+                config=cell.config,
                 controller=controller,
                 chunk_size=spec.chunk_size,
                 on_chunk=progress,
             )
             runs.insert(0, "method", name)
-            runs.insert(0, "scenario", k)
+            runs.insert(0, "scenario", cell.label)
             outputs.atomic_write(path, lambda tmp, runs=runs: runs.to_parquet(tmp, index=False))
             frames.append(runs)
             reason = metrics.degenerate(runs)
@@ -295,17 +361,21 @@ def reproduce(
     outputs.atomic_write(out / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False))
     outputs.kill_point("runs")
     if spec.trajectories:
-        for k in spec.scenarios:
-            scen = study_scenario(k, spec)
-            path = out / f"trajectories_scenario{k}.png"
+        for cell in study:
+            path = out / f"trajectories_{cell.key}.png"
             runs = range(spec.trajectories)
             recorded = {
                 name: record_runs(
-                    scen, rollout.method(name), runs, seed=spec.seed, controller=controller
-                )
+                    cell.scenario,
+                    rollout.method(name),
+                    runs,
+                    seed=spec.seed,
+                    config=cell.config,
+                    controller=controller,
+                )  # fmt: skip
                 for name in trajectories.COMPARED
             }
-            trajectories.trajectories(scen, k, recorded, path)
+            trajectories.trajectories(cell.scenario, cell.label, recorded, path)
             record["figures"].append(path.name)
             outputs.kill_point("figure")
     record.update(

@@ -31,6 +31,10 @@ DESCRIPTION = (
 )
 
 
+PAPER_DEFAULT = (1, 2, 3)
+"""``--scenarios``'s default (the object itself: a given flag is another tuple)."""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--runs",
@@ -49,9 +53,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scenarios",
         type=flags.scenario_list,
-        default=(1, 2, 3),
+        default=PAPER_DEFAULT,
         metavar="K,..",
-        help="paper scenarios to run; default: 1,2,3",
+        help="paper scenarios to run; default: 1,2,3 (none with --scenario-file)",
+    )
+    p.add_argument(
+        "--scenario-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="also run the scenario of this TOML file (docs/scenarios.md; its name labels the "
+        "cells, K obstacles, its own run length and sensing; the sensing flags apply on top, "
+        "--detect-range replaces the file's when given); repeatable; default: none",
     )
     p.add_argument(
         "--methods",
@@ -114,35 +127,59 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from wbjax import metrics, study
+    from wbjax import study
     from wbjax.config_types import ConfigError
+    from wbjax.scenario_file import ScenarioFileError
 
     try:
         sensing = sensing_flags.spec(args)
     except sensing_flags.SensingFlagError as e:
         print(f"wbjax reproduce: error: {e}", file=sys.stderr)
         return 2
-    spec = study.StudySpec(
+    # the paper's scenarios run by default, unless scenario files are given without --scenarios
+    paper = args.scenarios
+    if paper is PAPER_DEFAULT and args.scenario_file:
+        paper = ()
+    try:
+        spec = _spec(args, paper, sensing)
+    except ScenarioFileError as e:
+        print(f"wbjax reproduce: error: --scenario-file: {e}", file=sys.stderr)
+        return 2
+    try:
+        study.check_out(spec, args.out, resume=args.resume, force=args.force)
+    except ConfigError as e:
+        print(f"wbjax reproduce: error: --out: {e}", file=sys.stderr)
+        return 2
+    return _run(spec, args, sensing)
+
+
+def _spec(args: argparse.Namespace, paper: tuple[int, ...], sensing):
+    from wbjax import study
+
+    return study.StudySpec(
         runs=args.runs,
         seed=args.seed,
-        scenarios=args.scenarios,
+        scenarios=paper,
         methods=args.methods,
         detect_range=args.detect_range,
         nominal_fallback=args.nominal_fallback,
         chunk_size=args.chunk_size,
         trajectories=args.trajectories,
         sensing=sensing,
+        scenario_files=tuple(args.scenario_file),
     )
-    try:
-        study.check_out(spec, args.out, resume=args.resume, force=args.force)
-    except ConfigError as e:
-        print(f"wbjax reproduce: error: --out: {e}", file=sys.stderr)
-        return 2
-    total = len(spec.scenarios) * len(spec.methods) * spec.runs
+
+
+def _run(spec, args: argparse.Namespace, sensing) -> int:
+    from tqdm import tqdm
+
+    from wbjax import metrics, study
+
+    cells = study.study_scenarios(spec)
+    total = len(cells) * len(spec.methods) * spec.runs
+    shown = list(spec.scenarios) + [c.label for c in cells[len(spec.scenarios) :]]
     print(
-        f"reproduce: scenarios {list(spec.scenarios)} x methods {list(spec.methods)}, "
+        f"reproduce: scenarios {shown} x methods {list(spec.methods)}, "
         f"{spec.runs} runs per cell, seed {spec.seed}, detect_range {spec.detect_range} m; "
         f"{sensing.describe()}; the first batch includes compiling the closed loop once (~20 s)",
         flush=True,
@@ -162,6 +199,6 @@ def run(args: argparse.Namespace) -> int:
     print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
     for name in ("summary.csv", "runs.parquet", "study.json"):
         print(f"wrote {args.out / name}")
-    for k in spec.scenarios if spec.trajectories else ():
-        print(f"wrote {args.out / f'trajectories_scenario{k}.png'}")
+    for cell in cells if spec.trajectories else ():
+        print(f"wrote {args.out / f'trajectories_{cell.key}.png'}")
     return 0
