@@ -2,8 +2,8 @@
 changes nothing, the obstacle order does not matter, and the filter's step is the K-constraint
 QP of the numpy/OSQP solver.
 
-Two compilations for the module (K = 1 and K = 2, float64, 50 steps, 2 runs), shared by every
-test through module-scoped fixtures.
+Two compilations for the module (K = 1 and K = 2, float64, 50 steps, 4 x 4 samples, 2 runs),
+shared by every test through module-scoped fixtures.
 """
 
 import sys
@@ -117,8 +117,8 @@ def test_the_one_obstacle_form_keeps_its_types_and_shapes():
 # 1e-9 (relative and absolute), the filters' float64 feasibility tolerance (rtol 1e-9): the K = 2
 # loop runs the K-constraint solver (its K > 1 cut rules, another QP for the point filter) and
 # vmaps over the obstacles where the K = 1 loop runs the one-constraint solver on the one
-# obstacle; both are exact to that tolerance (measured: up to 2.3e-11 on CBF's true_cbc, 5.9e-10
-# on WB-Gauss-CBF's u_safe, 3e-15 on the others' controls).
+# obstacle; both are exact to that tolerance (measured on the default 10 x 10 loop: up to 2.3e-11
+# on CBF's true_cbc, 5.9e-10 on WB-Gauss-CBF's u_safe, 3e-15 on the others' controls).
 TOL = 1e-9
 
 

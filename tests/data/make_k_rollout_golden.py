@@ -8,9 +8,9 @@ Made with (main at commit 50324d4, its package exported beside the worktree)::
     cd tests && PYTHONPATH=/tmp/golden-50324d4 ../.venv/bin/python data/make_k_rollout_golden.py
 
 It writes ``tests/data/k_rollout_golden.npz``: every field of ``RunMetrics`` and ``Trajectory``
-(float64, ``RolloutConfig(record=True)`` with 50 steps, keys ``run_keys(0, 2)``) of every method
-in the two scenarios of :func:`cases` (the paper's scenario 2 with the crossing at 2 s; scenario 3
-with realistic sensing and 10 % dropout), as ``{case}/{method}/{field}``.
+(float64, :data:`CONFIG`: a small recording loop of 50 steps; keys ``run_keys(0, 2)``) of every
+method in the two scenarios of :func:`cases` (the paper's scenario 2 with the crossing at 2 s;
+scenario 3 with realistic sensing and 10 % dropout), as ``{case}/{method}/{field}``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,14 @@ from wbjax.rt.sensors import SENSING_PRESETS  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 TIMING = scenarios.Timing(n_steps=50)
-CONFIG = rollout.RolloutConfig(record=True, timing=TIMING)
+CONFIG = rollout.RolloutConfig(
+    record=True,
+    timing=TIMING,
+    samples=(4, 4),
+    mpc_warm_iterations=2,
+)
+"""A smaller loop than the default (4 x 4 samples, 2 warm MPC iterations): less to compile, the
+same code paths."""
 N_RUNS = 2
 
 
