@@ -4,10 +4,42 @@ from __future__ import annotations
 
 import numpy as np
 
-from wbjax.rt.dynamics import VehicleState, bicycle_step, collision_course, obstacle_position
+from wbjax.rt.dynamics import (
+    DEFAULT_PARAMS,
+    SUBSTEPS,
+    BicycleParams,
+    VehicleState,
+    bicycle_derivative,
+    clip_input,
+    collision_course,
+    obstacle_position,
+)
 from wbjax.rt.messages import Detection, GnssFix, VehicleFeedback
 
 STDS = {"lidar": 0.1, "camera": 0.2, "v2x": 1.0}
+
+
+def textbook_step(
+    state, u, dt: float, params: BicycleParams = DEFAULT_PARAMS, substeps: int = SUBSTEPS
+) -> VehicleState:
+    """The world's plant and the tests' independent reference for ``rt.dynamics.rk4_step``:
+    textbook RK4 on the vector field ``bicycle_derivative`` (``k1..k4``), the input clipped to the
+    box, integration stopped at ``t_s = -v / a`` (no reversing). The library's integrator does the
+    same maths in another floating-point order (equal to 1e-12 m, ``test_rt_mpc``); the world
+    keeps this one so that the controller's golden commands (made on this plant) stay exact."""
+    u = clip_input(u, params)
+    t_s = -state[3] / u[0] if u[0] < 0 else np.inf
+    tau = max(t_s, 0.0) if t_s < dt else dt
+    h, x = tau / substeps, np.asarray(state, dtype=float)
+    for _ in range(substeps):
+        k1 = bicycle_derivative(x, u, params)
+        k2 = bicycle_derivative(x + h / 2 * k1, u, params)
+        k3 = bicycle_derivative(x + h / 2 * k2, u, params)
+        k4 = bicycle_derivative(x + h * k3, u, params)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    if t_s < dt:
+        x[3] = 0.0
+    return VehicleState(*(float(c) for c in x))
 
 
 class World:
@@ -38,7 +70,7 @@ class World:
         return VehicleFeedback(self.t, self.av.v, steer, self.av.psi)
 
     def advance(self, u, dt: float = 0.05) -> None:
-        self.av = bicycle_step(self.av, u, dt)
+        self.av = textbook_step(self.av, u, dt)
         self.t += dt
 
     def distance(self) -> float:

@@ -153,20 +153,64 @@ def test_the_command_line_imports_nothing_heavy():
     assert proc.stdout.strip() == "", f"importing wbjax.cli loads {proc.stdout.strip()}"
 
 
+def _is_config_update(node: ast.AST) -> bool:
+    return (
+        isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Attribute)
+        and node.func.attr == "update"
+        and isinstance(node.func.value, ast.Attribute)
+        and node.func.value.attr == "config"
+    )
+
+
+def _restoring_scopes(tree: ast.AST) -> set[int]:
+    """Line numbers of the ``jax.config.update`` calls inside a ``@contextlib.contextmanager``
+    function whose ``try`` sets the settings and whose ``finally`` sets them back (a scope, as
+    ``wbjax.compile_cache.persistent_cache``; its restoring is tested in test_compile_cache)."""
+    allowed = set()
+    for fn in ast.walk(tree):
+        if not isinstance(fn, ast.FunctionDef) or not any(
+            ast.unparse(d).endswith("contextmanager") for d in fn.decorator_list
+        ):
+            continue
+        for t in ast.walk(fn):
+            if isinstance(t, ast.Try) and any(
+                _is_config_update(n) for f in t.finalbody for n in ast.walk(f)
+            ):
+                allowed |= {n.lineno for n in ast.walk(fn) if _is_config_update(n)}
+    return allowed
+
+
 def test_no_library_function_changes_global_jax_configuration():
-    """64-bit work runs in ``wbjax.precision.x64_scope``; nothing calls ``jax.config.update``."""
+    """64-bit work runs in ``wbjax.precision.x64_scope``; nothing calls ``jax.config.update``
+    outside a scope that restores what it set (a context manager with the restore in its
+    ``finally``: the compilation cache's)."""
     offenders = []
     for path in PKG.rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if (
-                isinstance(node, ast.Call)
-                and isinstance(node.func, ast.Attribute)
-                and node.func.attr == "update"
-                and isinstance(node.func.value, ast.Attribute)
-                and node.func.value.attr == "config"
-            ):
+        tree = ast.parse(path.read_text(), str(path))
+        allowed = _restoring_scopes(tree)
+        for node in ast.walk(tree):
+            if _is_config_update(node) and node.lineno not in allowed:
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not offenders, f"global JAX configuration changed at {offenders}"
+
+
+def test_the_restoring_scope_rule_still_catches_a_bare_update():
+    """The exemption above is narrow: a bare update, or one in a context manager that does not
+    restore in ``finally``, is still an offender."""
+    bare = "import jax\ndef f():\n    jax.config.update('jax_enable_x64', True)\n"
+    no_finally = (
+        "import contextlib, jax\n@contextlib.contextmanager\ndef f():\n"
+        "    jax.config.update('jax_enable_x64', True)\n    yield\n"
+    )
+    scoped = (
+        "import contextlib, jax\n@contextlib.contextmanager\ndef f():\n    try:\n"
+        "        jax.config.update('a', 1)\n        yield\n    finally:\n"
+        "        jax.config.update('a', 0)\n"
+    )
+    assert _restoring_scopes(ast.parse(bare)) == set()
+    assert _restoring_scopes(ast.parse(no_finally)) == set()
+    assert _restoring_scopes(ast.parse(scoped)) == {5, 8}
 
 
 def test_library_modules_import_jax_at_the_top():
