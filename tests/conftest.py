@@ -4,9 +4,11 @@ persistent JAX compilation cache shared by the suite's processes.
 The cache (JAX's own: keyed by the computation's HLO, the compile options and the JAX/jaxlib
 versions, so a hit is the executable a fresh compile would make) lets the pytest-xdist workers and
 the CLI subprocesses the tests start reuse each other's compilations of the same closed loop.
-It lives in ``$TMPDIR/wbjax-test-jax-cache-<uid>`` unless ``WBJAX_TEST_CACHE_DIR`` names another
-directory; ``WBJAX_TEST_CACHE_DIR=off`` runs the suite without it. Tests of the CLI's own cache
-flags pass their own directory.
+Its root is ``$TMPDIR/wbjax-test-jax-cache-<uid>`` unless ``WBJAX_TEST_CACHE_DIR`` names another
+directory (``WBJAX_TEST_CACHE_DIR=off`` runs the suite without it); the CLI is given the root
+(``WBJAX_CACHE_DIR``) and uses ``ROOT/KEY`` (``wbjax.compile_cache.keyed_dir``), and so do the
+test processes and any other subprocess (``JAX_COMPILATION_CACHE_DIR``), so all of them read and
+write one directory. Tests of the CLI's own cache flags pass their own directory.
 """
 
 import os
@@ -32,11 +34,19 @@ def _test_cache_dir() -> str | None:
 _CACHE = _test_cache_dir()
 if _CACHE is not None:
     # read by JAX at import, here and in every subprocess a test starts (they inherit os.environ)
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
     os.environ.setdefault("WBJAX_CACHE_DIR", _CACHE)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax  # noqa: E402
+
+from wbjax.compile_cache import keyed_dir  # noqa: E402
+
+if _CACHE is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    # the directory the CLI uses under the root, for this process and its other subprocesses
+    _KEYED = keyed_dir(_CACHE)
+    _KEYED.mkdir(parents=True, exist_ok=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_KEYED)
+    jax.config.update("jax_compilation_cache_dir", str(_KEYED))
 
 jax.config.update("jax_enable_x64", True)
