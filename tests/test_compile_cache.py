@@ -195,7 +195,6 @@ def test_precedence_flag_then_variable_then_default(tmp_path):
     assert cache_cli.choose(_args(), env) == (tmp_path / "env", cache_cli.ENV_VAR)
     assert cache_cli.choose(_args(), {cache_cli.ENV_VAR: ""}) == (None, "default")
     assert cache_cli.choose(_args("--no-cache"), env) == (None, "--no-cache")
-    assert cache_cli.ENV_VAR == compile_cache.ENV_VAR
     # commands that never compile have no cache flags
     assert not hasattr(cli.build_parser().parse_args(["presets"]), "cache_dir")
 

@@ -6,7 +6,7 @@ loads the closed loop's executable from disk instead of compiling it again. Impo
 module changes no JAX setting; only :func:`persistent_cache` does, and only inside its block.
 
 **Where.** ``ROOT/KEY/``: ``ROOT`` is ``--cache-dir``, else ``$WBJAX_CACHE_DIR``, else the
-user's cache directory by platform convention (:func:`user_cache_root`); ``KEY``
+user's cache directory by platform convention (:func:`wbjax.cache_root.user_cache_root`); ``KEY``
 (:func:`cache_key`) names the wbjax version, the jax and jaxlib versions and a hash of wbjax's
 own source files. JAX's own key (the entry's file name) already covers the lowered program, the
 compile options, the XLA flags and the backend; the explicit ``KEY`` makes an upgrade of wbjax or
@@ -20,8 +20,7 @@ import contextlib
 import hashlib
 import os
 import re
-import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from pathlib import Path
 
 import jax
@@ -29,6 +28,7 @@ import jaxlib
 from jax.experimental.compilation_cache import compilation_cache as _jax_cache
 
 import wbjax
+from wbjax.cache_root import APP_NAME, ENV_VAR, user_cache_root
 
 __all__ = [
     "ENV_VAR",
@@ -42,11 +42,6 @@ __all__ = [
     "entries",
 ]
 
-ENV_VAR = "WBJAX_CACHE_DIR"
-"""The environment variable that moves the cache's root (``--cache-dir`` wins over it)."""
-
-APP_NAME = "wbjax"
-
 SETTINGS = {
     "jax_enable_compilation_cache": True,
     "jax_persistent_cache_min_compile_time_secs": 0.0,
@@ -55,30 +50,6 @@ SETTINGS = {
 """JAX settings inside :func:`persistent_cache` besides the directory: every executable is
 written, however quick its compilation (the closed loop's small helpers too, so a second run
 compiles nothing) and however small."""
-
-
-def user_cache_root(
-    platform: str = sys.platform,
-    environ: Mapping[str, str] = os.environ,
-    home: Path | None = None,
-) -> Path:
-    """The platform's per-user cache directory for wbjax (no environment override here).
-
-    Linux and other POSIX: ``$XDG_CACHE_HOME/wbjax`` (an absolute ``XDG_CACHE_HOME`` only, as the
-    XDG spec says), else ``~/.cache/wbjax``; macOS: ``~/Library/Caches/wbjax``; Windows:
-    ``%LOCALAPPDATA%\\wbjax\\Cache``, else ``~\\AppData\\Local\\wbjax\\Cache``.
-    """
-    home = Path.home() if home is None else Path(home)
-    if platform == "darwin":
-        return home / "Library" / "Caches" / APP_NAME
-    if platform in ("win32", "cygwin"):
-        local = environ.get("LOCALAPPDATA", "")
-        base = Path(local) if local else home / "AppData" / "Local"
-        return base / APP_NAME / "Cache"
-    xdg = environ.get("XDG_CACHE_HOME", "")
-    if xdg and os.path.isabs(xdg):
-        return Path(xdg) / APP_NAME
-    return home / ".cache" / APP_NAME
 
 
 def source_hash(package_dir: Path | None = None) -> str:

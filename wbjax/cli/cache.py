@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 from wbjax import config_types as ct
+from wbjax.cache_root import ENV_VAR, user_cache_root
 from wbjax.cli import flags
 
 __all__ = ["ENV_VAR", "add_arguments", "Choice", "choose", "CacheError", "enter"]
 
-ENV_VAR = "WBJAX_CACHE_DIR"  # wbjax.compile_cache.ENV_VAR (the CLI imports no JAX to parse)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,7 +92,7 @@ def enter(choice: Choice, stack, command: str) -> None:
     if choice.source == "--no-cache":
         stack.enter_context(compile_cache.persistent_cache(None))
         return
-    root = compile_cache.user_cache_root() if choice.root is None else choice.root
+    root = user_cache_root() if choice.root is None else choice.root
     directory = compile_cache.keyed_dir(root)
     try:
         stack.enter_context(compile_cache.persistent_cache(directory))
