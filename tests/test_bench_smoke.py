@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "qp.py"
 
 
@@ -48,3 +50,26 @@ def test_qp_bench_quick_writes_all_keys(tmp_path: Path) -> None:
         assert r["max_du_feasible"] < 1e-2  # float32 answers near the exact reference
     shares = next(r["shares"] for r in rows if r["mix"] == "infeasible20")
     assert abs(shares["infeasible"] - 0.2) < 1e-9
+
+
+def test_rollout_k_bench_family_is_k_live_crossings():
+    """bench/rollout_k.py's scenes (checked without compiling anything): the K-instance holds
+    the family's first K pedestrians, always visible, each on the lane (y = 0) when the nominal
+    ego (8 m/s from x = 0) is at its crossing line, so every constraint matters."""
+    sys.path.insert(0, str(BENCH.parent))
+    import rollout_k
+
+    from wbjax import scenario_file
+
+    specs = {k: scenario_file.parse(rollout_k.family_document(k), f"K={k}") for k in rollout_k.KS}
+    for k, spec in specs.items():
+        assert spec.n_obstacles == k
+        assert spec.visibility().all()
+        xy, _ = spec.tracks()  # (T + 1, K, 2) on the control grid
+        np.testing.assert_array_equal(xy[:, :k], specs[8].tracks()[0][:, :k])
+        t = spec.times()
+        for j in range(k):
+            x_cross = xy[0, j, 0]
+            i = int(np.argmin(np.abs(xy[:, j, 1])))  # when it is on the lane centre
+            assert abs(xy[i, j, 1]) < 0.05
+            assert abs(8.0 * t[i] - x_cross) < 1.0  # the nominal ego is there then
