@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from wbjax import outputs, sensors
+from wbjax import outputs, scenario_build, sensors
 from wbjax import rollout as R
 from wbjax.precision import x64_scope
 from wbjax.rt.can import load_mapping
@@ -69,12 +69,16 @@ from wbjax.rt.loop import VehicleLoop, load_vehicle_config
 from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec, SensorWorld, max_index, periods
 from wbjax.rt.sil_bus import HELLO_ID, TICK_NEW_RUN, TICK_QUIT, SimPeer, tick_frame
+from wbjax.scenario_file import ScenarioFileError, ScenarioSpec
 from wbjax.scenarios import CLEARANCE_SUCCESS, paper_scenario
 
 __all__ = [
     "JaxReference",
     "World",
     "jax_reference",
+    "jax_reference_file",
+    "check_scenario_file",
+    "load_scenario_files",
     "check_out",
     "run_and_report",
     "run_sil",
@@ -115,6 +119,12 @@ class ScenarioArrays(NamedTuple):
     dt: float
     n_steps: int
     substeps: int
+    y_ref: float = 0.0
+    obstacles: np.ndarray | None = None  # K obstacles (a scenario file): (T + 1, K, 2)
+    visible: np.ndarray | None = None  # (T + 1, K) bool
+    contact: np.ndarray | None = None  # (K,) contact distances R_v + R_o,k
+    ids: tuple[int, ...] = (0,)  # the obstacles' object ids (the key of each one's draws)
+    name: str | None = None  # the scenario file's name
 
 
 class JaxReference(NamedTuple):
@@ -227,6 +237,124 @@ def _jax_reference(
     )
 
 
+def check_scenario_file(spec: ScenarioSpec) -> None:
+    """Whether the vehicle path can drive ``spec``: its MPC tracks a straight east-bound lane
+    (``rt.mpc.straight_lane``: ``y = y_ref``, heading 0) and its filter has one barrier margin
+    for every object (``ControllerConfig.barrier``).
+
+    Raises:
+        ScenarioFileError: naming the file and the key (``[road] centerline``, ``[[obstacle]]
+            radius``).
+    """
+    where = spec.path or spec.name
+    c = np.asarray(spec.centerline, float)
+    if not (np.all(c[:, 1] == c[0, 1]) and np.all(np.diff(c[:, 0]) > 0)):
+        raise ScenarioFileError(
+            f"{where}: [road] centerline: the vehicle path's MPC tracks a straight east-bound "
+            "lane (y constant, x increasing); wbjax sil runs only such roads"
+        )
+    clear = spec.clearances()
+    if not np.all(clear == clear[0]):
+        raise ScenarioFileError(
+            f"{where}: [[obstacle]] radius: the vehicle controller has one barrier margin for "
+            f"every object; the obstacles' margins differ ({clear.tolist()} m)"
+        )
+
+
+def jax_reference_file(
+    spec: ScenarioSpec,
+    runs: int,
+    seed: int = 0,
+    method: str = "WB-CVaR-CBF",
+    eps: float = 0.05,
+    steer_rate: float | None = None,
+    sensing=None,
+) -> JaxReference:
+    """:func:`jax_reference` of a scenario file (``wbjax.scenario_file``): the K-obstacle
+    rollout (``scenario_build.to_scenario(spec, multi=True)``, float64, recorded, the file's run
+    length and dt; the sensor processes of ``sensing`` on top of the file's sensing) and, per
+    run, each obstacle's draws: obstacle ``i`` (id ``i``) reads with the draws of
+    ``rollout.obstacle_key(key, i)`` and the run's GPS (``noise_obs`` (R, T, K, J, 2),
+    ``draws[r]`` a tuple of K ``SensorDraws``). The file must pass
+    :func:`check_scenario_file`."""
+
+    check_scenario_file(spec)
+    with x64_scope(True):
+        return _jax_reference_file(spec, runs, seed, method, eps, steer_rate, sensing)
+
+
+def _jax_reference_file(spec, runs, seed, method, eps, steer_rate, sensing) -> JaxReference:
+    from wbjax.reference.closed_loop import sensor_draws
+
+    sensing = DEFAULT_SENSING if sensing is None else sensing
+    sc, timing = scenario_build.to_scenario(spec, dtype=jnp.float64, multi=True)
+    if not sensing.is_default:
+        sc = sc._replace(suite=sensors.with_sensing(sc.suite, sensing))
+    cfg = R.RolloutConfig(timing=timing, record=True, steer_rate=steer_rate)
+    sensing.check_run(timing.n_steps, timing.dt)
+    m = R.method(method, eps=eps, dtype=jnp.float64)
+    keys = R.run_keys(seed, runs)
+    metrics, traj = R.batch_simulator(cfg)(sc, m, keys, R.DEFAULT_CONTROLLER_PARAMS)
+    ids = [int(i) for i in np.asarray(sc.ids)]
+    steps = jnp.arange(timing.n_steps)
+
+    def run_noise(key):
+        return jax.vmap(lambda k: R.step_noise(key, k, cfg.samples, jnp.float64))(steps)
+
+    noise = jax.vmap(run_noise)(keys)
+    obs_keys = [jax.vmap(lambda key, i=i: R.obstacle_key(key, i))(keys) for i in ids]
+    own = [jax.vmap(run_noise)(k) for k in obs_keys]  # (K,) of (R, T, ...)
+    f = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    n_draws = max_index(sensing.rates, sensing.latencies, timing.n_steps, timing.dt) + 1
+    draws = []
+    for r, key in enumerate(keys):
+        run_gps = sensor_draws(key, n_draws).gps
+        draws.append(tuple(sensor_draws(k[r], n_draws)._replace(gps=run_gps) for k in obs_keys))
+    clear = spec.clearances()
+    arrays = ScenarioArrays(
+        k=0,
+        sensing=sensing,
+        start=f(jnp.stack(sc.start)),
+        obstacle=f(sc.obstacle[:, 0]),
+        gps_bias=f(sc.suite.gps.bias),
+        gps_std=f(sc.suite.gps.std),
+        obs_bias=f(sc.suite.obstacle.bias),
+        obs_std=f(sc.suite.obstacle.std),
+        dropout=f(sc.suite.dropout),
+        detect_range=float(sc.detect_range),
+        v_ref=float(spec.speed),
+        barrier=(float(clear[0]), *(float(g) for g in spec.gains)),
+        dt=timing.dt,
+        n_steps=timing.n_steps,
+        substeps=cfg.mpc.substeps,
+        y_ref=float(spec.centerline[0][1]),
+        obstacles=f(sc.obstacle),
+        visible=np.asarray(sc.visible, bool),
+        contact=f(sc.contact),
+        ids=tuple(ids),
+        name=spec.name,
+    )
+    run = metrics.run
+    return JaxReference(
+        scenario=arrays,
+        method=method,
+        eps=eps,
+        seed=seed,
+        runs=np.arange(runs),
+        success=np.asarray(run.success, bool),
+        min_distance=f(run.min_distance),
+        t_min_distance=f(run.t_min_distance),
+        traj={k: np.asarray(v) for k, v in traj._asdict().items()},
+        noise_gps=f(noise.sensors.gps),
+        noise_obstacle=f(noise.sensors.obstacle),
+        noise_dropout_u=f(noise.sensors.dropout_u),
+        noise_av=f(noise.av),
+        noise_obs=np.stack([f(o.obstacle) for o in own], axis=2),
+        draws=tuple(draws),
+        steer_rate=steer_rate,
+    )
+
+
 # ----------------------------------------------------------------------------- the simulator
 
 
@@ -239,22 +367,34 @@ class World:
     def __init__(self, ref: JaxReference, r: int) -> None:
         self.ref, self.r = ref, r
         self.sc = sc = ref.scenario
-        self.sensors = SensorWorld(
-            gps_tau=sc.sensing.gps_tau,
-            rates=sc.sensing.rates,
-            latencies=sc.sensing.latencies,
-            relative=sc.sensing.relative(),
-            gps_bias=sc.gps_bias,
-            gps_std=sc.gps_std,
-            obs_bias=sc.obs_bias,
-            obs_std=sc.obs_std,
-            dropout=sc.dropout,
-            detect_range=sc.detect_range,
-            track=sc.obstacle,
-            dt=sc.dt,
-            draws=ref.draws[r],
-        )
-        self.last = None  # the latest rt.sensors.WorldReadings
+
+        def world(track, draws, visible=None):
+            return SensorWorld(
+                gps_tau=sc.sensing.gps_tau,
+                rates=sc.sensing.rates,
+                latencies=sc.sensing.latencies,
+                relative=sc.sensing.relative(),
+                gps_bias=sc.gps_bias,
+                gps_std=sc.gps_std,
+                obs_bias=sc.obs_bias,
+                obs_std=sc.obs_std,
+                dropout=sc.dropout,
+                detect_range=sc.detect_range,
+                track=track,
+                dt=sc.dt,
+                draws=draws,
+                visible=visible,
+            )
+
+        if sc.obstacles is None:  # the paper's one obstacle (object 0)
+            self.worlds = (world(sc.obstacle, ref.draws[r]),)
+        else:  # one sensor world per obstacle, on its own draws (the run's GPS)
+            self.worlds = tuple(
+                world(sc.obstacles[:, i], ref.draws[r][i], sc.visible[:, i])
+                for i in range(sc.obstacles.shape[1])
+            )
+        self.sensors = self.worlds[0]
+        self.last = None  # the latest rt.sensors.WorldReadings (of obstacle 0)
 
     def inputs(self, k: int, state, steering: float):
         """The ``StepInputs`` of step k (time ``k dt``) at the true AV ``state``: the GNSS fix,
@@ -264,23 +404,27 @@ class World:
         sc = self.sc
         t = k * sc.dt
         pos = np.array([state[0], state[1]])
-        w = self.last = self.sensors.step(k, pos)
+        readings = [ws.step(k, pos) for ws in self.worlds]
+        w = self.last = readings[0]  # every world has the run's GPS: the same reading
         dets = tuple(
             Detection(
                 name,
-                float(w.stamp[i]),
-                tuple(w.obstacle[i]),
+                float(wo.stamp[i]),
+                tuple(wo.obstacle[i]),
                 ((sc.obs_std[i, 0] ** 2, 0.0), (0.0, sc.obs_std[i, 1] ** 2)),
+                object_id,
             )
+            for wo, object_id in zip(readings, sc.ids, strict=True)
             for i, name in enumerate(SENSORS)
-            if w.new[i]
+            if wo.new[i]
         )
         fix = GnssFix(t, tuple(w.gps), float(sc.gps_std[0]))
         fb = VehicleFeedback(t, float(state[3]), float(steering), float(state[2]))
         return StepInputs(t, dets, fix, fb)
 
     def normals(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The JAX run's standard normals of step k's CVaR samples (``Controller(normals=)``)."""
+        """The JAX run's standard normals of step k's CVaR samples (``Controller(normals=)``;
+        with K obstacles ``z_obs`` (K, J, 2), object i's at index i)."""
         return self.ref.noise_av[self.r, k], self.ref.noise_obs[self.r, k]
 
 
@@ -302,12 +446,14 @@ def controller_config(ref: JaxReference, seed: int = 0, *, receipt_stamps: bool 
         extra["max_age"] = max(ControllerConfig().max_age, fresh)
         if receipt_stamps:
             extra["sensor_latency"] = tuple(float(x) for x in lat)
+    if len(sc.ids) > ControllerConfig().max_tracks:
+        extra["max_tracks"] = len(sc.ids)
     return ControllerConfig(
         method=ref.method,
         eps=ref.eps,
         sigma_gps=float(sc.gps_std[0]),
         v_ref=sc.v_ref,
-        y_ref=0.0,
+        y_ref=sc.y_ref,
         barrier=BarrierParams(*sc.barrier),
         seed=seed,
         steer_rate=ref.steer_rate,
@@ -492,12 +638,20 @@ def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow
     world = World(ref, r)
     link.start_run(r, world.normals if jax_samples else None)
     state = VehicleState(*sc.start)
-    steer_fb, md, t_min = 0.0, math.inf, 0.0
+    tracks = sc.obstacle[:, None] if sc.obstacles is None else sc.obstacles  # (T + 1, K, 2)
+    n_obs = tracks.shape[1]
+    md_k, t_k = [math.inf] * n_obs, [0.0] * n_obs  # per obstacle: the first smallest distance
+    steer_fb = 0.0
     du, infeasible, stops = 0.0, 0, 0
+
+    def closest(k: int) -> None:
+        for i in range(n_obs):
+            d = math.hypot(state.x - tracks[k, i, 0], state.y - tracks[k, i, 1])
+            if d < md_k[i]:
+                md_k[i], t_k[i] = d, k * sc.dt
+
     for k in range(sc.n_steps):
-        d = math.hypot(state.x - sc.obstacle[k, 0], state.y - sc.obstacle[k, 1])
-        if d < md:
-            md, t_min = d, k * sc.dt
+        closest(k)
         inputs = world.inputs(k, state, steer_fb)
         frames = peer.report_frames(inputs.detections, inputs.gnss, inputs.feedback)
         accel, steer, fields = peer.decode_commands(link.exchange(k, frames, peer.command_ids))
@@ -509,11 +663,13 @@ def _one_run(ref: JaxReference, r: int, link, peer, jax_samples: bool) -> SilRow
             steer = min(max(steer, steer_fb - reach), steer_fb + reach)
         state = bicycle_step(state, (accel, steer), sc.dt, DEFAULT_PARAMS, sc.substeps)
         steer_fb = min(max(steer, DEFAULT_PARAMS.delta_min), DEFAULT_PARAMS.delta_max)
-    T = sc.n_steps
-    d = math.hypot(state.x - sc.obstacle[T, 0], state.y - sc.obstacle[T, 1])
-    if d < md:
-        md, t_min = d, T * sc.dt
-    success = md > CLEARANCE_SUCCESS
+    closest(sc.n_steps)  # the final state counts too
+    nearest = int(np.argmin(md_k))  # the first of ties, as the rollout's argmin
+    md, t_min = md_k[nearest], t_k[nearest]
+    if sc.contact is None:
+        success = md > CLEARANCE_SUCCESS
+    else:  # K obstacles: no contact with any (distance > R_v + R_o,k)
+        success = all(d > c for d, c in zip(md_k, sc.contact, strict=True))
     jax_success = bool(ref.success[r])
     return SilRow(
         run=int(ref.runs[r]),
@@ -652,9 +808,37 @@ def check_out(out: str | Path, config: dict, *, force: bool = False) -> None:
                   resumable=False)  # fmt: skip
 
 
+def load_scenario_files(paths, sensing: SensingSpec = DEFAULT_SENSING) -> list[ScenarioSpec]:
+    """The scenario files of ``wbjax sil --scenario-file`` loaded and checked at the edge:
+    valid files (``wbjax.scenario_file.load``), drivable by the vehicle path
+    (:func:`check_scenario_file`), unique names (each names its output folder), and a run
+    length the sensor processes of ``sensing`` allow.
+
+    Raises:
+        ScenarioFileError: naming the file and the key.
+    """
+    from wbjax import scenario_file
+
+    specs, names = [], set()
+    for path in paths:
+        spec = scenario_file.load(path)
+        if spec.name in names:
+            raise ScenarioFileError(
+                f"{path}: name: {spec.name!r} is already a scenario of this run"
+            )
+        names.add(spec.name)
+        check_scenario_file(spec)
+        try:
+            sensing.check_run(spec.steps, spec.dt)
+        except ValueError as e:
+            raise ScenarioFileError(f"{path}: steps: {e}") from None
+        specs.append(spec)
+    return specs
+
+
 def run_and_report(
     *,
-    scenario: int,
+    scenario: int | None,
     runs: int,
     seed: int = 0,
     method: str = "WB-CVaR-CBF",
@@ -671,6 +855,7 @@ def run_and_report(
     progress: bool = True,
     force: bool = False,
     sensing: SensingSpec = DEFAULT_SENSING,
+    scenario_files: tuple[str, ...] = (),
 ) -> int:
     """``wbjax sil``: ``out/sil_summary.json`` first (the configuration, ``complete: false``),
     the JAX reference, :func:`run_sil`, then ``out/sil_summary.json`` with the figures
@@ -678,39 +863,30 @@ def run_and_report(
     when a run could not complete). ``out`` must be empty or missing unless ``force``. With
     ``mcap`` (a directory; needs ``wbjax[ros2]``) each run's cycles also go there as MCAP.
 
+    With ``scenario_files`` (``scenario`` None) each file's scenario runs in turn
+    (:func:`jax_reference_file`) into ``out/NAME/`` (``sil.csv``, ``sil_vehicle.toml``, the
+    logs; MCAP into ``mcap/NAME/``), one agreement line each, prefixed by the name, and
+    ``out/sil_summary.json`` holds one summary per file under ``scenarios``.
+
     Raises:
         ConfigError: ``out`` holds files and not ``force``.
+        ScenarioFileError: a file does not load or cannot be driven (:func:`load_scenario_files`).
     """
+    if (scenario is None) == (not scenario_files):
+        raise ValueError("give one of scenario and scenario_files")
+    specs = load_scenario_files(scenario_files, sensing) if scenario_files else []
     config = dict(scenario=scenario, runs=runs, seed=seed, method=method, eps=eps,
                   transport=transport, interface=interface, channel=channel, port=port,
                   logs=logs, jax_samples=jax_samples, steer_rate=steer_rate,
                   mcap=None if mcap is None else str(mcap),
                   sensing=sensing.to_json())  # fmt: skip
+    if scenario_files:
+        config["scenario_files"] = [str(p) for p in scenario_files]
     check_out(out, config, force=force)
     outputs.start(out, "sil_summary.json", {"config": config, "complete": False}, force=force)
-    t0 = time.perf_counter()
-    print(f"JAX reference: scenario {scenario}, {runs} runs, {method}, {sensing.describe()} ...")
-    ref = jax_reference(scenario, runs, seed, method, eps, steer_rate, sensing)
-    t_jax = time.perf_counter() - t0
-    try:
-        rows = run_sil(
-            ref,
-            out,
-            transport=transport,
-            interface=interface,
-            channel=channel,
-            port=port,
-            logs=logs,
-            jax_samples=jax_samples,
-            progress=progress,
-            mcap_dir=mcap,
-        )
-    except (RuntimeError, ValueError, OSError) as e:
-        print(f"wbjax sil: {e}", file=sys.stderr)
-        return 1
-    s = summary(
-        rows,
-        scenario=scenario,
+    kw = dict(transport=transport, interface=interface, channel=channel, port=port, logs=logs,
+              jax_samples=jax_samples, progress=progress)  # fmt: skip
+    common = dict(
         method=method,
         seed=seed,
         transport=transport,
@@ -718,15 +894,71 @@ def run_and_report(
         jax_samples=bool(jax_samples),
         steer_rate=steer_rate,
         sensing=sensing.to_json(),
+    )
+    if specs:
+        return _run_files(specs, runs, seed, method, eps, steer_rate, sensing, Path(out),
+                          None if mcap is None else Path(mcap), config, common, kw)  # fmt: skip
+    t0 = time.perf_counter()
+    print(f"JAX reference: scenario {scenario}, {runs} runs, {method}, {sensing.describe()} ...")
+    ref = jax_reference(scenario, runs, seed, method, eps, steer_rate, sensing)
+    t_jax = time.perf_counter() - t0
+    try:
+        rows = run_sil(ref, out, mcap_dir=mcap, **kw)
+    except (RuntimeError, ValueError, OSError) as e:
+        print(f"wbjax sil: {e}", file=sys.stderr)
+        return 1
+    s = summary(
+        rows,
+        scenario=scenario,
+        **common,
         jax_seconds=t_jax,
         sil_seconds=time.perf_counter() - t0 - t_jax,
     )
     outputs.atomic_write_json(Path(out, "sil_summary.json"), {**s, "config": config,
                                                               "complete": True})  # fmt: skip
-    print(
+    print(_agreement_line(s, Path(out, "sil.csv")))
+    return 0
+
+
+def _agreement_line(s: dict, csv_path: Path) -> str:
+    return (
         f"verdict agreement SIL vs JAX: {s['agree']}/{s['runs']} ({100 * s['agreement']:.1f}%); "
         f"success SIL {100 * s['success_rate']:.1f}%, JAX {100 * s['jax_success_rate']:.1f}%; "
         f"|min distance SIL - JAX| mean {s['min_distance_abs_diff_mean_m']:.3f} m, max "
-        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {Path(out, 'sil.csv')}"
+        f"{s['min_distance_abs_diff_max_m']:.3f} m; wrote {csv_path}"
     )
+
+
+def _run_files(specs, runs, seed, method, eps, steer_rate, sensing, out: Path, mcap, config,
+               common, kw) -> int:  # fmt: skip
+    """The scenario files of :func:`run_and_report`, one after the other."""
+    done = []
+    for spec in specs:
+        t0 = time.perf_counter()
+        print(
+            f"JAX reference: {spec.name} ({spec.path}, K = {spec.n_obstacles}), {runs} runs, "
+            f"{method}, {sensing.describe()} ..."
+        )
+        ref = jax_reference_file(spec, runs, seed, method, eps, steer_rate, sensing)
+        t_jax = time.perf_counter() - t0
+        try:
+            mcap_dir = None if mcap is None else mcap / spec.name
+            rows = run_sil(ref, out / spec.name, mcap_dir=mcap_dir, **kw)
+        except (RuntimeError, ValueError, OSError) as e:
+            print(f"wbjax sil: {spec.name}: {e}", file=sys.stderr)
+            return 1
+        s = summary(
+            rows,
+            scenario=spec.name,
+            scenario_file=str(spec.path),
+            obstacles=spec.n_obstacles,
+            **common,
+            jax_seconds=t_jax,
+            sil_seconds=time.perf_counter() - t0 - t_jax,
+        )
+        done.append(s)
+        complete = len(done) == len(specs)
+        outputs.atomic_write_json(out / "sil_summary.json", {"scenarios": done, "config": config,
+                                                             "complete": complete})  # fmt: skip
+        print(f"{spec.name}: " + _agreement_line(s, out / spec.name / "sil.csv"))
     return 0

@@ -13,7 +13,8 @@ NAME = "sil"
 COMPILES = True  # JAX: the compilation-cache flags (wbjax.cli.cache)
 HELP = "software-in-the-loop: the vehicle loop on a CAN bus vs the JAX rollout, same noise"
 DESCRIPTION = (
-    "Play the paper's scenario K as a simulator (true motion, sensor readings from the JAX "
+    "Play the paper's scenario K (or a scenario file's, K obstacles) as a simulator "
+    "(true motion, sensor readings from the JAX "
     "rollout's own noise draws) against the real-time vehicle loop, which gets the readings as "
     "CAN frames and sends actuator frames back, in a separate process over udp_multicast on "
     "loopback (default) or in-process over the virtual interface; simulated time, so runs are "
@@ -28,10 +29,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenario",
         type=int,
-        required=True,
+        default=None,
         choices=(1, 2, 3),
         metavar="K",
-        help="the paper scenario, 1, 2 or 3 (required: no default)",
+        help="the paper scenario, 1, 2 or 3 (this or --scenario-file is required: no default)",
+    )
+    parser.add_argument(
+        "--scenario-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="instead of --scenario, the scenario of this TOML file (docs/scenarios.md): K "
+        "obstacles, one track per object id on the vehicle, against the JAX K-obstacle "
+        "rollout; a straight east-bound road and one barrier margin for every obstacle (the "
+        "vehicle controller's); written to DIR/NAME/; repeatable; default: none",
     )
     parser.add_argument(
         "--runs", type=flags.positive_int, default=100, metavar="N", help="runs; default: 100"
@@ -125,6 +136,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    if (args.scenario is None) == (not args.scenario_file):
+        print(
+            "wbjax sil: error: give --scenario K or --scenario-file FILE (not both)",
+            file=sys.stderr,
+        )
+        return 2
     if args.jax_samples and args.transport != "inprocess":
         print("wbjax sil: --jax-samples needs --transport inprocess", file=sys.stderr)
         return 2
@@ -143,7 +160,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from wbjax import sil
     from wbjax.config_types import ConfigError
+    from wbjax.scenario_file import ScenarioFileError
 
+    try:
+        sil.load_scenario_files(args.scenario_file, sensing)
+    except ScenarioFileError as e:
+        print(f"wbjax sil: error: --scenario-file: {e}", file=sys.stderr)
+        return 2
     try:
         return sil.run_and_report(
             scenario=args.scenario,
@@ -163,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             force=args.force,
             sensing=sensing,
+            scenario_files=tuple(args.scenario_file),
         )
     except ConfigError as e:
         print(f"wbjax sil: error: --out: {e}", file=sys.stderr)

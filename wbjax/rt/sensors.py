@@ -340,6 +340,10 @@ class SensorWorld:
         draws: the run's :class:`SensorDraws` for indices ``0 .. N - 1`` (N at least the largest
             reading index of the run: :func:`max_index` + 1), or a callable ``n -> (z_gps (2,),
             z_obs (3, 2), u (3,))``.
+        visible: optional (T + 1,) bool, the obstacle's visibility windows on the control grid
+            (a scenario file's ``visible``): a reading made at a step where it is not visible is
+            never delivered, as the K-obstacle rollout has it (its distance counts as NaN, never
+            within ``detect_range``); None (the default): always visible.
     """
 
     def __init__(
@@ -358,6 +362,7 @@ class SensorWorld:
         track: np.ndarray,
         dt: float,
         draws: SensorDraws | Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]],
+        visible=None,
     ) -> None:
         self.rates = np.asarray(rates, float)
         self.latencies = np.asarray(latencies, float)
@@ -368,6 +373,7 @@ class SensorWorld:
         self.track = np.asarray(track, float)
         self.dt = float(dt)
         self.draws = draws
+        self.visible = None if visible is None else np.asarray(visible, bool)
         self.phi, self.root = gauss_markov_coefficients(float(gps_tau), self.dt)
         self.relative = np.asarray(relative, bool)
         self.cov = self.obs_std[:, :, None] ** 2 * np.eye(2)
@@ -395,7 +401,10 @@ class SensorWorld:
         e = phi * self.gps_error + self.gps_std * root * z_gps
         gps = pos + self.gps_bias + phi * self.gps_error + self.gps_std * root * z_gps
         self.gps_error = e
-        self.history.append((e, float(np.linalg.norm(pos - self.track[k]))))
+        distance = float(np.linalg.norm(pos - self.track[k]))
+        if self.visible is not None and not self.visible[k]:
+            distance = math.nan  # never within detect_range (the K-obstacle rollout's NaN)
+        self.history.append((e, distance))
 
         n, t_n, arrived = reading_schedule(t, self.rates, self.latencies, self.dt)
         j, _ = grid_index(t_n, self.dt)
