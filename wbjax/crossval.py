@@ -25,6 +25,7 @@ with a reference fed the same float32 draws (cast to float64).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -39,10 +40,11 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from wbjax import outputs, rollout, sensors
+from wbjax import outputs, rollout, scenario_build, scenario_file, sensors
 from wbjax.precision import x64_scope
 from wbjax.reference.closed_loop import run_noise, sensor_draws, simulate_reference
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec, max_index
+from wbjax.scenario_file import ScenarioFileError, ScenarioSpec
 from wbjax.scenarios import Timing, paper_scenario
 
 __all__ = [
@@ -52,6 +54,8 @@ __all__ = [
     "check_out",
     "crossval",
     "cross_validate",
+    "load_scenario_files",
+    "steps_of",
     "jax_runs",
     "summarize",
 ]
@@ -68,11 +72,21 @@ _CSV_NAME = "crossval.csv"
 # ----------------------------------------------------------------------------- the two paths
 
 
-def _setup(scenario: int, method: str, dtype: str, n_steps: int, sensing=None):
+def _setup(scenario, method: str, dtype: str, n_steps: int, sensing=None):
     """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``; ``sensing`` a
-    ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model)."""
+    ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model). ``scenario``: the
+    paper's 1, 2 or 3, or a ``wbjax.scenario_file.ScenarioSpec`` (the K-obstacle form,
+    ``scenario_build.to_scenario(multi=True)``, cut to ``n_steps`` steps)."""
 
     dt = jnp.float64 if dtype == "float64" else jnp.float32
+    if isinstance(scenario, ScenarioSpec):
+        spec = dataclasses.replace(scenario, steps=n_steps)
+        sc, timing = scenario_build.to_scenario(spec, dtype=dt, multi=True)
+        if sensing is not None and not sensing.is_default:
+            sensing.check_run(timing.n_steps, timing.dt)
+            sc = sc._replace(suite=sensors.with_sensing(sc.suite, sensing))
+        config = rollout.RolloutConfig(timing=timing)
+        return sc, rollout.method(method, dtype=dt), config
     timing = Timing(n_steps=n_steps)
     config = rollout.RolloutConfig(timing=timing)
     suite = None
@@ -107,6 +121,8 @@ def jax_runs(
     keys = rollout.run_keys(seed, runs)
     metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER_PARAMS)
     metrics, traj = jax.block_until_ready((metrics, traj))
+    if isinstance(metrics, rollout.KRunMetrics):  # K obstacles: the run-level figures
+        metrics = metrics.run
     to_np = lambda t: {k: np.asarray(v) for k, v in t._asdict().items()}  # noqa: E731
     return to_np(metrics), to_np(traj)
 
@@ -116,9 +132,8 @@ def _float32_worker(argv: list[str]) -> None:
     (float32)."""
     scenario, method, seed, runs, warm, n_steps, sensing, out = argv
     spec = SensingSpec.from_json(json.loads(sensing))
-    metrics, traj = jax_runs(
-        int(scenario), method, int(seed), int(runs), int(warm), int(n_steps), spec
-    )
+    scenario = int(scenario) if scenario.isdigit() else scenario_file.load(scenario)
+    metrics, traj = jax_runs(scenario, method, int(seed), int(runs), int(warm), int(n_steps), spec)
     np.savez(
         out, **{f"m_{k}": v for k, v in metrics.items()}, **{f"t_{k}": v for k, v in traj.items()}
     )
@@ -134,7 +149,8 @@ def _jax_runs_float32(
         code = (
             "import sys; from wbjax.crossval import _float32_worker; _float32_worker(sys.argv[1:])"
         )
-        args = [str(x) for x in (scenario, method, seed, runs, warm, n_steps, sensing, out)]
+        which = scenario.path if isinstance(scenario, ScenarioSpec) else scenario
+        args = [str(x) for x in (which, method, seed, runs, warm, n_steps, sensing, out)]
         env = {**os.environ, "JAX_ENABLE_X64": "0"}
         done = subprocess.run(
             [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True
@@ -210,7 +226,7 @@ def compare_run(
 
 
 def crossval(
-    scenario: int,
+    scenario: int | ScenarioSpec,
     method: str,
     runs: int,
     seed: int = 0,
@@ -218,14 +234,17 @@ def crossval(
     warm_iterations: tuple[int, ...] = (4,),
     dtypes: tuple[str, ...] = ("float64",),
     diverge_m: float = DIVERGE_M,
-    n_steps: int = 120,
+    n_steps: int | None = 120,
     progress: bool = True,
     sensing=None,
 ):
     """Cross-validate ``runs`` runs (see the module docstring), in a JAX x64 scope.
 
     Args:
-        scenario: the paper's scenario, 1, 2 or 3.
+        scenario: the paper's scenario, 1, 2 or 3, or a scenario file's
+            (``wbjax.scenario_file.ScenarioSpec``): the K-obstacle form on both paths
+            (``reference.closed_loop`` with one CVaR constraint per obstacle), the rows'
+            ``scenario`` its ``name``.
         method: a ``methods.METHODS`` name.
         runs: runs ``0 .. runs - 1`` of ``run_keys(seed)``.
         seed: the base seed.
@@ -234,7 +253,8 @@ def crossval(
         dtypes: the JAX path's dtypes, ``"float64"`` and/or ``"float32"`` (see the module
             docstring: float32 draws need a second reference run per run).
         diverge_m: the divergence threshold, m.
-        n_steps: control steps per run (120: the paper scenario's 6 s).
+        n_steps: control steps per run (120: the paper scenario's 6 s); with a scenario file
+            at most its ``steps`` (None: its ``steps``).
         progress: show a tqdm bar over the reference runs.
         sensing: the sensor processes, a ``wbjax.rt.sensors.SensingSpec`` (default: i.i.d.);
             both paths see the same processes on the same draws.
@@ -246,15 +266,35 @@ def crossval(
     bad = sorted(set(dtypes) - {"float64", "float32"})
     if bad:
         raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
+    n_steps = steps_of(scenario, n_steps)
     with x64_scope(True):
         return _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m,
                          n_steps, progress, sensing)  # fmt: skip
+
+
+def steps_of(scenario: int | ScenarioSpec, n_steps: int | None) -> int:
+    """The run length of ``scenario``: ``n_steps`` (None: 120, or a file's ``steps``).
+
+    Raises:
+        ScenarioFileError: ``n_steps`` beyond a file's ``steps`` (its road and tracks end).
+    """
+    if not isinstance(scenario, ScenarioSpec):
+        return 120 if n_steps is None else n_steps
+    if n_steps is None:
+        return scenario.steps
+    if n_steps > scenario.steps:
+        raise ScenarioFileError(
+            f"{scenario.path or scenario.name}: steps: --steps {n_steps} is beyond the file's "
+            f"{scenario.steps} steps"
+        )
+    return n_steps
 
 
 def _crossval(
     scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress, sensing
 ):
     sc, m, config = _setup(scenario, method, "float64", n_steps, sensing)
+    label = scenario.name if isinstance(scenario, ScenarioSpec) else scenario
     keys = rollout.run_keys(seed, runs)
     batches = {}
     for dtype in dtypes:
@@ -270,7 +310,8 @@ def _crossval(
             batches[dtype, warm] += (time.perf_counter() - t0,)
     rows = []
     total = runs * len(dtypes)
-    bar = tqdm(total=total, desc=f"reference s{scenario} {method}", disable=not progress)
+    name = label if isinstance(scenario, ScenarioSpec) else f"s{scenario}"
+    bar = tqdm(total=total, desc=f"reference {name} {method}", disable=not progress)
     for dtype in dtypes:
         for r in range(runs):
             noise = run_noise(keys[r], config.timing.n_steps, config.samples, dtype=dtype)
@@ -278,7 +319,7 @@ def _crossval(
                 np.asarray(sc.suite.rate), np.asarray(sc.suite.latency), n_steps, config.timing.dt
             )
             draws = sensor_draws(keys[r], n_draws, dtype) if n_draws > n_steps else None
-            ref = simulate_reference(sc, m, keys[r], config, noise=noise, draws=draws)
+            ref = simulate_reference(sc, m, keys[r], config, noise=noise, draws=draws, dtype=dtype)
             bar.update()
             for warm in warm_iterations:
                 metrics, traj, seconds = batches[dtype, warm]
@@ -287,7 +328,7 @@ def _crossval(
                     one, {k: v[r] for k, v in metrics.items()}, ref, diverge_m=diverge_m
                 )
                 head = {
-                    "scenario": scenario,
+                    "scenario": label,
                     "method": method,
                     "seed": seed,
                     "run": r,
@@ -367,45 +408,78 @@ def check_out(out: str | Path, config: dict, *, force: bool = False) -> None:
                   resumable=False)  # fmt: skip
 
 
+def load_scenario_files(
+    paths, n_steps: int | None = None, sensing: SensingSpec = DEFAULT_SENSING
+) -> list[ScenarioSpec]:
+    """The scenario files of ``wbjax crossval --scenario-file``, loaded and checked at the edge:
+    valid files with unique names, ``n_steps`` (None: each file's ``steps``) within each file's
+    run, a run length the sensor processes of ``sensing`` allow.
+
+    Raises:
+        ScenarioFileError: naming the file and the key.
+    """
+    specs = scenario_file.load_files(paths)
+    for spec in specs:
+        steps = steps_of(spec, n_steps)
+        try:
+            sensing.check_run(steps, spec.dt)
+        except ValueError as e:
+            raise ScenarioFileError(f"{spec.path}: steps: {e}") from None
+    return specs
+
+
 def cross_validate(
     out: str | Path,
     *,
-    scenario: int,
+    scenario: int | None,
     method: str,
     runs: int,
     seed: int = 0,
     warm_iterations: tuple[int, ...] = (4,),
     dtypes: tuple[str, ...] = ("float64",),
     diverge_m: float = DIVERGE_M,
-    n_steps: int = 120,
+    n_steps: int | None = 120,
     progress: bool = True,
     argv: list[str] | None = None,
     force: bool = False,
     sensing: SensingSpec = DEFAULT_SENSING,
+    scenario_files: tuple[str, ...] = (),
 ):
     """``wbjax crossval``: ``out/crossval.json`` first (the configuration, ``complete:
     false``), :func:`crossval`, then ``out/crossval.csv`` and ``out/crossval.json`` (the summary
     and ``argv``, complete), each written atomically, and the summary printed; returns the
-    summary frame. ``out`` must be empty or missing unless ``force``."""
+    summary frame. ``out`` must be empty or missing unless ``force``.
+
+    ``scenario_files`` run after the paper ``scenario`` (None: none), each under its ``name``
+    (the ``scenario`` column), ``n_steps`` steps (None: the file's; 120 for the paper's)."""
     out = Path(out)
+    specs = load_scenario_files(scenario_files, n_steps, sensing) if scenario_files else []
+    if scenario is None and not specs:
+        raise ValueError("give a paper scenario or scenario files")
     config = dict(scenario=scenario, method=method, runs=runs, seed=seed,
                   warm_iterations=list(warm_iterations), dtypes=list(dtypes),
                   diverge_m=diverge_m, n_steps=n_steps, sensing=sensing.to_json())  # fmt: skip
+    if scenario_files:
+        config["scenario_files"] = [str(p) for p in scenario_files]
     check_out(out, config, force=force)
     outputs.start(out, "crossval.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
-    df = crossval(
-        scenario,
-        method,
-        runs,
-        seed,
-        warm_iterations=tuple(warm_iterations),
-        dtypes=tuple(dtypes),
-        diverge_m=diverge_m,
-        n_steps=n_steps,
-        progress=progress,
-        sensing=sensing,
-    )
+    frames = [
+        crossval(
+            case,
+            method,
+            runs,
+            seed,
+            warm_iterations=tuple(warm_iterations),
+            dtypes=tuple(dtypes),
+            diverge_m=diverge_m,
+            n_steps=n_steps,
+            progress=progress,
+            sensing=sensing,
+        )
+        for case in ([] if scenario is None else [scenario]) + specs
+    ]
+    df = frames[0] if len(frames) == 1 else pd.concat(frames, ignore_index=True)
     summary = summarize(df)
     csv = out / _CSV_NAME
     outputs.atomic_write(csv, lambda tmp: df.to_csv(tmp, index=False))

@@ -53,6 +53,7 @@ __all__ = [
     "SAFETY_DISTANCE",
     "parse",
     "load",
+    "load_files",
     "shipped",
     "shipped_path",
     "describe",
@@ -443,6 +444,25 @@ def load(path: str | Path, **kwargs) -> ScenarioSpec:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ScenarioFileError(f"{path}: not valid TOML: {e}") from None
     return parse(data, str(path), **kwargs)
+
+
+def load_files(paths, taken=(), **kwargs) -> list[ScenarioSpec]:
+    """:func:`load` of each path, their names unique (and not in ``taken``): the scenario files
+    of one command (``--scenario-file``, repeatable), whose names label its outputs.
+
+    Raises:
+        ScenarioFileError: a file does not load, or its ``name`` is already taken.
+    """
+    specs, names = [], set(taken)
+    for path in paths:
+        spec = load(path, **kwargs)
+        if spec.name in names:
+            raise ScenarioFileError(
+                f"{path}: name: {spec.name!r} is already a scenario of this run"
+            )
+        names.add(spec.name)
+        specs.append(spec)
+    return specs
 
 
 SHIPPED = ("paper1", "paper2", "paper3", "two-crossing", "ped-cyclist-curve", "ped-stops",

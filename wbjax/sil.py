@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from wbjax import outputs, scenario_build, sensors
+from wbjax import outputs, scenario_build, scenario_file, sensors
 from wbjax import rollout as R
 from wbjax.precision import x64_scope
 from wbjax.rt.can import load_mapping
@@ -817,22 +817,13 @@ def load_scenario_files(paths, sensing: SensingSpec = DEFAULT_SENSING) -> list[S
     Raises:
         ScenarioFileError: naming the file and the key.
     """
-    from wbjax import scenario_file
-
-    specs, names = [], set()
-    for path in paths:
-        spec = scenario_file.load(path)
-        if spec.name in names:
-            raise ScenarioFileError(
-                f"{path}: name: {spec.name!r} is already a scenario of this run"
-            )
-        names.add(spec.name)
+    specs = scenario_file.load_files(paths)
+    for spec in specs:
         check_scenario_file(spec)
         try:
             sensing.check_run(spec.steps, spec.dt)
         except ValueError as e:
-            raise ScenarioFileError(f"{path}: steps: {e}") from None
-        specs.append(spec)
+            raise ScenarioFileError(f"{spec.path}: steps: {e}") from None
     return specs
 
 

@@ -48,9 +48,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenario",
         type=int,
         choices=(1, 2, 3),
-        default=2,
+        default=None,
         metavar="K",
-        help="the paper's scenario 1, 2 or 3; default: %(default)s",
+        help="the paper's scenario 1, 2 or 3; default: 2 (none with --scenario-file)",
+    )
+    p.add_argument(
+        "--scenario-file",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="also cross-validate the scenario of this TOML file (docs/scenarios.md): K "
+        "obstacles on both paths, one CVaR constraint per obstacle in the IPOPT filter NLP; "
+        "the rows' scenario is its name, its run length unless --steps (at most the file's); "
+        "repeatable; default: none",
     )
     p.add_argument(
         "--method",
@@ -87,10 +97,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--steps",
         type=flags.positive_int,
-        default=120,
+        default=None,
         metavar="T",
         help="control steps per run (0.05 s each; the paper scenario lasts 6 s); "
-        "default: %(default)s",
+        "default: 120 (a scenario file's: its steps)",
     )
     p.add_argument(
         "--diverge-m",
@@ -119,31 +129,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    files = tuple(args.scenario_file)
+    scenario = 2 if args.scenario is None and not files else args.scenario
+    steps = 120 if args.steps is None and not files else args.steps
     try:
-        sensing = sensing_flags.spec(args, n_steps=args.steps)
+        sensing = sensing_flags.spec(args, n_steps=120 if steps is None else steps)
     except sensing_flags.SensingFlagError as e:
         print(f"wbjax crossval: error: {e}", file=sys.stderr)
         return 2
     from wbjax import crossval
     from wbjax.config_types import ConfigError
+    from wbjax.scenario_file import ScenarioFileError
+
+    try:
+        crossval.load_scenario_files(files, steps, sensing)
+    except ScenarioFileError as e:
+        print(f"wbjax crossval: error: --scenario-file: {e}", file=sys.stderr)
+        return 2
 
     print(f"crossval: {sensing.describe()}", flush=True)
 
     try:
         crossval.cross_validate(
             args.out,
-            scenario=args.scenario,
+            scenario=scenario,
             method=args.method,
             runs=args.runs,
             seed=args.seed,
             warm_iterations=tuple(args.mpc_warm_iterations),
             dtypes=tuple(args.dtypes),
             diverge_m=args.diverge_m,
-            n_steps=args.steps,
+            n_steps=steps,
             progress=not args.no_progress,
             argv=sys.argv,
             force=args.force,
             sensing=sensing,
+            scenario_files=files,
         )
     except ConfigError as e:
         print(f"wbjax crossval: error: --out: {e}", file=sys.stderr)

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wbjax.methods import (
+    ADAPTIVE_METHODS,
     COMPENSATED_METHODS,
     FILTERS,
     FUSIONS,
@@ -64,10 +65,12 @@ from wbjax.rollout import (
     DEFAULT_ROLLOUT,
     ControllerParams,
     Method,
+    ObstacleMetrics,
     RolloutConfig,
     RunMetrics,
     StepNoise,
     Trajectory,
+    obstacle_key,
     step_noise,
 )
 from wbjax.rt import fusion as rt_fusion
@@ -100,6 +103,8 @@ class ReferenceRun(NamedTuple):
         mpc_status: IPOPT's status per replan (n_plans,).
         filter_status: IPOPT's status per step ("" where the filter did not run).
         seconds: wall time of the run (IPOPT solves and everything else).
+        obstacles: K obstacles: ``wbjax.rollout.ObstacleMetrics`` (numpy (K,) each; ``metrics``
+            is then the run-level figures, as ``KRunMetrics.run``); None for one obstacle.
     """
 
     metrics: RunMetrics
@@ -107,6 +112,7 @@ class ReferenceRun(NamedTuple):
     mpc_status: tuple[str, ...]
     filter_status: tuple[str, ...]
     seconds: float
+    obstacles: ObstacleMetrics | None = None
 
 
 def _np(x) -> np.ndarray:
@@ -230,6 +236,7 @@ def simulate_reference(
     draws: SensorDraws | None = None,
     mpc_tol: float = 1e-12,
     qp_tol: float = 1e-12,
+    dtype: str = "float64",
 ) -> ReferenceRun:
     """One closed-loop run by the reference stack (see the module docstring).
 
@@ -246,10 +253,21 @@ def simulate_reference(
             above the control rate); default: ``noise``'s, else :func:`sensor_draws` of ``key``
             in float64.
         mpc_tol, qp_tol: IPOPT tolerances of the MPC and the filter NLPs.
+        dtype: K obstacles only: the dtype of the JAX run whose draws each obstacle's are
+            (:func:`run_noise`); ``noise`` is then the run's (GPS and AV samples) and each
+            obstacle's sensor draws and sample normals are drawn here from its key.
+
+    **K obstacles** (``scenario.obstacle`` (T + 1, K, 2), as ``wbjax.rollout.simulate``):
+    see :func:`_simulate_reference_k`; ``draws`` is not used.
 
     Returns:
         :class:`ReferenceRun`.
     """
+    if np.ndim(scenario.obstacle) == 3:  # K obstacles
+        return _simulate_reference_k(
+            scenario, method, key, config, controller, noise=noise, mpc_tol=mpc_tol,
+            qp_tol=qp_tol, dtype=dtype,
+        )  # fmt: skip
     t_start = time.perf_counter()
     timing, cfg_mpc = config.timing, config.mpc
     params = BicycleParams(*(float(x) for x in config.params))
@@ -395,6 +413,240 @@ def simulate_reference(
     )
     return ReferenceRun(
         metrics, traj, tuple(mpc_status), tuple(filter_status), time.perf_counter() - t_start
+    )
+
+
+def _simulate_reference_k(
+    scenario: Scenario,
+    method: Method | str,
+    key: jax.Array,
+    config: RolloutConfig,
+    controller: ControllerParams,
+    *,
+    noise: StepNoise | None,
+    mpc_tol: float,
+    qp_tol: float,
+    dtype: str = "float64",
+) -> ReferenceRun:
+    """:func:`simulate_reference` of a K-obstacle scenario (``obstacle`` (T + 1, K, 2)), as
+    ``wbjax.rollout.simulate`` has it: obstacle ``ids[i]`` reads with the draws of
+    ``rollout.obstacle_key(key, id)`` (the run's GPS; its own sample normals), through its own
+    sensor processes (visibility windows: ``SensorWorld(visible=)``), held readings (fixed
+    weights hold a dropped-out sensor's last reading while the obstacle is in range and
+    visible), fusion and tracker; one CVaR constraint per obstacle seen (fused now and
+    tracked), each over its own I x J pairs (the AV samples shared), by one IPOPT NLP
+    (``solve_ipopt`` with A (K', N, 2)); the point filter one row per seen obstacle. Run-level
+    figures as ``KRunMetrics.run`` (success: no contact, ``contact`` ``R_v + R_o,k``), per
+    obstacle ``ObstacleMetrics``; the trajectory's per-obstacle fields have a K axis."""
+    t_start = time.perf_counter()
+    timing, cfg_mpc = config.timing, config.mpc
+    params = BicycleParams(*(float(x) for x in config.params))
+    u_min, u_max = input_box(params)
+    fusion_name, filt, weights, eps, compensating = _method_parts(method)
+    name = method if isinstance(method, str) else None
+    hold = (name not in ADAPTIVE_METHODS) if name is not None else bool(method.hold)
+    sc = scenario_numpy(scenario)
+    T, H, every = timing.n_steps, cfg_mpc.horizon, timing.replan_every
+    tracks, velocities = sc.obstacle, sc.obstacle_velocity  # (T + 1, K, 2)
+    K = tracks.shape[1]
+    clearance = np.broadcast_to(np.asarray(sc.barrier.clearance, float), (K,))
+    barriers = [BarrierParams(float(c), *(float(x) for x in sc.barrier[1:])) for c in clearance]
+    ids = np.arange(K) if scenario.ids is None else np.asarray(scenario.ids).astype(int)
+    visible = np.ones((T + 1, K), bool) if sc.visible is None else np.asarray(sc.visible, bool)
+    contact = (
+        np.full(K, CLEARANCE_SUCCESS) if sc.contact is None else np.asarray(sc.contact, float)
+    )
+    if tracks.shape[0] < T + 1 or sc.reference.x.shape[0] < (T - 1) // every + H:
+        raise ValueError(
+            f"scenario arrays too short for {T} steps: obstacle {tracks.shape}, "
+            f"reference {sc.reference.x.shape}"
+        )
+    mpc_weights = MPCWeights(*(float(x) for x in controller.mpc_weights))
+    accel_std, v0_std = float(controller.accel_std), float(controller.init_speed_std)
+    detect_range = float(sc.detect_range)
+    if noise is None:
+        noise = run_noise(key, T, config.samples, dtype)
+    n_draws = max(
+        T, max_index(np.asarray(sc.suite.rate), np.asarray(sc.suite.latency), T, timing.dt) + 1
+    )
+    run_gps = sensor_draws(key, n_draws, dtype).gps
+    worlds, z_obs = [], []
+    for i in range(K):
+        key_i = obstacle_key(key, int(ids[i]))
+        draws = sensor_draws(key_i, n_draws, dtype)._replace(gps=run_gps)
+        worlds.append(_world_k(sc, tracks[:, i], visible[:, i], timing.dt, draws))
+        z_obs.append(run_noise(key_i, T, config.samples, dtype).obstacle)  # (T, J, 2)
+    gps_std = sc.suite.gps.std
+
+    state = VehicleState(*(float(x) for x in sc.start))
+    start = state
+    plan = np.zeros((H, 2))
+    u_prev = np.zeros(2)
+    track = [None] * K
+    held = np.zeros((K, 3, 2))
+    held_time = np.zeros((K, 3))
+    has_reading = np.zeros((K, 3), bool)
+    rec = {f: [] for f in Trajectory._fields}
+    mpc_status, filter_status = [], []
+    n_filter = n_active = n_infeasible = n_true_cbc = 0
+    max_decel, max_lateral = 0.0, 0.0
+    min_k, t_min_k = np.full(K, np.inf), np.zeros(K)
+    for k in range(T):
+        pos = np.array([state.x, state.y])
+        obstacle = tracks[k]
+        distance = np.linalg.norm(pos[None, :] - obstacle, axis=1)
+        t = k * timing.dt
+        nz_av = noise.av[k]
+
+        sensed = [w.step(k, pos) for w in worlds]
+        gps = sensed[0].gps
+        fused, velocity, watched = [], np.zeros((K, 2)), np.zeros(K, bool)
+        readings, present, age = np.zeros((K, 3, 2)), np.zeros((K, 3), bool), np.zeros((K, 3))
+        for i, w in enumerate(sensed):
+            delivered = w.delivered
+            held[i] = np.where(delivered[:, None], w.obstacle, held[i])
+            held_time[i] = np.where(delivered, w.stamp, held_time[i])
+            has_reading[i] |= delivered
+            in_range = bool(visible[k, i]) and distance[i] <= detect_range
+            p_i = (in_range & has_reading[i]) if hold else delivered
+            observed = held[i] if hold else w.obstacle
+            age_i = np.where(p_i, t - (held_time[i] if hold else w.stamp), 0.0)
+            covs = w.cov
+            if compensating:
+                v_prior, Pvv_prior = track_prior(track[i], t, accel_std, v0_std)
+                observed, covs = compensate(observed, covs, age_i, v_prior, Pvv_prior, accel_std)
+            f_i = rt_fusion.fuse(fusion_name, observed, covs, weights, p_i)
+            wb = rt_fusion.fuse("wb", observed, covs, weights, p_i)
+            if wb.valid:
+                track[i] = track_update(track[i], wb.mean, wb.cov, t, accel_std, v0_std)
+            velocity[i] = 0.0 if track[i] is None else track[i].x[2:]
+            watched[i] = f_i.valid and track[i] is not None
+            fused.append(f_i)
+            readings[i], present[i], age[i] = w.obstacle, p_i, age_i
+
+        j = k // every
+        if k % every == 0:
+            window = Reference(*(r[j : j + H] for r in sc.reference))
+            U_init = np.concatenate([plan[1:], plan[-1:]])  # shift_warm_start
+            plan, _, status = solve_mpc_ipopt(
+                state, window, u_prev, mpc_weights, params, cfg_mpc, U_init, tol=mpc_tol
+            )
+            mpc_status.append(status)
+        u_nom = plan[0].copy()
+
+        seen = np.flatnonzero(watched)
+        on = filt != "none" and seen.size > 0
+        u_safe, feasible, status = u_nom, True, ""
+        if on:
+            A, b = [], []
+            for i in seen:
+                if filt == "cvar":
+                    av = gps[None, :] + gps_std[None, :] * nz_av
+                    obs = fused[i].mean[None, :] + z_obs[i][k] @ np.linalg.cholesky(fused[i].cov).T
+                    A_i, b_i = barrier_rows(
+                        av, obs, state.psi, state.v, velocity[i], barriers[i], params.wheelbase,
+                        u_nom[1],
+                    )  # fmt: skip
+                else:  # point: one row per obstacle (CVaR of one sample = the sample, any eps)
+                    a_i, b_1 = barrier_row(
+                        gps, state.psi, state.v, fused[i].mean, velocity[i], barriers[i],
+                        params.wheelbase, u_nom[1],
+                    )  # fmt: skip
+                    A_i, b_i = a_i[None, :], np.array([b_1])
+                A.append(A_i)
+                b.append(b_i)
+            e = eps if filt == "cvar" else 0.5
+            sol = solve_ipopt(np.stack(A), np.stack(b), u_nom, e, u_min, u_max, tol=qp_tol)
+            u_safe, feasible, status = sol.u, sol.feasible, sol.status
+            if not feasible and bool(getattr(controller, "nominal_fallback", False)):
+                u_safe = u_nom  # the naive fallback: u_nom when the QP is infeasible
+        filter_status.append(status)
+        active = on and float(np.max(np.abs(u_safe - u_nom))) > 1e-3
+        true_cbc = np.zeros(K)
+        for i in range(K):
+            a_true, b_true = barrier_row(
+                pos, state.psi, state.v, obstacle[i], velocities[k, i], barriers[i],
+                params.wheelbase, float(u_nom[1]),
+            )  # fmt: skip
+            true_cbc[i] = float(a_true @ np.asarray(u_safe, float) + b_true)
+        n_filter += on
+        n_active += active
+        n_true_cbc += active and bool(np.any(watched & (true_cbc < 0)))
+        n_infeasible += not feasible
+        max_decel = max(max_decel, -float(u_safe[0]))
+        max_lateral = max(max_lateral, abs(_cross_track(state, sc.reference, j)))
+        closer = distance < min_k
+        min_k = np.where(closer, distance, min_k)
+        t_min_k = np.where(closer, t, t_min_k)
+        for name_, value in (
+            ("state", np.asarray(state, float)),
+            ("obstacle", obstacle),
+            ("gps", gps),
+            ("readings", readings),
+            ("present", present),
+            ("fused", np.stack([f.mean for f in fused])),
+            ("velocity", velocity),
+            ("u_nom", u_nom),
+            ("u_safe", np.asarray(u_safe, float)),
+            ("filtered", on),
+            ("feasible", feasible),
+            ("distance", distance),
+            ("age", age),
+            ("true_cbc", true_cbc),
+        ):
+            rec[name_].append(value)
+
+        state = bicycle_step(state, u_safe, timing.dt, params, cfg_mpc.substeps)
+        u_prev = np.asarray(u_safe, float)
+
+    traj = Trajectory(**{f: np.asarray(v) for f, v in rec.items()})
+    end = np.linalg.norm(np.array([state.x, state.y])[None, :] - tracks[T], axis=1)
+    closer = end < min_k
+    min_k = np.where(closer, end, min_k)
+    t_min_k = np.where(closer, T * timing.dt, t_min_k)
+    nearest = int(np.argmin(min_k))
+    touched = min_k <= contact
+    margin_k = min_k < clearance
+    psi0 = sc.reference.psi[0]
+    metrics = RunMetrics(
+        min_distance=float(min_k[nearest]),
+        t_min_distance=float(t_min_k[nearest]),
+        success=not bool(np.any(touched)),
+        filter_steps=int(n_filter),
+        active_steps=int(n_active),
+        infeasible_steps=int(n_infeasible),
+        max_decel=max(max_decel, 0.0),
+        max_lateral=max_lateral,
+        progress=float(np.cos(psi0) * (state.x - start.x) + np.sin(psi0) * (state.y - start.y)),
+        final_speed=state.v,
+        margin_violation=bool(np.any(margin_k)),
+        true_cbc_violations=int(n_true_cbc),
+    )
+    return ReferenceRun(
+        metrics, traj, tuple(mpc_status), tuple(filter_status), time.perf_counter() - t_start,
+        ObstacleMetrics(min_k, t_min_k, touched, margin_k),
+    )  # fmt: skip
+
+
+def _world_k(sc: Scenario, track, visible, dt: float, draws: SensorDraws) -> SensorWorld:
+    """:func:`world_of` for one obstacle of a K-obstacle (numpy) scenario: its ``track``
+    (T + 1, 2) and visibility windows (T + 1,)."""
+    suite = sc.suite
+    return SensorWorld(
+        gps_tau=float(suite.gps_tau),
+        rates=np.asarray(suite.rate, float),
+        latencies=np.asarray(suite.latency, float),
+        relative=np.asarray(suite.relative, bool),
+        gps_bias=suite.gps.bias,
+        gps_std=suite.gps.std,
+        obs_bias=suite.obstacle.bias,
+        obs_std=suite.obstacle.std,
+        dropout=suite.dropout,
+        detect_range=float(sc.detect_range),
+        track=track,
+        dt=dt,
+        draws=draws,
+        visible=visible,
     )
 
 
