@@ -255,3 +255,71 @@ def test_spec_validates_at_the_edge():
     with pytest.raises(ValueError, match="held_out"):
         tune.TuneSpec(held_out=tune.TRAIN_OFFSET + 1)
     assert tune.TuneSpec(init=(1, 1, 8)).init == pytest.approx((0.1, 0.1, 0.8))
+
+
+# ----------------------------------------------------------------------------- scenario files
+
+
+def test_a_paper_scenario_file_tunes_as_its_preset(tmp_path, problem, gradient):
+    """``scenario_file=paper3.toml`` (cut to the horizon) builds scenario 3's arrays bit for bit,
+    so the tuning's record is the preset's (the compiled loop and gradient are shared); a
+    paper tuning's spec record has no ``scenario_file`` key (its tune.json as before)."""
+    from wbjax import scenario_file
+
+    path = str(scenario_file.shipped_path("paper3"))
+    kw = dict(init=POOR, tune=("weights", "eps"), steps=1, runs_per_step=RUNS, held_out=RUNS,
+              n_steps=N_STEPS, dtype="float64")  # fmt: skip
+    paper, file = tune.TuneSpec(**kw), tune.TuneSpec(**kw, scenario_file=path)
+    a, b = tune.setup(paper), tune.setup(file)  # (scenario, method, config)
+    assert jax.tree.structure(a[:2]) == jax.tree.structure(b[:2]) and a[2] == b[2]
+    for x, y in zip(jax.tree.leaves(a[:2]), jax.tree.leaves(b[:2]), strict=True):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    ra = tune.tune(paper, tmp_path / "a", log=lambda s: None)
+    rb = tune.tune(file, tmp_path / "b", log=lambda s: None)
+    assert "scenario_file" not in ra["spec"] and rb["spec"]["scenario_file"] == path
+    rb["spec"].pop("scenario_file")
+    assert _results(ra) == _results(rb)
+
+
+def test_k_obstacle_terms_sum_each_obstacles_mean():
+    """``run_terms`` of a K-obstacle trajectory: the distance terms are sum_k mean_t of the
+    smooth hinges at obstacle k's contact distance and margin (numpy, float64, 1e-12); the
+    other terms as for one obstacle."""
+    rng = np.random.default_rng(3)
+    T, K = N_STEPS, 3
+    sc = _scenario()
+    d = rng.uniform(1.0, 8.0, (T, K))
+    contact, margin = np.array([2.3, 2.6, 2.8]), np.array([5.3, 5.6, 5.8])
+    sc_k = sc._replace(
+        contact=jnp.asarray(contact), barrier=sc.barrier._replace(clearance=jnp.asarray(margin))
+    )
+    state = np.column_stack([np.linspace(0, 20, T), rng.normal(0, 0.5, T), np.zeros(T),
+                             np.full(T, 7.5)])  # fmt: skip
+    u = rng.normal(0, 0.5, (T, 2))
+    traj = rollout.Trajectory(*(None,) * len(rollout.Trajectory._fields))._replace(
+        distance=jnp.asarray(d), state=jnp.asarray(state), u_safe=jnp.asarray(u)
+    )
+    loss = tune.DEFAULT_LOSS
+    got = np.asarray(tune.run_terms(sc_k, traj, CONFIG.timing, loss))
+    hinge = lambda x: tune.SMOOTH_M * np.logaddexp(0.0, x / tune.SMOOTH_M)  # noqa: E731
+    want_clear = loss.clear * np.sum(np.mean(hinge(contact - d) ** 2, axis=0))
+    want_margin = loss.margin * np.sum(np.mean(hinge(margin - d) ** 2, axis=0))
+    np.testing.assert_allclose(got[:2], [want_clear, want_margin], rtol=1e-12)
+    one = np.asarray(tune.run_terms(sc, traj._replace(distance=jnp.asarray(d[:, 0])),
+                                    CONFIG.timing, loss))  # fmt: skip
+    np.testing.assert_array_equal(got[2:], one[2:])
+
+
+def test_cli_bad_scenario_file_exits_2_naming_it(tmp_path, capsys):
+    from wbjax import scenario_file
+
+    bad = tmp_path / "bad.toml"
+    text = scenario_file.shipped_path("two-crossing").read_text()
+    bad.write_text(text.replace("steps = 140", 'steps = "140"'))
+    for path, needle in ((tmp_path / "missing.toml", "cannot read"), (bad, "steps")):
+        out = tmp_path / "never"
+        assert cli.main(["tune", "--scenario-file", str(path), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "--scenario-file" in err and str(path) in err and needle in err
+        assert not out.exists()

@@ -21,6 +21,10 @@ with the smooth hinge ``s(x) = tau softplus(x / tau)`` (tau = 0.1 m) and D the b
 the tracking terms make swerving far and braking to a stop costly, the input terms reward
 comfort. The batch objective is the mean of J over the runs.
 
+**K obstacles** (a scenario file, ``TuneSpec.scenario_file``, in the K-obstacle form): the
+distance terms are summed over the obstacles, ``sum_k mean_t s(R_v + R_o,k - d_tk)^2`` and
+``sum_k mean_t s(D_k - d_tk)^2``, with obstacle k's contact distance and margin.
+
 **Gradient.** Forward mode: one ``jax.jvp`` per coordinate, vmapped over the six basis
 directions with the primal run shared (``jacfwd``'s layout). For 6 parameters and a 120-step
 ``lax.scan`` it is as fast as reverse mode here, stores no residuals, and compiles in about half
@@ -51,7 +55,17 @@ import optax
 import pandas as pd
 from jax.flatten_util import ravel_pytree
 
-from wbjax import config_types, methods, metrics, outputs, rollout, scenarios, sensors
+from wbjax import (
+    config_types,
+    methods,
+    metrics,
+    outputs,
+    rollout,
+    scenario_build,
+    scenarios,
+    sensors,
+)
+from wbjax import scenario_file as scenario_file_lib
 from wbjax.figures.tune import plot_tuning
 from wbjax.metrics import Z95
 from wbjax.mpc import cross_track_error
@@ -185,6 +199,14 @@ def run_terms(scenario, traj, timing, loss: LossWeights) -> Array:
     x, y, v = traj.state[:, 0], traj.state[:, 1], traj.state[:, 3]
     e = cross_track_error(x, y, ref.x[plan], ref.y[plan], ref.psi[plan])
     a, delta = traj.u_safe[:, 0], traj.u_safe[:, 1]
+    if d.ndim == 2:  # K obstacles (T, K): each obstacle's mean over the steps, summed
+        contact = CLEARANCE_SUCCESS if scenario.contact is None else scenario.contact
+        clear = loss.clear * hinge(contact - d) ** 2
+        margin = loss.margin * hinge(scenario.barrier.clearance - d) ** 2
+        near = [jnp.sum(jnp.mean(t, axis=0)) for t in (clear, margin)]
+        rest = (loss.lateral * e**2, loss.speed * (v - ref.v[plan]) ** 2, loss.accel * a**2,
+                loss.steer * delta**2)  # fmt: skip
+        return jnp.stack([*near, *(jnp.mean(t) for t in rest)])
     terms = (
         loss.clear * hinge(CLEARANCE_SUCCESS - d) ** 2,
         loss.margin * hinge(scenario.barrier.clearance - d) ** 2,
@@ -203,6 +225,8 @@ def _figures(raw, scenario, method, keys, controller, loss, *, config):
 
     def one(key):
         metrics, traj = simulate(sc, me, key, config, controller)
+        if isinstance(metrics, rollout.KRunMetrics):  # K obstacles: the run-level figures
+            metrics = metrics.run
         return run_terms(sc, traj, config.timing, loss), metrics
 
     return jax.vmap(one)(keys)
@@ -280,6 +304,10 @@ class TuneSpec:
         dtype: ``float32`` or ``float64``.
         chunk_size: held-out runs per compiled call.
         sensing: the sensor processes (``wbjax.rt.sensors.SensingSpec``; default: i.i.d.).
+        scenario_file: a scenario file (``wbjax.scenario_file``) to tune on instead of the
+            paper's ``scenario`` (then unused): its road, K obstacles, sensing (the processes of
+            ``sensing`` on top) and dt; its ``steps``, at most ``n_steps``; ``detect_range``
+            replaces the file's when finite. None (the default): the paper's scenario.
     """
 
     scenario: int = 3
@@ -299,6 +327,7 @@ class TuneSpec:
     dtype: str = "float32"
     chunk_size: int = 500
     sensing: SensingSpec = DEFAULT_SENSING
+    scenario_file: str | None = None
 
     def __post_init__(self):
         try:
@@ -338,7 +367,14 @@ class TuneSpec:
             raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if not isinstance(self.sensing, SensingSpec):
             raise ValueError(f"sensing must be a SensingSpec, got {self.sensing!r}")
-        self.sensing.check_run(self.n_steps, 0.05)
+        if self.scenario_file is None:
+            self.sensing.check_run(self.n_steps, 0.05)
+            return
+        file = scenario_file_lib.load(self.scenario_file)  # ScenarioFileError names file, key
+        try:
+            self.sensing.check_run(min(self.n_steps, file.steps), file.dt)
+        except ValueError as e:
+            raise scenario_file_lib.ScenarioFileError(f"{file.path}: steps: {e}") from None
 
     @property
     def initial(self) -> Knobs:
@@ -358,6 +394,8 @@ def setup(spec: TuneSpec):
     """``(scenario, method, config)`` of the spec, in its dtype."""
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
+    if spec.scenario_file is not None:
+        return _setup_file(spec, dtype)
     config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
     suite = None
     if not spec.sensing.is_default:
@@ -366,6 +404,20 @@ def setup(spec: TuneSpec):
         spec.scenario, timing=config.timing, detect_range=spec.detect_range, dtype=dtype,
         suite=suite,
     )  # fmt: skip
+    return scenario, rollout.method(spec.method, dtype=dtype), config
+
+
+def _setup_file(spec: TuneSpec, dtype):
+    """:func:`setup` of ``spec.scenario_file``: ``scenario_build.to_scenario`` of the file cut
+    to ``min(steps, n_steps)`` steps, the sensing processes and ``detect_range`` on top."""
+    file = scenario_file_lib.load(spec.scenario_file)
+    file = dataclasses.replace(file, steps=min(file.steps, spec.n_steps))
+    scenario, timing = scenario_build.to_scenario(file, dtype=dtype)
+    if not spec.sensing.is_default:
+        scenario = scenario._replace(suite=sensors.with_sensing(scenario.suite, spec.sensing))
+    if math.isfinite(spec.detect_range):
+        scenario = scenario._replace(detect_range=jnp.asarray(spec.detect_range, dtype))
+    config = rollout.RolloutConfig(timing=timing)
     return scenario, rollout.method(spec.method, dtype=dtype), config
 
 
@@ -467,15 +519,14 @@ optimiser state and the held-out per-run figures (deleted when the tuning comple
 
 def _spec_record(spec: TuneSpec) -> dict:
     """The JSON form of ``spec`` in ``tune.json`` (tuples as lists: what reading it gives)."""
-    return json.loads(
-        json.dumps(
-            {
-                **dataclasses.asdict(spec),
-                "detect_range": str(spec.detect_range),
-                "sensing": spec.sensing.to_json(),
-            }
-        )
-    )
+    record = {
+        **dataclasses.asdict(spec),
+        "detect_range": str(spec.detect_range),
+        "sensing": spec.sensing.to_json(),
+    }
+    if spec.scenario_file is None:  # the record of a paper tuning, as before scenario files
+        del record["scenario_file"]
+    return json.loads(json.dumps(record))
 
 
 def check_out(
@@ -687,8 +738,13 @@ def run_and_report(
 ) -> dict:
     """``wbjax tune``: :func:`tune` with its progress printed, then where it wrote."""
     out = Path(out)
+    what = f"scenario {spec.scenario}"
+    if spec.scenario_file is not None:
+        file = scenario_file_lib.load(spec.scenario_file)
+        steps = min(file.steps, spec.n_steps)
+        what = f"scenario file {file.path} ({file.name}, K = {file.n_obstacles}, {steps} steps)"
     print(
-        f"tune: scenario {spec.scenario}, {spec.method}, tuning {','.join(spec.tune)}; "
+        f"tune: {what}, {spec.method}, tuning {','.join(spec.tune)}; "
         f"{spec.steps} steps x {spec.runs_per_step} runs, {spec.held_out} held-out runs, "
         f"{spec.optimizer} lr {spec.learning_rate:g}, {spec.dtype}; compiling the closed loop "
         "and its gradient first (a few minutes on 2 cores)",

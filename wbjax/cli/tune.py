@@ -53,6 +53,7 @@ DEFAULTS = dict(
     detect_range=math.inf,
     dtype="float32",
     chunk_size=500,
+    scenario_file=None,
 )
 
 
@@ -120,6 +121,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=d["scenario"],
         metavar="K",
         help="the paper's scenario 1, 2 or 3; default: %(default)s",
+    )
+    p.add_argument(
+        "--scenario-file",
+        default=d["scenario_file"],
+        metavar="FILE",
+        help="tune on the scenario of this TOML file instead (docs/scenarios.md): its road, K "
+        "obstacles (the distance terms summed over them), sensing and dt; its run cut to "
+        "--horizon steps; --detect-range replaces the file's when given; default: none",
     )
     p.add_argument(
         "--method",
@@ -202,7 +211,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=flags.positive_int,
         default=d["n_steps"],
         metavar="T",
-        help="control steps per run (0.05 s each); default: %(default)s",
+        help="control steps per run (0.05 s each; a scenario file's run: its steps, at most "
+        "T); default: %(default)s",
     )
     p.add_argument(
         "--detect-range",
@@ -253,8 +263,25 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from wbjax import tune
     from wbjax.config_types import ConfigError
+    from wbjax.scenario_file import ScenarioFileError
 
-    spec = tune.TuneSpec(
+    try:
+        spec = _spec(tune, args, sensing)
+    except ScenarioFileError as e:
+        print(f"wbjax tune: error: --scenario-file: {e}", file=sys.stderr)
+        return 2
+    try:
+        tune.check_out(spec, args.out, resume=args.resume, force=args.force)
+    except ConfigError as e:
+        print(f"wbjax tune: error: --out: {e}", file=sys.stderr)
+        return 2
+    print(f"tune: {sensing.describe()}")
+    tune.run_and_report(spec, args.out, argv=sys.argv, resume=args.resume, force=args.force)
+    return 0
+
+
+def _spec(tune, args: argparse.Namespace, sensing):
+    return tune.TuneSpec(
         scenario=args.scenario,
         method=args.method,
         init=args.init,
@@ -272,12 +299,5 @@ def run(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         chunk_size=args.chunk_size,
         sensing=sensing,
+        scenario_file=args.scenario_file,
     )
-    try:
-        tune.check_out(spec, args.out, resume=args.resume, force=args.force)
-    except ConfigError as e:
-        print(f"wbjax tune: error: --out: {e}", file=sys.stderr)
-        return 2
-    print(f"tune: {sensing.describe()}")
-    tune.run_and_report(spec, args.out, argv=sys.argv, resume=args.resume, force=args.force)
-    return 0
