@@ -391,3 +391,75 @@ def test_a_degenerate_cell_is_printed_and_recorded(tmp_path, monkeypatch):
     assert sweep.DEGENERATE_KEY not in pd.read_parquet(
         tmp_path / "s" / "cells" / "cell000001.parquet"
     )
+
+
+# ----------------------------------------------------------------------------- scenario files
+
+
+def _with_files(tmp_path, files, extra=""):
+    cfg = tmp_path / "k.toml"
+    names = ", ".join(f'"{f}"' for f in files)
+    cfg.write_text(f'[sweep]\nscenario_files = [{names}]\nmethods = ["CBF"]\nruns = 2\n{extra}')
+    return cfg
+
+
+def test_scenario_files_resolve_against_the_sweep_file_and_label_cells(tmp_path):
+    """Paths relative to the sweep file; cells of the paper scenarios then the files', labelled
+    by name (paper ones as "2"), the axes a grid leaves out at the file's values; a paper sweep's
+    manifest has no scenario_files key (its sweep.json as before)."""
+    (tmp_path / "sub").mkdir()
+    for name in ("two-crossing", "group-of-three"):
+        src = REPO / "wbjax" / "data" / "scenarios" / f"{name}.toml"
+        shutil.copy(src, tmp_path / "sub" / src.name)
+    cfg = _with_files(
+        tmp_path, ["sub/two-crossing.toml", "sub/group-of-three.toml"],
+        "scenarios = [2]\n[grid]\neps = [0.05, 0.1]\n",
+    )  # fmt: skip
+    spec = sweep_config.load_config(cfg)
+    assert spec.scenario_files == (str(tmp_path / "sub" / "two-crossing.toml"),
+                                   str(tmp_path / "sub" / "group-of-three.toml"))  # fmt: skip
+    assert spec.to_json()["scenario_files"] == list(spec.scenario_files)
+    cs = sweep_config.cells(spec)
+    assert [c["scenario"] for c in cs] == ["2", "2", "two-crossing", "two-crossing",
+                                           "group-of-three", "group-of-three"]  # fmt: skip
+    assert [c["scenario_file"] for c in cs[:2]] == ["", ""]
+    g3 = cs[-1]
+    assert g3["v2x_dropout"] == 0.2 and g3["sigma_gps"] == 0.5 and np.isnan(g3["vru_speed"])
+    assert "scenario_files" not in _parse(BASE).to_json()
+    assert "scenario_file" not in sweep_config.cells(_parse(BASE))[0]
+
+
+def test_a_paper_scenario_file_cell_is_the_paper_cell_bit_for_bit(tmp_path):
+    """``paper2.toml`` through build_file_cell builds the paper scenario 2 cell's scenario,
+    method and config, bit for bit (the independent path: the preset and build_cell)."""
+    cfg = _with_files(tmp_path, [str(REPO / "wbjax" / "data" / "scenarios" / "paper2.toml")],
+                      "scenarios = [2]\n")  # fmt: skip
+    paper, file = sweep_config.cells(sweep_config.load_config(cfg))
+    a, b = sweep.build_cell(paper), sweep.build_cell(file)
+    assert a[2] == b[2]
+    assert jax.tree.structure(a[:2]) == jax.tree.structure(b[:2])
+    for x, y in zip(jax.tree.leaves(a[:2]), jax.tree.leaves(b[:2]), strict=True):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize(
+    ("files", "extra", "needles"),
+    [
+        (["missing.toml"], "", ["[sweep] scenario_files", "missing.toml", "cannot read"]),
+        (["bad.toml"], "", ["[sweep] scenario_files", "bad.toml", "steps"]),
+        (["two.toml", "two.toml"], "", ["[sweep] scenario_files", "name"]),
+        (["two.toml"], "[grid]\nvru_speed = [4.0]\n", ["[grid] vru_speed", "scenario_files"]),
+        (["two.toml"], "[grid]\nlatency_v2x = [7.0]\n", ["[grid] latency_v2x", "two.toml"]),
+    ],
+)
+def test_cli_bad_scenario_files_exit_2_naming_file_and_key(tmp_path, capsys, files, extra,
+                                                           needles):  # fmt: skip
+    text = (REPO / "wbjax" / "data" / "scenarios" / "two-crossing.toml").read_text()
+    (tmp_path / "two.toml").write_text(text)
+    (tmp_path / "bad.toml").write_text(text.replace("steps = 140", 'steps = "140"'))
+    cfg = _with_files(tmp_path, files, extra)
+    assert cli.main(["sweep", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert all(n in err for n in needles), err
+    assert not (tmp_path / "o").exists()

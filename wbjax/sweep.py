@@ -36,7 +36,16 @@ import jax.numpy as jnp
 import pandas as pd
 from tqdm import tqdm
 
-from wbjax import metrics, outputs, rollout, scenarios, sensors, study
+from wbjax import (
+    metrics,
+    outputs,
+    rollout,
+    scenario_build,
+    scenario_file,
+    scenarios,
+    sensors,
+    study,
+)
 from wbjax.config_types import ConfigError
 from wbjax.figures.sweep import write_plots
 from wbjax.precision import x64_scope
@@ -75,8 +84,12 @@ def pending_cells(spec: SweepSpec, out: str | Path) -> list[dict]:
 
 def build_cell(cell: dict, n_steps: int = 120):
     """``(scenario, method, config)`` of a cell: the paper scenario with the cell's sensors,
-    speeds, detection range and gains; ``rollout.method`` with its weights and eps."""
+    speeds, detection range and gains; ``rollout.method`` with its weights and eps. A cell of
+    a scenario file (``scenario_file``): :func:`build_file_cell`."""
+    if cell.get("scenario_file"):
+        return build_file_cell(cell)
     k = cell["scenario"]
+    k = int(k) if isinstance(k, str) else k  # a paper cell of a sweep with scenario files
     timing = scenarios.Timing(n_steps=n_steps)
     config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
     suite = sensors.make_suite(
@@ -100,6 +113,40 @@ def build_cell(cell: dict, n_steps: int = 120):
         detect_range=cell["detect_range"],
         barrier=BarrierParams(BarrierParams().clearance, cell["alpha1"], cell["alpha2"]),
         suite=suite,
+    )
+    weights = (cell["w_lidar"], cell["w_camera"], cell["w_v2x"])
+    method = rollout.method(cell["method"], weights=weights, eps=cell["eps"])
+    return scen, method, config
+
+
+def build_file_cell(cell: dict):
+    """``(scenario, method, config)`` of a scenario file's cell: the file's scenario
+    (``scenario_build.to_scenario``: its road, K obstacles, run length, barrier margins) with
+    the cell's sensor noise, V2X dropout and sensor processes (the file's biases and LiDAR and
+    camera dropouts kept), detection range and class-K gains; its samples; its method."""
+    spec = scenario_file.load(cell["scenario_file"])
+    scen, timing = scenario_build.to_scenario(spec)
+    config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
+    base = scen.suite
+    dropout = base.dropout.at[2].set(cell["v2x_dropout"])
+    suite = sensors.make_suite(
+        sigma_gps=cell["sigma_gps"],
+        mu_gps=base.gps.bias,
+        lidar=(base.obstacle.bias[0], cell["sigma_lidar"]),
+        camera=(base.obstacle.bias[1], cell["sigma_camera"]),
+        v2x=(cell["mu_v2x"], cell["sigma_v2x"]),
+        dropout=dropout,
+        dtype=jnp.float32,
+        gps_tau=cell.get("gps_tau", 0.0),
+        rate=jnp.asarray([cell.get(f"rate_{s}", math.inf) for s in sensors.OBSTACLE_SENSORS]),
+        latency=jnp.asarray([cell.get(f"latency_{s}", 0.0) for s in sensors.OBSTACLE_SENSORS]),
+        relative_frame=bool(cell.get("relative_frame", False)),
+    )
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    scen = scen._replace(
+        suite=suite,
+        detect_range=f(cell["detect_range"]),
+        barrier=scen.barrier._replace(alpha1=f(cell["alpha1"]), alpha2=f(cell["alpha2"])),
     )
     weights = (cell["w_lidar"], cell["w_camera"], cell["w_v2x"])
     method = rollout.method(cell["method"], weights=weights, eps=cell["eps"])
@@ -149,7 +196,8 @@ def _column_order(frame):
     for c in summary:  # cells written before a summary column existed
         if c not in frame:
             frame[c] = math.nan
-    return frame[list(PARAM_COLUMNS) + summary]
+    extra = ["scenario_file"] if "scenario_file" in frame else []  # a sweep with files
+    return frame[list(PARAM_COLUMNS) + extra + summary]
 
 
 def run_sweep(
@@ -290,9 +338,10 @@ def run_and_report(
     check_out(spec, out, resume=resume, force=force)  # before connecting to a cluster
     n_cells = len(cells(spec))
     samples = {v for k, vs in spec.grid if k == "samples" for v in vs} or {DEFAULTS["samples"]}
+    n_scen = len(spec.scenarios) + len(spec.scenario_files)
     print(
-        f"sweep {source}: {n_cells} cells ({len(spec.scenarios)} scenarios x "
-        f"{len(spec.methods)} methods x {n_cells // (len(spec.scenarios) * len(spec.methods))} "
+        f"sweep {source}: {n_cells} cells ({n_scen} scenarios x "
+        f"{len(spec.methods)} methods x {n_cells // (n_scen * len(spec.methods))} "
         f"grid points), {spec.runs} runs per cell, seed {spec.seed}; compiles the closed loop "
         f"{len(samples)} time(s) per process (~20 s each) -> {out}",
         flush=True,

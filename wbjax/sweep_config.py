@@ -14,6 +14,14 @@ A sweep is a TOML file (documented with examples in ``sweeps/README.md``)::
     eps = [0.01, 0.05, 0.1]
     weights = [[0.4, 0.4, 0.2], [0.6, 0.3, 0.1]]
 
+**Scenario files** (``[sweep] scenario_files = ["two.toml", ...]``, paths relative to the sweep
+file; ``scenarios`` may then be left out): each file's scenario (``wbjax.scenario_file``: its
+road, K obstacles, run length) is a scenario of the sweep after the paper's, labelled by its
+``name`` (the paper's by ``"1"``, ``"2"``, ``"3"`` then, so that the ``scenario`` column has one
+type; ``scenario_file`` the file's path). A grid axis it leaves out keeps the file's value (its
+sensor noise, V2X dropout, detection range, barrier gains); ``vru_speed`` is the paper
+scenarios' and is refused with files.
+
 The cells are ``scenarios x methods x grid`` (in that nesting order, grid axes in
 :data:`GRID_KEYS` order). A parameter the grid leaves out keeps its default (:data:`DEFAULTS`, or
 the scenario preset's value for the sensor noise). Values are checked with
@@ -29,7 +37,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from wbjax import config_types, outputs
+from wbjax import config_types, outputs, scenario_file
 from wbjax.config_types import ConfigError, read_text
 from wbjax.methods import METHODS
 
@@ -42,6 +50,7 @@ __all__ = [
     "parse_config",
     "load_config",
     "cells",
+    "scenario_columns",
     "varied_axes",
     "check_out",
 ]
@@ -92,7 +101,7 @@ DEFAULTS: dict[str, Any] = {
 }
 """Values of the axes a grid leaves out; the sensor axes default to the scenario's preset."""
 
-_SWEEP_KEYS = {"scenarios", "methods", "runs", "seed", "chunk_size", "n_steps"}
+_SWEEP_KEYS = {"scenarios", "methods", "runs", "seed", "chunk_size", "n_steps", "scenario_files"}
 
 PARAM_COLUMNS = (
     "cell",
@@ -224,7 +233,9 @@ class SweepSpec:
         seed: sweep seed.
         grid: ``((key, values), ...)`` in :data:`GRID_KEYS` order, only the keys given.
         chunk_size: runs per compiled call (the batch layout; keep it to compare runs).
-        n_steps: control steps per run (120: the paper scenario's 6 s).
+        n_steps: control steps per run of the paper scenarios (120: their 6 s).
+        scenario_files: scenario files (paths, as resolved against the sweep file's folder),
+            each a scenario of the sweep after the paper's (module docstring).
     """
 
     scenarios: tuple[int, ...]
@@ -234,6 +245,7 @@ class SweepSpec:
     grid: tuple[tuple[str, tuple], ...] = ()
     chunk_size: int = 2048
     n_steps: int = 120
+    scenario_files: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
         """A JSON-able dict (inf as the string "inf"), for sweep.json and resume checks."""
@@ -244,12 +256,28 @@ class SweepSpec:
             return "inf" if isinstance(v, float) and math.isinf(v) else v
 
         d = dataclasses.asdict(self)
+        if not self.scenario_files:  # a paper sweep's manifest, as before scenario files
+            del d["scenario_files"]
         d["grid"] = {k: enc(vs) for k, vs in self.grid}
         return {k: enc(v) if k != "grid" else v for k, v in d.items()}
 
 
-def parse_config(data: dict) -> SweepSpec:
-    """Validates a parsed TOML document (see the module docstring).
+def _scenario_files(sw: dict, base: Path | None) -> tuple[tuple[str, ...], list]:
+    """``[sweep] scenario_files``: the paths resolved against ``base`` and the loaded files."""
+    paths = sw.get("scenario_files", [])
+    if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
+        raise ConfigError(f"[sweep] scenario_files: expected a list of paths, got {paths!r}")
+    resolved = tuple(str(Path(p) if base is None else base / p) for p in paths)
+    try:  # each error names the file and its key
+        files = scenario_file.load_files(resolved, taken=("1", "2", "3"))
+    except scenario_file.ScenarioFileError as e:
+        raise ConfigError(f"[sweep] scenario_files: {e}") from None
+    return resolved, files
+
+
+def parse_config(data: dict, base: str | Path | None = None) -> SweepSpec:
+    """Validates a parsed TOML document (see the module docstring); ``base``: the folder the
+    ``scenario_files`` paths are relative to (the sweep file's; None: the working directory).
 
     Raises:
         ConfigError: naming the table and key at fault (unknown key, wrong type, value out of
@@ -264,11 +292,12 @@ def parse_config(data: dict) -> SweepSpec:
     bad = sorted(set(sw) - _SWEEP_KEYS)
     if bad:
         raise ConfigError(f"[sweep]: unknown key(s) {bad}; allowed: {sorted(_SWEEP_KEYS)}")
+    files, specs = _scenario_files(sw, None if base is None else Path(base))
     for key in ("scenarios", "methods", "runs"):
-        if key not in sw:
+        if key not in sw and not (key == "scenarios" and files):
             raise ConfigError(f"[sweep]: missing {key!r}")
-    scen = sw["scenarios"]
-    if not isinstance(scen, list) or not scen:
+    scen = sw.get("scenarios", [])
+    if (not isinstance(scen, list) or not scen) and not (files and scen == []):
         raise ConfigError(f"[sweep] scenarios: expected a non-empty list of 1, 2, 3, got {scen!r}")
     if any(s not in (1, 2, 3) or isinstance(s, bool) for s in scen) or len(set(scen)) < len(scen):
         raise ConfigError(f"[sweep] scenarios: 1, 2 and/or 3 without repeats, got {scen!r}")
@@ -309,10 +338,21 @@ def parse_config(data: dict) -> SweepSpec:
     n_steps = _int("sweep", "n_steps", sw.get("n_steps", 120), 2)
     length = n_steps * CONTROL_DT
     for key, values in grid:
-        if key.startswith("latency_") and max(values) >= length:
+        if key.startswith("latency_") and scen and max(values) >= length:
             raise ConfigError(
                 f"[grid] {key}: {max(values)!r} s must be shorter than the run ({length:g} s)"
             )
+        if key == "vru_speed" and files:
+            raise ConfigError(
+                "[grid] vru_speed: the paper scenarios' VRU speed; a sweep with "
+                "[sweep] scenario_files takes its obstacles from the files"
+            )
+        for path, f in zip(files, specs, strict=True):
+            if key.startswith("latency_") and max(values) >= f.steps * f.dt:
+                raise ConfigError(
+                    f"[grid] {key}: {max(values)!r} s must be shorter than the run of "
+                    f"{path} ({f.steps * f.dt:g} s)"
+                )
     return SweepSpec(
         scenarios=tuple(scen),
         methods=tuple(meth),
@@ -321,6 +361,7 @@ def parse_config(data: dict) -> SweepSpec:
         grid=tuple(grid),
         chunk_size=_int("sweep", "chunk_size", sw.get("chunk_size", 2048), 1),
         n_steps=n_steps,
+        scenario_files=files,
     )
 
 
@@ -337,7 +378,7 @@ def load_config(path: str | Path) -> SweepSpec:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     try:
-        return parse_config(data)
+        return parse_config(data, base=path.parent)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
 
@@ -345,15 +386,42 @@ def load_config(path: str | Path) -> SweepSpec:
 # ----------------------------------------------------------------------------- cells
 
 
+def _file_defaults(spec) -> dict:
+    """A scenario file's values of the grid axes it sets (its sensing, detection range, gains)."""
+    preset, over = (spec.sensing, {}) if isinstance(spec.sensing, str) else (
+        spec.sensing.get("preset", "scenario1"), spec.sensing)  # fmt: skip
+    k = scenario_file.SENSING_PRESETS[preset]
+    out = {key: over.get(key, v) for key, v in _PRESET_SENSORS[k].items()}
+    drop = over.get("dropout", 0.0)
+    out["v2x_dropout"] = float(drop[2] if isinstance(drop, list | tuple) else drop)
+    out["detect_range"] = float(spec.detect_range)
+    out["cbf_gains"] = tuple(float(g) for g in spec.gains)
+    out["vru_speed"] = math.nan  # the obstacles are the file's tracks
+    return out
+
+
+def scenario_columns(spec: SweepSpec) -> tuple[str, ...]:
+    """:data:`PARAM_COLUMNS` and, in a sweep with scenario files, ``scenario_file``."""
+    return PARAM_COLUMNS + (("scenario_file",) if spec.scenario_files else ())
+
+
 def cells(spec: SweepSpec) -> list[dict]:
-    """Every cell's full parameter set (:data:`PARAM_COLUMNS`), in cell order."""
+    """Every cell's full parameter set (:func:`scenario_columns`), in cell order."""
     axes = [vs for _, vs in spec.grid]
     names = [k for k, _ in spec.grid]
     out = []
-    for k, name in itertools.product(spec.scenarios, spec.methods):
+    cases: list[tuple] = [(k, _PRESET_SENSORS[k], None) for k in spec.scenarios]
+    for path in spec.scenario_files:
+        f = scenario_file.load(path)
+        cases.append((f.name, _file_defaults(f), path))
+    for (k, base, path), name in itertools.product(cases, spec.methods):
         for combo in itertools.product(*axes):
-            p = {**DEFAULTS, **_PRESET_SENSORS[k], **dict(zip(names, combo, strict=True))}
+            p = {**DEFAULTS, **base, **dict(zip(names, combo, strict=True))}
             w, (i, j), (a1, a2) = p["weights"], p["samples"], p["cbf_gains"]
+            extra = {}
+            if spec.scenario_files:  # one type for the scenario column; the file's path
+                k = str(k)
+                extra["scenario_file"] = "" if path is None else path
             out.append(
                 {
                     "cell": len(out),
@@ -376,6 +444,7 @@ def cells(spec: SweepSpec) -> list[dict]:
                     "alpha2": a2,
                     "v2x_dropout": p["v2x_dropout"],
                     **{c: p[c] for c in SENSING_COLUMNS},
+                    **extra,
                 }
             )
     return out
