@@ -83,6 +83,10 @@ def test_reproduce_cli_writes_the_study(tmp_path):
     # the same study through the library gives the same runs (same keys, same layout)
     again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=0)
     mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
+    # a scenario file's runs also have the criticality columns (issue 16), the others unchanged
+    crit = {"ttc_min_s", "pet_s", "ttc_min_s_0", "pet_s_0", "ttc_min_s_1", "pet_s_1"}
+    assert set(mine.columns) - set(again.columns) == crit
+    mine = mine[again.columns]
     pd.testing.assert_frame_equal(mine.reset_index(drop=True), again, check_dtype=False)
 
 
@@ -218,6 +222,10 @@ def test_reproduce_runs_a_scenario_file_with_two_obstacles(tmp_path):
     config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
     again = study.evaluate(scen, rollout.method("WB-CVaR-CBF"), n_runs=2, seed=0, config=config)
     mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
+    # a scenario file's runs also have the criticality columns (issue 16), the others unchanged
+    crit = {"ttc_min_s", "pet_s", "ttc_min_s_0", "pet_s_0", "ttc_min_s_1", "pet_s_1"}
+    assert set(mine.columns) - set(again.columns) == crit
+    mine = mine[again.columns]
     pd.testing.assert_frame_equal(mine.reset_index(drop=True), again, check_dtype=False)
 
 
@@ -240,7 +248,9 @@ def test_the_paper_file_reproduces_the_paper_scenario(tmp_path):
     assert set(runs["scenario"]) == {"paper2"}
     again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=0)
     mine = runs.drop(columns=["scenario", "method"]).reset_index(drop=True)
-    pd.testing.assert_frame_equal(mine, again, check_dtype=False, check_exact=True)
+    # the file's runs also have the criticality columns (issue 16); the others bit for bit
+    assert set(mine.columns) - set(again.columns) == {"ttc_min_s", "pet_s"}
+    pd.testing.assert_frame_equal(mine[again.columns], again, check_dtype=False, check_exact=True)
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ Paths that never cross give a NaN PET, as in the numpy twin.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -22,7 +23,17 @@ from jax.typing import ArrayLike
 
 Array = jax.Array
 
-__all__ = ["ttc", "ttc_min", "min_distance", "Encroachment", "first_crossing", "pet"]
+__all__ = [
+    "ttc",
+    "ttc_min",
+    "min_distance",
+    "Encroachment",
+    "first_crossing",
+    "pet",
+    "RunCriticality",
+    "run_criticality",
+    "batch_criticality",
+]
 
 
 def ttc(rel_pos: ArrayLike, rel_vel: ArrayLike, radius: ArrayLike) -> Array:
@@ -150,3 +161,73 @@ def pet(
         point=jnp.where(crossed, c, nan),
         crossed=crossed,
     )
+
+
+class RunCriticality(NamedTuple):
+    """The criticality figures of one closed-loop run, per obstacle (K,): ``ttc_min`` (s,
+    ``inf``: never on a collision course) and ``pet`` (s, NaN: the paths do not cross)."""
+
+    ttc_min: Array
+    pet: Array
+
+
+def run_criticality(
+    dt: ArrayLike,
+    path: ArrayLike,
+    obs_pos: ArrayLike,
+    obs_vel: ArrayLike,
+    ego_radius: ArrayLike,
+    obs_radius: ArrayLike,
+) -> RunCriticality:
+    """TTC minimum and PET of one run against each obstacle.
+
+    The ego is the rollout's reference point (the rear-axle midpoint, ``path[:, :2]``) moving at
+    ``v (cos psi, sin psi)`` (the kinematic bicycle's rear-axle velocity); the samples are the
+    control grid ``t_k = k dt``, k = 0 .. T. TTC with the collision distance
+    ``R = ego_radius + obs_radius_k`` (the run's contact distance), PET with the discs
+    ``ego_radius`` and ``obs_radius_k`` occupying the conflict point.
+
+    Args:
+        dt: control period, s.
+        path: (T + 1, 4) the AV's state (x, y, psi, v) at every step and at the end
+            (``rollout.RolloutConfig.path``).
+        obs_pos, obs_vel: (T + 1, K, 2) the obstacles' true positions and velocities.
+        ego_radius: R_v, m; obs_radius: (K,) R_o,k, m.
+    """
+    path = jnp.asarray(path)
+    dtype = path.dtype
+    pe = path[:, :2]
+    ve = path[:, 3:4] * jnp.stack([jnp.cos(path[:, 2]), jnp.sin(path[:, 2])], axis=-1)
+    po, vo = jnp.asarray(obs_pos, dtype), jnp.asarray(obs_vel, dtype)
+    r_e = jnp.asarray(ego_radius, dtype)
+    r_o = jnp.asarray(obs_radius, dtype)
+    t = jnp.arange(path.shape[0], dtype=dtype) * jnp.asarray(dt, dtype)
+    tau = ttc_min(pe, ve, po, vo, r_e + r_o)
+    gap = jax.vmap(lambda p, r: pet(t, pe, p, r_e, r).pet, in_axes=(1, 0))(po, r_o)
+    return RunCriticality(tau, gap)
+
+
+def batch_criticality(
+    dt, paths, obs_pos, obs_vel, ego_radius, obs_radius, *, batch_size: int | None = None
+) -> RunCriticality:
+    """:func:`run_criticality` over a batch of paths (B, T + 1, 4) of one scenario: (B, K) each.
+
+    PET's crossing search holds (T, T) segment pairs per obstacle, so the runs go through in
+    groups of ``batch_size`` (default: about 4M pairs at a time) rather than all vmapped at once.
+    """
+    paths = jnp.asarray(paths)
+    n_steps, n_obs = paths.shape[1], jnp.shape(obs_pos)[1]
+    if batch_size is None:
+        batch_size = max(1, min(paths.shape[0], 2**22 // (n_obs * n_steps * n_steps)))
+    return _batch_criticality(
+        jnp.asarray(dt, paths.dtype), paths, jnp.asarray(obs_pos), jnp.asarray(obs_vel),
+        jnp.asarray(ego_radius), jnp.asarray(obs_radius), batch_size,
+    )  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnums=6)
+def _batch_criticality(dt, paths, obs_pos, obs_vel, ego_radius, obs_radius, batch_size):
+    def one(path):
+        return run_criticality(dt, path, obs_pos, obs_vel, ego_radius, obs_radius)
+
+    return jax.lax.map(one, paths, batch_size=batch_size)

@@ -21,6 +21,15 @@ Figures that discriminate between filters when every run succeeds (issue 14):
   (``RunMetrics.true_cbc_violations``; the row is the filter's own, ``tan delta`` linearised at
   the nominal steering, so that the figure measures the position and velocity uncertainty the
   risk level speaks of): the empirical counterpart of the risk level eps.
+
+Criticality figures (issue 16; only where the runs have ``ttc_min_s`` and ``pet_s``, the
+scenario files' runs, ``wbjax.criticality``), order statistics over the cell's runs (numpy's
+``inverted_cdf`` quantile: an observed value, so an infinite TTC stays infinite):
+
+* ``ttc_min_median_s``, ``ttc_min_p05_s``: the median and 5% quantile of the runs' smallest
+  constant-velocity time to collision (``inf``: never on a collision course);
+* ``pet_median_s``, ``pet_p05_s``: the same of the post-encroachment time over the runs whose
+  path crosses an obstacle's (``pet_s`` not NaN), and ``pet_runs``: the share of such runs.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ __all__ = [
     "DEGENERATE_SHARE",
     "SUMMARY_COLUMNS",
     "MARGIN_COLUMNS",
+    "CRITICALITY_COLUMNS",
     "PAPER_TABLE",
     "paper_frame",
 ]
@@ -80,6 +90,15 @@ MARGIN_COLUMNS = (
     "true_cbc_violation_rate",
 )
 """The discriminating figures (module docstring); NaN for per-run files written before them."""
+
+CRITICALITY_COLUMNS = (
+    "ttc_min_median_s",
+    "ttc_min_p05_s",
+    "pet_median_s",
+    "pet_p05_s",
+    "pet_runs",
+)
+"""The criticality figures (module docstring): in a summary only when the runs have them."""
 
 PAPER_TABLE: dict[tuple[int, str], tuple[float, float]] = {
     (1, "CBF"): (1.00, 6.15),
@@ -135,6 +154,28 @@ def _cell(runs: pd.DataFrame) -> dict[str, float]:
         "max_lateral_m": float(runs["max_lateral"].mean()),
         "progress_m": float(runs["progress"].mean()),
         **_margin_figures(runs, d_all),
+        **(_criticality_figures(runs) if "ttc_min_s" in runs else {}),
+    }
+
+
+def _order_statistic(x: np.ndarray, q: float) -> float:
+    return float(np.quantile(x, q, method="inverted_cdf")) if x.size else math.nan
+
+
+def _criticality_figures(runs: pd.DataFrame) -> dict[str, float]:
+    """The criticality figures of a cell (module docstring); NaN for runs without them (a paper
+    scenario's cell beside scenario files in one frame)."""
+    ttc = runs["ttc_min_s"].to_numpy(float)
+    gap = runs["pet_s"].to_numpy(float)
+    have = ~np.isnan(ttc)
+    ttc, gap = ttc[have], gap[have]
+    crossed = gap[~np.isnan(gap)]
+    return {
+        "ttc_min_median_s": _order_statistic(ttc, 0.5),
+        "ttc_min_p05_s": _order_statistic(ttc, 0.05),
+        "pet_median_s": _order_statistic(crossed, 0.5),
+        "pet_p05_s": _order_statistic(crossed, 0.05),
+        "pet_runs": crossed.size / ttc.size if ttc.size else math.nan,
     }
 
 

@@ -200,6 +200,9 @@ class RolloutConfig(NamedTuple):
             actuator, for the steps where no filter acts), and the MPC's previous input is the
             applied one (``u_prev``; the vehicle path's ``ControllerConfig.steer_rate``).
             ``Trajectory.u_safe`` is then the applied input.
+        path: also return the AV's path, its state (x, y, psi, v) at every step and at the end,
+            (T + 1, 4) per run, for measures over the whole run (``wbjax.criticality``); not
+            with ``record``. Default False: the loop without it, as before.
     """
 
     timing: Timing = Timing()
@@ -211,6 +214,7 @@ class RolloutConfig(NamedTuple):
     fusion_iters: int = 0
     record: bool = False
     steer_rate: float | None = None
+    path: bool = False
 
 
 DEFAULT_ROLLOUT = RolloutConfig()
@@ -554,7 +558,7 @@ def simulate(
 
     Returns:
         RunMetrics (one-obstacle form) or :class:`KRunMetrics` (K form), and the Trajectory too
-        when ``config.record``.
+        when ``config.record``, or the path (T + 1, 4) when ``config.path``.
     """
     return _simulate(scenario, method, key, config, controller, _initial_carry(scenario, config))
 
@@ -568,6 +572,8 @@ def _simulate(
     carry0: _Carry,
 ) -> RunMetrics | tuple[RunMetrics, Trajectory]:
     """:func:`simulate` from the carry ``carry0`` (:func:`_initial_carry`)."""
+    if config.record and config.path:
+        raise ValueError("RolloutConfig: record and path exclude each other")
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
     u_min, u_max = input_box(params, dtype)
@@ -792,6 +798,8 @@ def _simulate(
                 age=jnp.where(present, age, 0.0),
                 true_cbc=true_cbc,
             )
+        elif config.path:
+            record = jnp.stack(s)
         return new, record
 
     start = VehicleState(*(jnp.asarray(x, dtype) for x in scenario.start))
@@ -830,11 +838,13 @@ def _simulate(
         true_cbc_violations=last.true_cbc_violations,
     )
     if single:  # the one-obstacle form: today's outputs, without the K axis
-        records = None if records is None else records._replace(**{
+        records = records if records is None or config.path else records._replace(**{
             f: getattr(records, f)[:, 0] for f in _PER_OBSTACLE_FIELDS
         })  # fmt: skip
     else:
         metrics = KRunMetrics(metrics, ObstacleMetrics(min_k, t_min_k, contact, margin_k))
+    if config.path:  # the states at every step and at the end
+        return metrics, jnp.concatenate([records, jnp.stack(end)[None]])
     return (metrics, records) if config.record else metrics
 
 

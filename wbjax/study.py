@@ -12,6 +12,11 @@ three methods plus ``none``, and any scenario files (``StudySpec.scenario_files`
 name, K obstacles, its own run length), each cell's per-run figures written to ``DIR/cells/`` as
 soon as the cell is done, and ``summary.csv`` rewritten after every cell, every file atomically and
 ``study.json`` first, so an interrupted study keeps what it computed and ``resume`` finishes it.
+
+A scenario file's runs also get the criticality columns (``evaluate``'s ``radii``: TTC minimum and
+PET from each run's path, ``wbjax.criticality``; their summaries ``metrics.CRITICALITY_COLUMNS``)
+and, with trajectories, ``trajectories_NAME.npz`` (the first runs' paths of every method, taken
+from the study's own batches); the paper's scenarios run as before, without them.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from wbjax import criticality as criticality_lib
 from wbjax import methods, metrics, outputs, rollout, scenario_build, scenarios, sensors
 from wbjax import scenario_file as scenario_files_lib
 from wbjax.figures import trajectories
@@ -68,6 +74,8 @@ def evaluate(
     chunk_size: int = 2048,
     first_run: int = 0,
     on_chunk: Callable[[int], None] | None = None,
+    radii: tuple[float, Sequence[float]] | None = None,
+    paths: list | None = None,
 ) -> pd.DataFrame:
     """Per-run figures of runs ``first_run .. first_run + n_runs - 1`` (one row per run).
 
@@ -81,9 +89,18 @@ def evaluate(
             reproducible for a given chunk_size, whatever the device count).
         first_run: index of the first run (to extend a study or split it into tasks).
         on_chunk: called with the number of runs finished after each chunk (progress bars).
+        radii: ``(R_v, (R_o,k, ...))``, the ego's and each obstacle's disc radius: also the
+            criticality columns (``wbjax.criticality.run_criticality`` on each run's path, the
+            batch run with ``RolloutConfig.path``): ``ttc_min_s`` (the smallest over the
+            obstacles) and ``pet_s`` (the smallest over the obstacles whose paths cross the
+            ego's, NaN if none), and with K obstacles ``ttc_min_s_k``, ``pet_s_k`` per obstacle.
+            None (default): without them, the batch as before.
+        paths: with ``radii``, a list that receives each chunk's AV paths, (runs, T + 1, 4)
+            numpy arrays (``RolloutConfig.path``), in run order.
 
     Returns:
-        DataFrame with ``run`` and the :class:`rollout.RunMetrics` fields.
+        DataFrame with ``run`` and the :class:`rollout.RunMetrics` fields (then the criticality
+        and per-obstacle columns, where there are any).
     """
     if n_runs < 1:
         raise ValueError(f"n_runs must be >= 1, got {n_runs}")
@@ -94,14 +111,21 @@ def evaluate(
     # of run r in it (r mod chunk_size), as a single device, so the results are bit-identical.
     # (XLA vectorises reductions by batch shape, so a run's last bits depend on the shape.)
     chunk = max(1, min(chunk_size, n_runs)) * n_dev
-    batch = rollout.batch_simulator(config)
+    batch = rollout.batch_simulator(config if radii is None else config._replace(path=True))
     parts = []
     for start in range(first_run, first_run + n_runs, chunk):
         count = min(chunk, first_run + n_runs - start)
         keys = rollout.run_keys(seed, chunk, start)  # full chunk: one compiled shape
         if sharding is not None:
             keys = jax.device_put(keys, sharding)
-        out = jax.device_get(batch(scenario, method, keys, controller))
+        out = batch(scenario, method, keys, controller)
+        crit = None
+        if radii is not None:
+            out, chunk_paths = out
+            crit = _criticality(scenario, config, radii, chunk_paths)
+            if paths is not None:
+                paths.append(np.asarray(jax.device_get(chunk_paths))[:count])
+        out = jax.device_get(out)
         per_obstacle = {}
         if isinstance(out, rollout.KRunMetrics):  # K obstacles: the run's and each obstacle's
             out, obstacles = out
@@ -109,6 +133,14 @@ def evaluate(
                 for j in range(np.shape(v)[1]):
                     per_obstacle[f"{f}_{j}"] = np.asarray(v)[:count, j]
         part = {f: np.asarray(v)[:count] for f, v in out._asdict().items()}
+        if crit is not None:
+            ttc, gap = (np.asarray(v)[:count] for v in crit)
+            part["ttc_min_s"] = ttc.min(axis=1)
+            part["pet_s"] = np.fmin.reduce(gap, axis=1)  # NaN only where no obstacle crosses
+            if per_obstacle:
+                for j in range(ttc.shape[1]):
+                    per_obstacle[f"ttc_min_s_{j}"] = ttc[:, j]
+                    per_obstacle[f"pet_s_{j}"] = gap[:, j]
         part["run"] = np.arange(start, start + count)
         parts.append(pd.DataFrame({**part, **per_obstacle}))
         if on_chunk is not None:
@@ -116,6 +148,22 @@ def evaluate(
     frame = pd.concat(parts, ignore_index=True)
     extra = [c for c in frame.columns if c not in ("run", *rollout.RunMetrics._fields)]
     return frame[["run", *rollout.RunMetrics._fields, *extra]]
+
+
+def _criticality(scenario, config, radii, paths) -> criticality_lib.RunCriticality:
+    """(B, K) TTC minima and PETs of a batch's paths against the scenario's obstacles."""
+    track = jnp.asarray(scenario.obstacle)
+    velocity = jnp.asarray(scenario.obstacle_velocity)
+    if track.ndim == 2:  # the one-obstacle form
+        track, velocity = track[:, None, :], velocity[:, None, :]
+    ego_radius, obstacle_radii = radii
+    if len(obstacle_radii) != track.shape[1]:
+        raise ValueError(f"radii: {len(obstacle_radii)} radii for {track.shape[1]} obstacles")
+    return jax.device_get(
+        criticality_lib.batch_criticality(
+            config.timing.dt, paths, track, velocity, ego_radius, tuple(obstacle_radii)
+        )
+    )
 
 
 def record_runs(
@@ -211,12 +259,16 @@ def study_scenario(k: int, spec: StudySpec) -> scenarios.Scenario:
 @dataclasses.dataclass(frozen=True)
 class StudyScenario:
     """One scenario of a study: its label (``scenario`` column), the cell key's prefix, the
-    rollout scenario and config."""
+    rollout scenario and config, and for a scenario file the disc radii ``(R_v, (R_o,k, ...))``
+    that give its runs the criticality columns (``evaluate``'s ``radii``; None for the paper's
+    scenarios, whose outputs stay as they were)."""
 
     label: int | str
     key: str
     scenario: scenarios.Scenario
     config: rollout.RolloutConfig
+    radii: tuple[float, tuple[float, ...]] | None = None
+    names: tuple[str, ...] = ()
 
 
 def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
@@ -240,8 +292,52 @@ def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
                 detect_range=jnp.asarray(spec.detect_range, scen.detect_range.dtype)
             )
         config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
-        out.append(StudyScenario(file_spec.name, file_spec.name, scen, config))
+        radii = (file_spec.ego_radius, tuple(ob.radius for ob in file_spec.obstacles))
+        names = tuple(ob.name for ob in file_spec.obstacles)
+        out.append(StudyScenario(file_spec.name, file_spec.name, scen, config, radii, names))
     return out
+
+
+def _from_paths(cell: StudyScenario, kept: tuple) -> tuple:
+    """``record_runs``'s answer, for the trajectory figures, from the AV paths (R, T + 1, 4) and
+    ``success`` (R,) of the first runs that ``evaluate`` kept (no second compilation): the
+    states, the true obstacle tracks and the centre distances at every step."""
+    paths, success = kept
+    track = np.asarray(cell.scenario.obstacle)
+    n_steps = paths.shape[1] - 1
+    single = track.ndim == 2
+    k_track = track[:, None, :] if single else track
+    distance = np.linalg.norm(paths[:, :, None, :2] - k_track[None], axis=-1)[:, :n_steps]
+    obstacle = np.broadcast_to(k_track[:n_steps], (len(paths), *k_track[:n_steps].shape))
+    empty = rollout.Trajectory(*([None] * len(rollout.Trajectory._fields)))
+    tr = empty._replace(
+        state=paths[:, :n_steps],
+        obstacle=obstacle[:, :, 0] if single else obstacle,
+        distance=distance[..., 0] if single else distance,
+    )
+    metrics_ = rollout.RunMetrics(*([None] * len(rollout.RunMetrics._fields)))
+    return metrics_._replace(success=np.asarray(success, bool)), tr
+
+
+def _save_paths(tmp: Path, cell: StudyScenario, recorded: dict) -> None:
+    """``trajectories_KEY.npz`` of a scenario file's cell: per recorded method ``state_METHOD``
+    (R, T, 4) and ``success_METHOD`` (R,), the true ``obstacle`` tracks (T, K, 2), their
+    ``obstacle_names`` and the ``reference`` (n, 2) (``wbjax scenario plot`` draws them)."""
+    arrays = {}
+    track = None
+    for name, (m, tr) in recorded.items():
+        arrays[f"state_{name}"] = np.asarray(tr.state)
+        arrays[f"success_{name}"] = np.asarray(getattr(m, "run", m).success)
+        track = np.asarray(tr.obstacle)[0]
+    if track.ndim == 2:  # the one-obstacle form
+        track = track[:, None, :]
+    ref = cell.scenario.reference
+    with open(tmp, "wb") as f:  # (a file object: numpy would add .npz to the temporary name)
+        np.savez(
+            f, **arrays, obstacle=track, obstacle_names=np.array(cell.names),
+            reference=np.stack([np.asarray(ref.x), np.asarray(ref.y)], axis=1),
+            methods=np.array(list(recorded)), dt=np.asarray(cell.config.timing.dt),
+        )  # fmt: skip
 
 
 def _cell_path(out: Path, key: str, name: str) -> Path:
@@ -319,6 +415,7 @@ def reproduce(
         log(f"resume: {len(record['seconds_per_cell'])} cells already written in {out}")
     controller = rollout.DEFAULT_CONTROLLER_PARAMS._replace(nominal_fallback=spec.nominal_fallback)
     frames = []
+    kept: dict[str, tuple] = {}  # a scenario file's cell: the AV paths of its first runs
     study = study_scenarios(spec)
     for cell in study:
         for name in spec.methods:
@@ -329,6 +426,7 @@ def reproduce(
                     progress(spec.runs)
                 continue
             t0 = time.perf_counter()
+            chunks = [] if cell.radii is not None and spec.trajectories else None
             runs = evaluate(
                 cell.scenario,
                 rollout.method(name),
@@ -338,7 +436,12 @@ def reproduce(
                 controller=controller,
                 chunk_size=spec.chunk_size,
                 on_chunk=progress,
+                radii=cell.radii,
+                paths=chunks,
             )
+            if chunks is not None:
+                n_kept = min(spec.trajectories, spec.runs)
+                kept[key] = (np.concatenate(chunks)[:n_kept], runs["success"].to_numpy()[:n_kept])
             runs.insert(0, "method", name)
             runs.insert(0, "scenario", cell.label)
             outputs.atomic_write(path, lambda tmp, runs=runs: runs.to_parquet(tmp, index=False))
@@ -365,7 +468,9 @@ def reproduce(
             path = out / f"trajectories_{cell.key}.png"
             runs = range(spec.trajectories)
             recorded = {
-                name: record_runs(
+                name: _from_paths(cell, kept[f"{cell.key}/{name}"])
+                if f"{cell.key}/{name}" in kept
+                else record_runs(
                     cell.scenario,
                     rollout.method(name),
                     runs,
@@ -377,6 +482,17 @@ def reproduce(
             }
             trajectories.trajectories(cell.scenario, cell.label, recorded, path)
             record["figures"].append(path.name)
+            if cell.radii is not None:  # a scenario file: its runs' paths, for other figures
+                paths_of = {
+                    n: _from_paths(cell, kept[f"{cell.key}/{n}"])
+                    for n in spec.methods
+                    if f"{cell.key}/{n}" in kept
+                }
+                for n, r in recorded.items():  # (cells a resumed study had already written)
+                    paths_of.setdefault(n, r)
+                npz = out / f"trajectories_{cell.key}.npz"
+                outputs.atomic_write(npz, lambda tmp, c=cell, r=paths_of: _save_paths(tmp, c, r))
+                record["figures"].append(npz.name)
             outputs.kill_point("figure")
     record.update(
         complete=True,

@@ -65,7 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="also run the scenario of this TOML file (docs/scenarios.md; its name labels the "
         "cells, K obstacles, its own run length and sensing; the sensing flags apply on top, "
-        "--detect-range replaces the file's when given); repeatable; default: none",
+        "--detect-range replaces the file's when given); its runs also get the criticality "
+        "columns ttc_min_s and pet_s (per obstacle too) and DIR/trajectories_NAME.npz (the "
+        "recorded runs, for `wbjax scenario plot`); repeatable; default: none",
     )
     p.add_argument(
         "--methods",
@@ -202,4 +204,15 @@ def _run(spec, args: argparse.Namespace, sensing) -> int:
         print(f"wrote {args.out / name}")
     for cell in cells if spec.trajectories else ():
         print(f"wrote {args.out / f'trajectories_{cell.key}.png'}")
+        if cell.radii is not None:
+            print(f"wrote {args.out / f'trajectories_{cell.key}.npz'}")
+    crit = [c for c in metrics.CRITICALITY_COLUMNS if c in summary.columns]
+    if crit:
+        rows = summary[summary["ttc_min_median_s"].notna()]
+        print("\ncriticality (scenario files: TTC minimum and PET over the runs, s)")
+        print(rows[["scenario", "method", *crit]].to_string(index=False, float_format=_fmt))
     return 0
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3f}"

@@ -57,7 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(
         dest="scenario_action", metavar="ACTION", required=True,
         help="import: convert a CommonRoad XML file (`wbjax scenario import --help`); check: "
-        "validate scenario files (no default: the action is required)",
+        "validate scenario files; plot: draw a study's runs over a CommonRoad file's lanelets "
+        "(no default: the action is required)",
     )  # fmt: skip
     c = sub.add_parser(
         "check",
@@ -71,6 +72,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--plot-dir", type=flags.out_dir, default=None, metavar="DIR",
         help="also draw each file that validates into DIR/NAME.png: the road, the nominal ego "
         "and each obstacle's track, solid where visible (default: no figures)",
+    )  # fmt: skip
+    g = sub.add_parser(
+        "plot",
+        help="draw a study's recorded runs over a CommonRoad file's lanelets",
+        description="Draw the runs that `wbjax reproduce --scenario-file NAME.toml --trajectories "
+        "R` recorded (its DIR/trajectories_NAME.npz: the AV's paths per method, the obstacles' "
+        "true tracks, the reference) over the lanelets of the CommonRoad file the scenario was "
+        "imported from, one panel per method. Exit status 2 on an unreadable file.",
+    )
+    g.add_argument("file", type=Path, metavar="FILE.xml", help="the CommonRoad scenario")
+    g.add_argument("runs", type=Path, metavar="RUNS.npz",
+                   help="a study's trajectories_NAME.npz")  # fmt: skip
+    g.add_argument(
+        "--out", type=flags.out_file, required=True, metavar="FIG.png",
+        help="the figure to write (replaced if it exists)",
     )  # fmt: skip
     q = sub.add_parser(
         "import",
@@ -120,6 +136,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="use these lanelets (in order, each a successor of the one before) as the route "
         "instead of the search (default: the search)",
     )  # fmt: skip
+    q.add_argument(
+        "--near-route", type=flags.positive_float, default=None, metavar="R",
+        help="keep only the obstacles whose disc comes within R m of the stretch of route the "
+        "ego drives during the run (fewer obstacles, a cheaper closed loop; the others still "
+        "occlude, a note lists them; default: keep all)",
+    )  # fmt: skip
 
 
 def _error(msg: str) -> int:
@@ -138,6 +160,7 @@ def _command(args: argparse.Namespace) -> str:
         ("--discs", None if args.discs == "auto" else args.discs),
         ("--sensing", None if args.sensing == "scenario2" else args.sensing),
         ("--route", None if args.route is None else ",".join(map(str, args.route))),
+        ("--near-route", args.near_route),
         ("--plot", args.plot),
     ]
     for flag, value in flags:
@@ -174,10 +197,35 @@ def check(args: argparse.Namespace) -> int:
     return rc
 
 
+def plot(args: argparse.Namespace) -> int:
+    """Draws ``args.runs`` over the lanelets of ``args.file``."""
+    import zipfile
+
+    from wbjax import scenario_import as si
+
+    def fail(msg: str) -> int:
+        print(f"wbjax scenario plot: error: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        src = si.read(args.file)
+    except (si.MissingExtraError, si.ScenarioImportError) as exc:
+        return fail(str(exc))
+    from wbjax.scenario_import.plot import runs_figure
+
+    try:
+        print(f"figure: {runs_figure(src, args.runs, args.out)}")
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        return fail(f"{args.runs}: not a study's trajectories file ({type(exc).__name__}: {exc})")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Imports ``args.file`` and writes ``args.out``; prints what the import decided."""
     if args.scenario_action == "check":
         return check(args)
+    if args.scenario_action == "plot":
+        return plot(args)
     from wbjax import scenario_import as si
 
     opts = si.ImportOptions(
@@ -188,6 +236,7 @@ def run(args: argparse.Namespace) -> int:
         discs=args.discs,
         sensing=args.sensing,
         route=args.route,
+        near_route=args.near_route,
     )
     try:
         src = si.read(args.file)

@@ -27,6 +27,12 @@ The conversion, step by step (each choice is documented in ``docs/commonroad.md`
    centre, ``sensor_offset`` ahead of the rear axle) to each obstacle's recorded position,
    blocked by the other obstacles' shapes and the static obstacles (:mod:`wbjax.occlusion`); an
    obstacle is also invisible outside its recorded time span. Written as visibility windows.
+6. **Near the route** (``near_route`` R, off by default): an obstacle is kept when its one-disc
+   cover (the circle, or the disc of half the bounding box's diagonal) comes within R m of the
+   part of the reference path that the nominal ego drives over during the run (from its start
+   to ``v * horizon`` along the route), at some control step at which the obstacle is present;
+   the retimed obstacle is always kept. The others are left out of the file (a note lists them)
+   but still occlude the kept ones: the visibility is computed with every obstacle first.
 """
 
 from __future__ import annotations
@@ -72,6 +78,8 @@ class ImportOptions(NamedTuple):
         ds: spacing of the resampled reference path, m.
         preview_s: road the reference must have beyond the run (the MPC's look-ahead), s.
         route: lanelet ids to use as the route instead of the search (in order), or None.
+        near_route: keep only the obstacles that come within this many metres of the ego's
+            route during the run (``--near-route R``; module docstring, 6), or None: all.
     """
 
     ego_speed: float | None = None
@@ -86,6 +94,7 @@ class ImportOptions(NamedTuple):
     ds: float = 1.0
     preview_s: float = 1.2
     route: tuple[int, ...] | None = None
+    near_route: float | None = None
 
 
 _ROAD_MARGIN = 2.0  # metres of road kept beyond the preview
@@ -300,6 +309,8 @@ def build(src: SourceScenario, opts: ImportOptions | None = None) -> ImportedSce
         )
     if opts.horizon is not None and not opts.horizon > 0:
         raise ScenarioImportError(f"--horizon must be > 0 s, got {opts.horizon}")
+    if opts.near_route is not None and not opts.near_route > 0:
+        raise ScenarioImportError(f"--near-route must be > 0 m, got {opts.near_route}")
     v = float(pr.v if opts.ego_speed is None else opts.ego_speed)
     if not v > 0:
         raise ScenarioImportError(
@@ -439,11 +450,20 @@ def build(src: SourceScenario, opts: ImportOptions | None = None) -> ImportedSce
     # --- the scenario file's obstacles (one entry per disc)
     out: list[ImportedObstacle] = []
     t_end = steps * opts.dt
+    far = []
+    if opts.near_route is not None:
+        driven = geo.point_at(path, np.linspace(s_start, s_start + v * t_end, steps + 1))
     for k, ob in enumerate(obstacles):
         tk = times[ob.id] + shifts[ob.id]
         if tk[-1] < 0 or tk[0] > t_end:
             notes.append(f"obstacle {ob.id} ({ob.type}) is not present during the run; left out")
             continue
+        if opts.near_route is not None and not shifts[ob.id]:
+            reach = geo.disc_cover(ob.body.outline, ob.body.circle, single=True)[0].radius
+            gap = geo.distance_to_polyline(driven, centres[exists[:, k], k]) - reach
+            if not np.any(gap <= opts.near_route):
+                far.append(f"{ob.id} ({ob.type}, {gap.min():.1f} m)")
+                continue
         cover = geo.disc_cover(ob.body.outline, ob.body.circle, single=opts.discs == "one")
         win = occlusion.windows(vis[:, k], opts.dt)
         for j, d in enumerate(cover):
@@ -451,6 +471,16 @@ def build(src: SourceScenario, opts: ImportOptions | None = None) -> ImportedSce
             wp = _waypoints(tk, ob.xy + off, t_end, hold=bool(shifts[ob.id]))
             name = f"{ob.type}-{ob.id}" + (f"/{j}" if len(cover) > 1 else "")
             out.append(ImportedObstacle(name, ob.id, ob.type, j, d.radius, wp, win, shifts[ob.id]))
+    if far:
+        notes.append(
+            f"--near-route {opts.near_route:g} m: left out {len(far)} obstacles that stay farther "
+            f"from the ego's route during the run (they still occlude the others): {', '.join(far)}"
+        )
+    if far and not out:
+        raise ScenarioImportError(
+            f"{src.path}: no dynamic obstacle comes within --near-route {opts.near_route:g} m "
+            "of the ego's route during the run"
+        )
 
     return ImportedScenario(
         name=src.name,
