@@ -50,7 +50,8 @@ def _kind(name: str) -> str:
 
 
 def runs_figure(src: SourceScenario, runs: str | Path, path: str | Path, title: str = "") -> Path:
-    """Recorded closed-loop runs over the file's lanelets, one panel per method: the reference
+    """Recorded closed-loop runs over the file's lanelets, one panel per method (three a row):
+    the reference
     (dashed), each obstacle's true track (one line per road user: the mean of its discs;
     pedestrians red, cyclists orange, motor vehicles blue; a dot at its start, a cross at its
     end), and the AV's paths (rear axle; green where the run kept clear of every obstacle, red
@@ -76,8 +77,12 @@ def runs_figure(src: SourceScenario, runs: str | Path, path: str | Path, title: 
     states = [data[f"state_{m}"] for m in methods]
     xy = np.concatenate([s[..., :2].reshape(-1, 2) for s in states] + [ref])
     lo, hi = xy.min(axis=0) - 15.0, xy.max(axis=0) + 15.0
-    fig, axes = plt.subplots(1, len(methods), figsize=(6.5 * len(methods), 6.5), squeeze=False)
-    for ax, m, st in zip(axes[0], methods, states, strict=True):
+    cols = min(3, len(methods))
+    rows = -(-len(methods) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.0 * cols, 6.0 * rows), squeeze=False)
+    for ax in axes.flat[len(methods) :]:
+        ax.set_axis_off()
+    for ax, m, st in zip(axes.flat, methods, states, strict=False):
         draw_lanelets(ax, src)
         ax.plot(ref[:, 0], ref[:, 1], "k--", lw=0.8, label="reference path")
         for user, idx in users.items():
