@@ -105,7 +105,7 @@ def trajectories(scenario: Scenario, k: int | str, recorded: dict, path: Path) -
             ax.axhline(0.0, color="0.8", lw=0.8, zorder=0)
         ax.set_title(f"{title}: {name} ({n_ok}/{len(runs)} runs succeed)")
         ax.set_xlabel("x (m)")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")  # the limits hold every path (datalim cropped x)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower left", fontsize=8)
     np.atleast_1d(axes)[0].set_ylabel("y (m)")
