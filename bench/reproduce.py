@@ -19,7 +19,10 @@ sensing settings, REV, ...) ``--repeats`` times and the fastest run time of each
 (the run time excludes the first chunk's compilation). ``--sensing iid,realistic`` times this
 tree under each sensing preset (``wbjax.rt.sensors.SENSING_PRESETS``); REV runs its own default
 (the code of an older commit may not know the presets). Prints both and the ratios and writes
-``bench/results/reproduce_compare.json``::
+``bench/results/reproduce_compare.json``. Beside the wall times each child reports its CPU time
+(``time.process_time``: user + sys of all its threads), the run's the same way as the wall time
+(the chunks' CPU time less the first chunk's excess); on a shared machine the CPU time is far
+less sensitive to the load than the wall time, and the ratios are printed for both::
 
     python bench/reproduce.py --compare main --runs 1000 --sensing iid,realistic --repeats 2
 """
@@ -68,15 +71,18 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     cells = [(k, m) for k in scenarios.PAPER_SCENARIOS for m in PAPER_METHODS]
     chunk = min(chunk_size, runs)
     chunk_times: list[float] = []
-    last = [time.perf_counter()]
+    chunk_cpu: list[float] = []  # the process's CPU time (all threads, user + sys) per chunk
+    last = [time.perf_counter(), time.process_time()]
 
     def tick(_count: int) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         chunk_times.append(now - last[0])
-        last[0] = now
+        chunk_cpu.append(cpu - last[1])
+        last[0], last[1] = now, cpu
 
     t0 = time.perf_counter()
-    last[0] = t0
+    cpu0 = time.process_time()
+    last[0], last[1] = t0, cpu0
     per_cell = {}
     for k, name in cells:
         tc = time.perf_counter()
@@ -86,8 +92,13 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
         )  # fmt: skip
         per_cell[f"scenario{k}/{name}"] = time.perf_counter() - tc
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - cpu0
     steady = sorted(chunk_times[1:])[len(chunk_times[1:]) // 2] if len(chunk_times) > 1 else 0.0
     compile_s = max(chunk_times[0] - steady, 0.0)
+    # the same estimate in CPU time: the first chunk's CPU time minus a later chunk's
+    steady_cpu = sorted(chunk_cpu[1:])[len(chunk_cpu[1:]) // 2] if len(chunk_cpu) > 1 else 0.0
+    compile_cpu = max(chunk_cpu[0] - steady_cpu, 0.0)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     n_steps = rollout.DEFAULT_ROLLOUT.timing.n_steps
     total_runs = runs * len(cells)
     return {
@@ -100,6 +111,10 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
         "wall_s_including_compile": wall,
         "compile_s_estimate": compile_s,
         "run_s": wall - compile_s,
+        "cpu_s_including_compile": cpu,
+        "compile_cpu_s_estimate": compile_cpu,
+        "run_cpu_s": cpu - compile_cpu,
+        "process_cpu_s": usage.ru_utime + usage.ru_stime,
         "rollout_steps_per_s": total_runs * n_steps / (wall - compile_s),
         "rollout_steps_per_s_including_compile": total_runs * n_steps / wall,
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
@@ -155,25 +170,45 @@ def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: 
                     f"[{i + 1}/{repeats}] {who}: {r['total_runs']} runs, run "
                     f"{r['run_s']:.2f} s + compile ~{r['compile_s_estimate']:.1f} s, "
                     f"{r['rollout_steps_per_s']:,.0f} rollout-steps/s, load "
-                    f"{r['load_average_start'][0]:.2f}",
+                    f"{r['load_average_start'][0]:.2f}, CPU run {r['run_cpu_s']:.2f} s + "
+                    f"compile ~{r['compile_cpu_s_estimate']:.1f} s",
                     flush=True,
                 )
     finally:
         _git("worktree", "remove", "--force", str(tree))
         shutil.rmtree(tmp, ignore_errors=True)
+    print(
+        "\n| round | code | sensing | run time (s) | run CPU time (s) | compile (s) | "
+        "load average at start |\n|---|---|---|---|---|---|---|"
+    )
+    for i in range(repeats):
+        for label in ["rev", *sensings]:
+            r = runs_by[label][i]
+            print(
+                f"| {i + 1} | {rev if label == 'rev' else 'this tree'} | {r['sensing']} | "
+                f"{r['run_s']:.2f} | {r['run_cpu_s']:.2f} | {r['compile_s_estimate']:.0f} | "
+                f"{r['load_average_start'][0]:.1f} |"
+            )
+    print()
     best = {label: min(rs, key=lambda r: r["run_s"]) for label, rs in runs_by.items()}
+    best_cpu = {label: min(r["run_cpu_s"] for r in rs) for label, rs in runs_by.items()}
     ratios = {}
     for s in sensings:
         ratio = best[s]["run_s"] / best["rev"]["run_s"]
+        cpu_ratio = best_cpu[s] / best_cpu["rev"]
         ratios[s] = {
             "run_s_ratio_to_rev": ratio,
             "cost_change_percent": 100 * (ratio - 1),
             "wall_incl_compile_ratio_to_rev": best[s]["wall_s_including_compile"]
             / best["rev"]["wall_s_including_compile"],
+            "run_cpu_s_ratio_to_rev": cpu_ratio,
+            "cpu_cost_change_percent": 100 * (cpu_ratio - 1),
         }
         print(
             f"this tree ({s}) / {rev}: run time x{ratio:.3f} ({100 * (ratio - 1):+.1f}% per run), "
-            f"fastest of {repeats}: {best[s]['run_s']:.2f} s against {best['rev']['run_s']:.2f} s"
+            f"fastest of {repeats}: {best[s]['run_s']:.2f} s against {best['rev']['run_s']:.2f} s; "
+            f"run CPU time x{cpu_ratio:.3f} ({100 * (cpu_ratio - 1):+.1f}%), least of {repeats}: "
+            f"{best_cpu[s]:.2f} s against {best_cpu['rev']:.2f} s"
         )
     return {
         "rev": rev,
@@ -183,6 +218,7 @@ def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: 
         "runs_per_cell": runs,
         "repeats": repeats,
         "best": best,
+        "least_run_cpu_s": best_cpu,
         "ratios": ratios,
         "all": runs_by,
     }
@@ -265,7 +301,8 @@ def main() -> int:
         print(
             f"{r['total_runs']:>6} runs ({runs} per cell x {r['cells']} cells): "
             f"{r['wall_s_including_compile']:.1f} s wall incl. compile "
-            f"(compile ~{r['compile_s_estimate']:.1f} s, run {r['run_s']:.1f} s), "
+            f"(compile ~{r['compile_s_estimate']:.1f} s, run {r['run_s']:.1f} s; CPU run "
+            f"{r['run_cpu_s']:.1f} s), "
             f"{r['rollout_steps_per_s']:,.0f} rollout-steps/s, peak RSS "
             f"{r['peak_rss_gib']:.2f} GiB, load {load0[0]:.2f}",
             flush=True,
