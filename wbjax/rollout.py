@@ -675,8 +675,10 @@ def _simulate(
 
         def perceive(seen: _Seen, track, obstacle_id, distance_k):
             """Sensors, hold, fusion and tracker of one obstacle (module docstring, 1-3)."""
-            key_k = obstacle_key(key, obstacle_id)
-            own = step_noise(key_k, k, config.samples, dtype)
+            # the one-obstacle form's obstacle is id 0, whose key is the run's: its draws are the
+            # step's (drawn once; the same numbers)
+            key_k = key if single else obstacle_key(key, obstacle_id)
+            own = noise if single else step_noise(key_k, k, config.samples, dtype)
             readings, sensing = sense(
                 seen.sensing, suite, key_k, k, own.sensors._replace(gps=noise.sensors.gps), pos,
                 distance_k, track, scenario.detect_range, timing.dt,
