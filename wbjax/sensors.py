@@ -422,11 +422,9 @@ def sense(
     carried = phi * state.gps_error
     e = carried + c * step.gps
     gps = av_position + suite.gps.bias + carried + c * step.gps
-    # step k's row of the history, written by a select over the whole history: under vmap (the
-    # history is per run, k is not) a dynamic update becomes a scatter and copies of the buffer
-    row = jnp.concatenate([e, distance[None]]).astype(dtype)
-    steps = jnp.arange(state.history.shape[0])
-    history = jnp.where((steps == k)[:, None], row[None, :], state.history)
+    history = lax.dynamic_update_index_in_dim(
+        state.history, jnp.concatenate([e, distance[None]]).astype(dtype), k, 0
+    )
 
     # the newest arrived reading per obstacle sensor: n = floor((t - latency) / P)
     P = _periods(suite.rate, dt)
@@ -446,9 +444,7 @@ def sense(
     i = jnp.clip(i, 0, track.shape[0] - 2)
     truth = track[i] + frac[:, None] * (track[i + 1] - track[i])
     j = jnp.clip(_grid(jnp.maximum(stamp, 0.0), dt)[0], 0, k)
-    # (3, 3): the GPS error and the distance when each reading was made (a reading of step k:
-    # the row just written, taken as is)
-    at_gen = jnp.where((j == k)[:, None], row[None, :], state.history[j])
+    at_gen = history[j]  # (3, 3): the GPS error and the distance when each reading was made
     frame = jnp.where(suite.relative[:, None], at_gen[:, :2], 0.0)
     obstacle = truth + suite.obstacle.bias + frame + suite.obstacle.std * z_obs
     delivered = arrived & (u >= suite.dropout) & (at_gen[:, 2] <= detect_range)
