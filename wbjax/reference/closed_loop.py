@@ -165,8 +165,12 @@ def _draws_fn(dtype: str):
     return jax.jit(jax.vmap(lambda key, n: reading_noise(key, n, dt), (None, 0)))
 
 
-def world_of(sc: Scenario, n_steps: int, dt: float, draws: SensorDraws) -> SensorWorld:
-    """The numpy sensor processes of a (numpy) scenario's suite, on a run's ``draws``."""
+def world_of(
+    sc: Scenario, n_steps: int, dt: float, draws: SensorDraws, track=None, visible=None
+) -> SensorWorld:
+    """The numpy sensor processes of a (numpy) scenario's suite, on a run's ``draws``: of its
+    obstacle, or of one obstacle of a K-obstacle scenario, ``track`` (T + 1, 2) with its
+    visibility (T + 1,) (default: always visible)."""
     suite = sc.suite
     return SensorWorld(
         gps_tau=float(suite.gps_tau),
@@ -179,9 +183,10 @@ def world_of(sc: Scenario, n_steps: int, dt: float, draws: SensorDraws) -> Senso
         obs_std=suite.obstacle.std,
         dropout=suite.dropout,
         detect_range=float(sc.detect_range),
-        track=sc.obstacle,
+        track=sc.obstacle if track is None else track,
         dt=dt,
         draws=draws,
+        visible=visible,
     )
 
 
@@ -474,7 +479,7 @@ def _simulate_reference_k(
     for i in range(K):
         key_i = obstacle_key(key, int(ids[i]))
         draws = sensor_draws(key_i, n_draws, dtype)._replace(gps=run_gps)
-        worlds.append(_world_k(sc, tracks[:, i], visible[:, i], timing.dt, draws))
+        worlds.append(world_of(sc, T, timing.dt, draws, tracks[:, i], visible[:, i]))
         z_obs.append(run_noise(key_i, T, config.samples, dtype).obstacle)  # (T, J, 2)
     gps_std = sc.suite.gps.std
 
@@ -626,28 +631,6 @@ def _simulate_reference_k(
         metrics, traj, tuple(mpc_status), tuple(filter_status), time.perf_counter() - t_start,
         ObstacleMetrics(min_k, t_min_k, touched, margin_k),
     )  # fmt: skip
-
-
-def _world_k(sc: Scenario, track, visible, dt: float, draws: SensorDraws) -> SensorWorld:
-    """:func:`world_of` for one obstacle of a K-obstacle (numpy) scenario: its ``track``
-    (T + 1, 2) and visibility windows (T + 1,)."""
-    suite = sc.suite
-    return SensorWorld(
-        gps_tau=float(suite.gps_tau),
-        rates=np.asarray(suite.rate, float),
-        latencies=np.asarray(suite.latency, float),
-        relative=np.asarray(suite.relative, bool),
-        gps_bias=suite.gps.bias,
-        gps_std=suite.gps.std,
-        obs_bias=suite.obstacle.bias,
-        obs_std=suite.obstacle.std,
-        dropout=suite.dropout,
-        detect_range=float(sc.detect_range),
-        track=track,
-        dt=dt,
-        draws=draws,
-        visible=visible,
-    )
 
 
 def _step(noise: StepNoise, k: int) -> StepNoise:
