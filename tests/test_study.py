@@ -83,10 +83,8 @@ def test_reproduce_cli_writes_the_study(tmp_path):
     # the same study through the library gives the same runs (same keys, same layout)
     again = study.evaluate(SCEN, rollout.method("WB-CVaR-CBF"), n_runs=4, seed=0)
     mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
-    # a scenario file's runs also have the criticality columns (issue 16), the others unchanged
-    crit = {"ttc_min_s", "pet_s", "ttc_min_s_0", "pet_s_0", "ttc_min_s_1", "pet_s_1"}
-    assert set(mine.columns) - set(again.columns) == crit
-    mine = mine[again.columns]
+    # a paper preset's runs have no criticality columns (those are the scenario files', issue 16)
+    assert set(mine.columns) == set(again.columns)
     pd.testing.assert_frame_equal(mine.reset_index(drop=True), again, check_dtype=False)
 
 
