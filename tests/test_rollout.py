@@ -209,15 +209,18 @@ def test_closed_loop_mpc_accuracy(runs, scen2):
 
 
 def test_rollout_barycenter_is_exact_for_sensor_covariances():
-    """fusion_iters=0 (the rollout's default) equals 10 Newton steps for diagonal covariances."""
+    """fusion_iters=0 (the rollout's default) equals 10 Newton steps for diagonal covariances.
+    Jitted, as in the rollout: one compilation per ``iters`` (eager, each call re-traced its
+    loops: ~15x slower)."""
+    bary = jax.jit(fusion.barycenter, static_argnames="iters")
     rng = np.random.default_rng(1)
     for _ in range(20):
         std = rng.uniform(0.05, 2.0, (3, 2))
         covs = jnp.asarray(std[:, :, None] ** 2 * np.eye(2))
         means = jnp.asarray(rng.normal(size=(3, 2)))
         w = jnp.asarray(rng.dirichlet(np.ones(3)))
-        a = fusion.barycenter(means, covs, w, iters=0)
-        b = fusion.barycenter(means, covs, w, iters=10)
+        a = bary(means, covs, w, iters=0)
+        b = bary(means, covs, w, iters=10)
         np.testing.assert_allclose(a.cov, b.cov, rtol=1e-12)
         np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12)
 
