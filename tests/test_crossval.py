@@ -107,19 +107,21 @@ def test_run_noise_is_step_noise() -> None:
 
 
 def test_crossval_cli_writes_the_csv(tmp_path) -> None:
+    """2 runs of 80 steps with 50 warm iterations: the batch shape and config the tests above
+    compiled (scenario and method are traced), so the CLI reuses that compilation."""
     parser = argparse.ArgumentParser()
     crossval_cli.add_arguments(parser)
     args = parser.parse_args(
-        ["--runs", "1", "--scenario", "1", "--method", "WB-CBF", "--steps", str(N_STEPS)]
+        ["--runs", "2", "--scenario", "1", "--method", "WB-CBF", "--steps", str(N_STEPS)]
         + ["--mpc-warm-iterations", "50", "--no-progress", "--out", str(tmp_path)]
     )
     assert crossval_cli.run(args) == 0
     df = pd.read_csv(tmp_path / "crossval.csv")
-    assert len(df) == 1
+    assert len(df) == 2
     for col in ("max_du_safe", "diverge_step", "max_pos_div", "jax_min_distance",
                 "ref_min_distance", "jax_success", "ref_success"):  # fmt: skip
         assert col in df.columns
-    assert df.max_du_safe[0] < CONTROL_TOL and df.diverge_step[0] == -1
+    assert (df.max_du_safe < CONTROL_TOL).all() and (df.diverge_step == -1).all()
     assert (tmp_path / "crossval.json").exists()
 
 
