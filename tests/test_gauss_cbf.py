@@ -59,9 +59,12 @@ def _case(rng):
     )
 
 
+_BARRIER_MOMENTS = jax.jit(gauss_cbf.barrier_moments)  # one compilation for every case
+
+
 def _moments(c):
     jparams = BarrierParams(*(jnp.asarray(x, jnp.float64) for x in PARAMS))
-    m, C = gauss_cbf.barrier_moments(
+    m, C = _BARRIER_MOMENTS(
         jnp.zeros(2), jnp.asarray(c["gps_std"]), jnp.asarray(c["o"]), jnp.asarray(c["S"]),
         jnp.asarray(c["psi"]), jnp.asarray(c["v"]), jnp.asarray(c["v_o"]), jparams,
         jnp.asarray(2.7), jnp.asarray(c["u_nom"][1]),
