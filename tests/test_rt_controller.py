@@ -12,6 +12,7 @@ from rt_world import STDS, World
 
 from wbjax.rt import cbf, fusion
 from wbjax.rt.controller import (
+    DEFAULT_CONFIG,
     Controller,
     ControllerConfig,
     StepInputs,
@@ -29,7 +30,7 @@ from wbjax.rt.messages import (
     reject_reason,
     validate,
 )
-from wbjax.rt.mpc import MPC, shift_warm_start, straight_lane
+from wbjax.rt.mpc import MPC, TimedReference, shift_warm_start, straight_lane
 
 
 def _inputs(world: World, sensors=("lidar", "camera", "v2x")) -> StepInputs:
@@ -396,6 +397,63 @@ def test_default_options_reproduce_the_golden_commands():
     )
     for seed, want in zip((0, 1), golden, strict=True):
         assert _golden_loop(Controller(), seed) == want
+
+
+# ----------------------------------------------------------------------------- curved roads
+
+
+def _lane_as_timed_reference(config: ControllerConfig, n: int = 80) -> TimedReference:
+    """The default straight lane written as a time-parameterised reference (x along the lane
+    at v_ref, which a heading-0 lane's lateral error ignores)."""
+    x = tuple(config.v_ref * 0.1 * (j + 1) for j in range(n))
+    return TimedReference(x, (config.y_ref,) * n, (0.0,) * n, (config.v_ref,) * n)
+
+
+def test_a_timed_reference_of_the_straight_lane_gives_the_golden_commands():
+    """The window path (``reference`` given, sliced per replan) on the default lane: the golden
+    commands of the default controller bit for bit, as the default (no reference) gives them."""
+    import json
+    from pathlib import Path
+
+    golden = json.loads(
+        (Path(__file__).parent / "data" / "controller_golden_4a784e6.json").read_text()
+    )
+    cfg = ControllerConfig(reference=_lane_as_timed_reference(DEFAULT_CONFIG))
+    assert _golden_loop(Controller(cfg), 0) == golden[0]
+
+
+def test_reference_window_is_sliced_per_replan_and_clamped():
+    """``reference_at(t)``: entries ``round((t - t0) / mpc.dt) ..`` + H, hand-indexed; before
+    t0 the first H, past the end the last H (the batch path's clamped slice)."""
+    n, H = 30, DEFAULT_CONFIG.mpc.horizon
+    ref = TimedReference(*(tuple(float(100 * f + j) for j in range(n)) for f in range(4)), t0=2.0)
+    ctl = Controller(ControllerConfig(reference=ref))
+    for t, j in [(2.0, 0), (2.1, 1), (2.3000000000000003, 3), (1.0, 0), (3.56, 16), (9.0, 20)]:
+        got = ctl.reference_at(t)
+        for f in range(4):
+            np.testing.assert_array_equal(got[f], 100 * f + np.arange(j, j + H, dtype=float))
+    lane = Controller()
+    assert lane.reference_at(5.0) is lane.reference  # default: the straight lane, always
+
+
+def test_reference_and_object_clearance_round_trip_and_bad_values_name_the_key():
+    ref = _lane_as_timed_reference(DEFAULT_CONFIG, 12)
+    cfg = ControllerConfig(reference=ref, object_clearance={0: 2.8, 7: 3.1})
+    d = config_to_dict(cfg)
+    assert d["object_clearance"] == {"0": 2.8, "7": 3.1} and d["reference"]["t0"] == 0.0
+    assert config_from_dict(d) == cfg
+    assert config_from_dict(config_to_dict(DEFAULT_CONFIG)) == DEFAULT_CONFIG
+    bad = [
+        ({"object_clearance": {"a": 2.0}}, r"controller\.object_clearance\.a: an object id"),
+        ({"object_clearance": {"1": -2.0}}, r"controller\.object_clearance\.1: the margin"),
+        ({"object_clearance": 2.0}, r"controller\.object_clearance: expected a table"),
+        ({"reference": {**d["reference"], "x": [0.0]}}, r"controller\.reference: x, y, psi"),
+        ({"reference": {**d["reference"], "psi": "up"}}, r"controller\.reference\.psi"),
+        ({"reference": {**d["reference"], "z": [0.0]}}, r"controller\.reference\.z: unknown"),
+    ]
+    for table, match in bad:
+        with pytest.raises(ValueError, match=match):
+            config_from_dict(table)
 
 
 def _steady(ctl: Controller, world: World, n: int = 5) -> None:

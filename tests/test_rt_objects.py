@@ -153,6 +153,48 @@ def test_two_objects_equal_the_filter_called_with_both_constraints(method, draws
     assert second_binds >= 3  # the second constraint changed the answer: not a vacuous check
 
 
+class _FixedNominal(Controller):
+    """A controller whose nominal input is always (0, 0), recording the rows its filter got."""
+
+    def __init__(self, config) -> None:
+        super().__init__(config)
+        self.rows, solve_ = [], self.filter.solve
+
+        def spy(A, b, *args):
+            self.rows.append((np.array(A), np.array(b)))
+            return solve_(A, b, *args)
+
+        self.filter.solve = spy
+
+    def nominal(self, s, t, gps, heading):
+        return np.zeros(2), np.zeros((1, 2)), t, 0
+
+
+def test_each_object_gets_its_own_barrier_margin():
+    """``object_clearance``: object i's rows use ``D_i``. ``b = ... + alpha1 alpha2 (rho - D)``
+    is the only place D enters, so against the default margin D = 5.8 on the same inputs, object
+    i's ``A`` is unchanged and ``b_i(D_i) - b_i(5.8) = alpha1 alpha2 (5.8 - D_i)`` (hand
+    computed; 1e-12), an object not in the map keeps 5.8 (difference 0 exactly); the margin
+    changes the command."""
+    gains = cbf.BarrierParams(5.8, 0.8, 1.5)
+    mine = ControllerConfig(barrier=gains, object_clearance={OTHER: 3.3})
+    both = [_FixedNominal(ControllerConfig(barrier=gains)), _FixedNominal(mine)]
+    w, differ = TwoObjects(seed=5), 0
+    for _ in range(40):
+        inputs = _step_inputs(w)
+        cmds = [ctl.step(inputs) for ctl in both]
+        w.advance((cmds[0].accel, cmds[0].steer))
+        differ += abs(cmds[0].accel - cmds[1].accel) + abs(cmds[0].steer - cmds[1].steer) > 1e-6
+    assert len(both[0].rows) == len(both[1].rows) == 40
+    for (A0, b0), (A1, b1) in zip(both[0].rows, both[1].rows, strict=True):
+        assert A0.shape[0] == 2  # both objects constrained (ids 0, OTHER in that order)
+        np.testing.assert_array_equal(A1, A0)
+        np.testing.assert_array_equal(b1[0], b0[0])  # object 0: not in the map, 5.8
+        np.testing.assert_allclose(b1[1] - b0[1], 0.8 * 1.5 * (5.8 - 3.3), rtol=0, atol=1e-12)
+    assert differ > 0
+    assert both[1].barrier_of(OTHER).clearance == 3.3 and both[1].barrier_of(0) == gains
+
+
 def _closed_loop(config: ControllerConfig, schedule, steps: int = 120, seed: int = 1):
     """Commands (as dicts) and the controllers' records of a closed loop in which step k sends
     the detections of ``schedule(k)`` (a tuple of object ids; the sensors of all of them)."""

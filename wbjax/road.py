@@ -25,7 +25,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Road", "make_road", "point_at", "heading_at", "curvature_at", "project"]
+__all__ = [
+    "Road",
+    "make_road",
+    "point_at",
+    "heading_at",
+    "curvature_at",
+    "project",
+    "reference_arrays",
+]
 
 
 class Road(NamedTuple):
@@ -132,3 +140,20 @@ def project(road: Road, point) -> tuple[float, float]:
     dist = np.hypot(*(q[None, :] - foot).T)
     i = int(np.argmin(dist))
     return float(road.cum[i] + t[i]), float(dist[i])
+
+
+def reference_arrays(road: Road, s0: float, speed: float, n: int, dt: float, dtype=np.float64):
+    """The MPC's reference along the road at constant speed, on the MPC's grid: ``(x, y, psi,
+    v)`` (n,) each, entry j the target for time ``t_j = (j + 1) dt`` at arc length ``s_j = s0 +
+    speed t_j`` (:func:`point_at`, :func:`heading_at`), speed ``speed``; computed in ``dtype``.
+
+    The one definition of both paths: the batch path's ``Scenario.reference``
+    (``wbjax.scenario_build.to_scenario``) and the vehicle path's
+    ``rt.mpc.TimedReference`` (``wbjax sil`` on a scenario file)."""
+    dtype = np.dtype(dtype)
+    t_ref = (np.arange(n, dtype=dtype) + 1) * dtype.type(dt)
+    s = dtype.type(s0) + dtype.type(speed) * t_ref
+    x, y = point_at(road, s, dtype)
+    psi = heading_at(road, s, dtype)
+    v = dtype.type(speed) * np.ones((n,), dtype)
+    return x, y, psi, v

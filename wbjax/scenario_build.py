@@ -75,11 +75,9 @@ def to_scenario(spec: ScenarioSpec, *, mpc_config=None, dtype=None, multi: bool 
     replan = round(mpc_config.dt / spec.dt)
     timing = Timing(n_steps=spec.steps, dt=spec.dt, replan_every=replan)
     n_ref = -(-spec.steps // replan) + mpc_config.horizon
-    t_ref = (np.arange(n_ref, dtype=np_dtype) + 1) * np_dtype.type(mpc_config.dt)
-    s = np_dtype.type(spec.s0) + np_dtype.type(spec.speed) * t_ref
-    x, y = road_lib.point_at(spec.road, s, np_dtype)
-    psi = road_lib.heading_at(spec.road, s, np_dtype)
-    ones = np.ones((n_ref,), np_dtype)
+    x, y, psi, v_ref = road_lib.reference_arrays(
+        spec.road, spec.s0, spec.speed, n_ref, mpc_config.dt, np_dtype
+    )
     f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     grid = jnp.arange(spec.steps + 1, dtype=dtype) * spec.dt
     tracks = [obstacle_track(ob, grid) for ob in spec.obstacles]
@@ -87,7 +85,7 @@ def to_scenario(spec: ScenarioSpec, *, mpc_config=None, dtype=None, multi: bool 
     scenario = Scenario(
         suite=suite_of(spec, dtype),
         start=VehicleState(*(f(v) for v in spec.ego_start)),
-        reference=Reference(x=f(x), y=f(y), psi=f(psi), v=f(np_dtype.type(spec.speed) * ones)),
+        reference=Reference(x=f(x), y=f(y), psi=f(psi), v=f(v_ref)),
         obstacle=tracks[0][0].astype(dtype),
         obstacle_velocity=tracks[0][1].astype(dtype),
         detect_range=f(spec.detect_range),

@@ -40,7 +40,10 @@ are thin callers. Per step, in order:
    ``z = m`` with noise ``S``; started at ``(m, 0)`` with ``P = diag(S, v0_std^2 I)``; restarted
    after ``track_timeout`` without a measurement.
 5. **Nominal.** ``rt.mpc.MPC`` from ``(gps, heading, speed)`` on the straight lane
-   ``y = y_ref`` at ``v_ref``, warm-started, ``u_prev`` the last command. It replans when the
+   ``y = y_ref`` at ``v_ref`` or, with ``reference`` (a curved road's, time-parameterised),
+   on its window for the plan's time (``rt.mpc.timed_window``: MPC step ``j = round((t - t0)
+   / mpc.dt)``, entries ``j .. j + H - 1``, the batch path's slice),
+   warm-started, ``u_prev`` the last command. It replans when the
    plan is ``mpc.dt`` old (or there is none); in between ``u_nom`` is the plan's current entry
    ``U[floor((t - t_plan) / mpc.dt)]``, so at 20 Hz with the MPC's 0.1 s grid every other step
    solves and the plan's first input is held for two steps (as the batch path). A warm replan
@@ -64,7 +67,8 @@ are thin callers. Per step, in order:
    them, e.g. by the batch path's ``step_noise``), every pair one row of ``rt.cbf``;
    the one-row methods use (gps, m). ``tan(delta)`` is linearised at the nominal steering.
    Several seen objects: J samples each (drawn after the AV's, in ascending id order), their
-   rows one block each.
+   rows one block each, each with its own barrier margin ``object_clearance[id]`` (default
+   ``barrier.clearance`` for all).
 7. **Filter.** ``rt.cvar_qp`` (cutting planes, warm-started; OSQP fallback) at risk ``eps``,
    one CVaR constraint per seen object (A (K, N, 2); one object: the (N, 2) call); if
    infeasible, the least-violation command (status ``"infeasible"``, ``feasible=False``).
@@ -94,7 +98,17 @@ from wbjax.rt import messages as msgs
 from wbjax.rt.cvar_qp import CvarCuts, QPSolution, cvar, solve
 from wbjax.rt.dynamics import DEFAULT_PARAMS, BicycleParams, input_box
 from wbjax.rt.messages import Command, Detection, GnssFix, VehicleFeedback
-from wbjax.rt.mpc import MPC, MPCConfig, MPCProgress, MPCWeights, predict, straight_lane
+from wbjax.rt.mpc import (
+    MPC,
+    MPCConfig,
+    MPCProgress,
+    MPCWeights,
+    Reference,
+    TimedReference,
+    predict,
+    straight_lane,
+    timed_window,
+)
 from wbjax.rt.tracker import Track, compensate, track_prior, track_update
 
 __all__ = [
@@ -133,7 +147,8 @@ class ControllerConfig(NamedTuple):
       gnss_max_age, feedback_max_age: the same for the fix and the odometry, s.
       future_tolerance: stamps up to this far ahead of the step's time are accepted, s.
       sigma_gps: per-axis GNSS std (m) when a fix does not carry one.
-      v_ref, y_ref: the lane's speed (m/s) and lateral position (m); heading east.
+      v_ref, y_ref: the lane's speed (m/s) and lateral position (m); heading east (the
+        reference without ``reference``).
       stop_decel: deceleration of the cautious stop, m/s^2 (> 0).
       accel_std, v0_std, track_timeout: tracker's white-acceleration std (m/s^2), initial speed
         std (m/s) and restart timeout (s).
@@ -155,6 +170,19 @@ class ControllerConfig(NamedTuple):
         to ``1 / rate_hz``).
       barrier, vehicle, mpc, mpc_weights: ``rt.cbf.BarrierParams``, ``rt.dynamics.BicycleParams``,
         ``rt.mpc.MPCConfig``, ``rt.mpc.MPCWeights``.
+      reference: a time-parameterised reference (``rt.mpc.TimedReference`` on the MPC's grid
+        ``mpc.dt``, entry j the target at ``t0 + (j + 1) mpc.dt`` on the controller's clock;
+        e.g. a curved road's, ``wbjax.road.reference_arrays``); a replan at time t tracks its
+        window ``rt.mpc.timed_window(reference, t, mpc.dt, mpc.horizon)``, as the batch path
+        slices ``Scenario.reference``. None (the default): the straight lane of ``v_ref``,
+        ``y_ref`` (``rt.mpc.straight_lane``).
+      object_clearance: per-object barrier margins ``{object_id: D_i}`` (m, ``D_i = R_v +
+        R_o,i + d_s``, as the batch path's per-obstacle clearance): object i's CVaR constraint
+        uses ``barrier`` with ``clearance = D_i``. The controller cannot measure an object's
+        size (a ``Detection`` carries a position and a covariance only), so the map is
+        configuration: ``wbjax sil`` fills it from the scenario file's radii. Objects not in
+        the map, and every object when None (the default), use ``barrier.clearance``. In TOML,
+        a table with the ids as keys (``[controller.object_clearance]``, ``0 = 2.8``).
     """
 
     method: str = "WB-CVaR-CBF"
@@ -185,6 +213,8 @@ class ControllerConfig(NamedTuple):
     vehicle: BicycleParams = DEFAULT_PARAMS
     mpc: MPCConfig = MPCConfig()
     mpc_weights: MPCWeights = MPCWeights()
+    reference: TimedReference | None = None
+    object_clearance: dict[int, float] | None = None
 
 
 DEFAULT_CONFIG = ControllerConfig()
@@ -198,10 +228,63 @@ _NESTED = {
 
 
 def config_to_dict(config: ControllerConfig) -> dict[str, Any]:
-    """Plain dict (JSON/TOML-ready) of a config, nested tuples as tables."""
+    """Plain dict (JSON/TOML-ready) of a config, nested tuples as tables (``reference``: its
+    arrays as lists; ``object_clearance``: the ids as string keys)."""
     out = {}
     for k, v in config._asdict().items():
+        if k == "reference" and v is not None:
+            v = {f: list(map(float, x)) for f, x in zip("x y psi v".split(), v[:4], strict=True)}
+            v["t0"] = float(config.reference.t0)
+        elif k == "object_clearance" and v is not None:
+            v = {str(i): float(d) for i, d in v.items()}
         out[k] = v._asdict() if k in _NESTED else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def _reference_from(table: Any, where: str, horizon: int) -> TimedReference:
+    """``[controller.reference]``: x, y, psi, v (equal lengths >= the horizon, finite), t0."""
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: expected a table, got {table!r}")
+    unknown = sorted(set(table) - set(TimedReference._fields))
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown key (known: x, y, psi, v, t0)")
+    arrays = []
+    for key in ("x", "y", "psi", "v"):
+        x = table.get(key)
+        ok = isinstance(x, (list, tuple)) and all(
+            isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in x
+        )
+        if not ok:
+            raise ValueError(f"{where}.{key}: expected a list of finite numbers, got {x!r}")
+        arrays.append(tuple(float(e) for e in x))
+    n = len(arrays[0])
+    if any(len(a) != n for a in arrays) or n < horizon:
+        raise ValueError(
+            f"{where}: x, y, psi, v must have one length >= mpc.horizon ({horizon}); got "
+            f"{[len(a) for a in arrays]}"
+        )
+    t0 = _coerce(where, "t0", table.get("t0", 0.0), 0.0)
+    if not math.isfinite(t0):
+        raise ValueError(f"{where}.t0: must be finite, got {t0!r}")
+    return TimedReference(*arrays, t0=t0)
+
+
+def _clearance_from(table: Any, where: str) -> dict[int, float]:
+    """``[controller.object_clearance]``: ``{object_id: D}``, ids integers >= 0, D > 0."""
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: expected a table {{object_id = margin}}, got {table!r}")
+    out = {}
+    for key, d in table.items():
+        try:
+            i = int(key)
+        except (TypeError, ValueError):
+            i = -1
+        if i < 0 or str(i) != str(key).strip():
+            raise ValueError(f"{where}.{key}: an object id must be an integer >= 0")
+        ok = isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d > 0
+        if not ok:
+            raise ValueError(f"{where}.{key}: the margin must be a finite number > 0, got {d!r}")
+        out[i] = float(d)
     return out
 
 
@@ -247,6 +330,8 @@ def _from_table(cls, table: dict[str, Any], where: str):
     for k, v in table.items():
         if k in _NESTED and cls is ControllerConfig:
             kw[k] = _from_table(_NESTED[k], v, f"{where}.{k}")
+        elif cls is ControllerConfig and k in ("reference", "object_clearance"):
+            kw[k] = v  # checked by config_from_dict (the reference needs mpc.horizon)
         else:
             kw[k] = _coerce(where, k, v, getattr(defaults, k))
     return cls(**kw)
@@ -255,6 +340,12 @@ def _from_table(cls, table: dict[str, Any], where: str):
 def config_from_dict(table: dict[str, Any], where: str = "controller") -> ControllerConfig:
     """Build and check a :class:`ControllerConfig`; errors name the offending key."""
     c = _from_table(ControllerConfig, table, where)
+    if c.reference is not None:
+        c = c._replace(reference=_reference_from(c.reference, f"{where}.reference", c.mpc.horizon))
+    if c.object_clearance is not None:
+        c = c._replace(
+            object_clearance=_clearance_from(c.object_clearance, f"{where}.object_clearance")
+        )
     checks = [
         ("method", c.method in VEHICLE_METHODS, f"one of {VEHICLE_METHODS}"),
         ("eps", 0.0 < c.eps < 1.0, "in (0, 1)"),
@@ -465,6 +556,12 @@ class Controller:
         self.mpc = MPC(config.mpc_weights, config.vehicle, config.mpc)
         self.filter = CvarCuts(self.u_min, self.u_max)
         self.reference = straight_lane(config.v_ref, config.y_ref, config.mpc.horizon)
+        ref = self.config.reference
+        self.timed = None
+        if ref is not None:  # as arrays, sliced per replan
+            self.timed = TimedReference(*(np.asarray(r, float) for r in ref[:4]), ref.t0)
+        clear = self.config.object_clearance or {}
+        self.barriers = {i: self.config.barrier._replace(clearance=d) for i, d in clear.items()}
         w = np.asarray(config.weights, float)
         self.weights = w / w.sum()
         self.normals = normals
@@ -684,6 +781,18 @@ class Controller:
             out[i] = obstacles[i].mean + z_ob @ L.T
         return gps + sigma * z_av, out
 
+    def reference_at(self, t: float) -> Reference:
+        """Step 5's reference for a plan made at time t: ``config.reference``'s window
+        (``rt.mpc.timed_window``), or the straight lane without one."""
+        if self.timed is None:
+            return self.reference
+        c = self.config
+        return timed_window(self.timed, t, c.mpc.dt, c.mpc.horizon)
+
+    def barrier_of(self, object_id: int) -> cbf.BarrierParams:
+        """Object ``object_id``'s barrier: ``barrier`` with its ``object_clearance`` margin."""
+        return self.barriers.get(object_id, self.config.barrier)
+
     def nominal(self, s: ControllerState, t: float, gps: np.ndarray, heading: float):
         """Step 5: ``(u_nom, plan, plan_time, mpc_iters)`` from the state ``s`` at time ``t``.
 
@@ -709,7 +818,8 @@ class Controller:
                 state = (gps[0], gps[1], heading, s.feedback.speed)
                 warm = plan is not None and self.mpc.U_prev is not None
                 cap = c.mpc_warm_iterations if warm and c.mpc_warm_iterations > 0 else None
-                sol = self.mpc.solve(state, self.reference, np.asarray(s.u_prev), max_iter=cap)
+                ref = self.reference_at(t)
+                sol = self.mpc.solve(state, ref, np.asarray(s.u_prev), max_iter=cap)
             plan, plan_time, mpc_iters, age = sol.U, t, sol.iters, 0.0
         u_nom = plan[min(int(age / c.mpc.dt + 1e-9), len(plan) - 1)].copy()
         return u_nom, plan, plan_time, mpc_iters
@@ -735,7 +845,8 @@ class Controller:
             return None
         x_pred = predict(state, u_applied, t_replan - t, c.vehicle, c.mpc.substeps)
         cap = c.mpc_warm_iterations if c.mpc_warm_iterations > 0 else None
-        progress = self.mpc.begin(x_pred, self.reference, np.asarray(u_applied), max_iter=cap)
+        ref = self.reference_at(t_replan)
+        progress = self.mpc.begin(x_pred, ref, np.asarray(u_applied), max_iter=cap)
         self.mpc.advance(progress, 1)
         return PlanAhead(t_replan, 0.5 * period, tuple(u_applied), progress)
 
@@ -851,7 +962,7 @@ class Controller:
                     heading,
                     s.feedback.speed,
                     v_o[i],
-                    c.barrier,
+                    self.barrier_of(i),
                     c.vehicle.wheelbase,
                     delta_lin=float(u_nom[1]),
                 )

@@ -69,12 +69,14 @@ __all__ = [
     "MPCSolution",
     "MPCWeights",
     "Reference",
+    "TimedReference",
     "mpc_cost",
     "predict",
     "rollout",
     "shift_warm_start",
     "solve_mpc",
     "straight_lane",
+    "timed_window",
 ]
 
 
@@ -159,6 +161,32 @@ def straight_lane(v_ref: float, y_ref: float, horizon: int) -> Reference:
     """Straight east-bound lane ``y = y_ref``, ``psi_ref = 0``, speed ``v_ref``."""
     ones = np.ones(horizon)
     return Reference(x=0.0 * ones, y=float(y_ref) * ones, psi=0.0 * ones, v=float(v_ref) * ones)
+
+
+class TimedReference(NamedTuple):
+    """A reference over time on the MPC's grid (a curved road's, built by
+    ``wbjax.road.reference_arrays``): entry j is the target for the state at time
+    ``t0 + (j + 1) dt``, ``dt`` the MPC's step; (n,) each, n >= the horizon.
+
+    The batch path's ``Scenario.reference`` has this layout (with ``t0 = 0``, the run's start);
+    :func:`timed_window` slices it as the batch path does."""
+
+    x: tuple[float, ...]
+    y: tuple[float, ...]
+    psi: tuple[float, ...]
+    v: tuple[float, ...]
+    t0: float = 0.0
+
+
+def timed_window(reference: TimedReference, t: float, dt: float, horizon: int) -> Reference:
+    """The H entries the MPC tracks when it plans at time t: ``j .. j + H - 1`` with
+    ``j = round((t - t0) / dt)`` the MPC step (the batch path's ``plan_index = k //
+    replan_every`` at its replan steps, ``t = k dt_control``), the start clamped to
+    ``[0, n - H]`` as ``jax.lax.dynamic_slice_in_dim`` clamps the batch path's
+    ``scenarios.reference_window`` (past the end the last H entries)."""
+    n = len(reference.x)
+    j = min(max(round((t - reference.t0) / dt), 0), n - horizon)
+    return Reference(*(np.asarray(r[j : j + horizon], dtype=float) for r in reference[:4]))
 
 
 def shift_warm_start(U: ArrayLike) -> np.ndarray:
