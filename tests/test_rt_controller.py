@@ -422,6 +422,28 @@ def test_a_timed_reference_of_the_straight_lane_gives_the_golden_commands():
     assert _golden_loop(Controller(cfg), 0) == golden[0]
 
 
+def test_the_measured_heading_is_moved_onto_the_references_branch():
+    """A road heading east on the branch 2 pi (a road that turned a full circle) with the
+    sensor's heading near 0: the controller moves the reading by 2 pi
+    (``on_reference_branch``), so the golden loop's commands are those of the lane at heading 0
+    (1e-6: cos and sin of 2 pi + x against x, rounding through 120 steps), not a full turn; a
+    wrapped reading of a heading -4.5 rad road goes back to -4.5 (1e-12)."""
+    import json
+    from pathlib import Path
+
+    golden = json.loads(
+        (Path(__file__).parent / "data" / "controller_golden_4a784e6.json").read_text()
+    )
+    lane = _lane_as_timed_reference(DEFAULT_CONFIG)
+    turned = lane._replace(psi=(2 * np.pi,) * len(lane.psi))
+    got = _golden_loop(Controller(ControllerConfig(reference=turned)), 0)
+    for a, b in zip(got, golden[0], strict=True):
+        assert a["status"] == b["status"]
+        assert abs(a["accel"] - b["accel"]) < 1e-6 and abs(a["steer"] - b["steer"]) < 1e-6
+    south_west = Controller(ControllerConfig(reference=lane._replace(psi=(-4.5,) * 80)))
+    assert south_west.on_reference_branch(-4.5 + 2 * np.pi, 1.0) == pytest.approx(-4.5, abs=1e-12)
+
+
 def test_reference_window_is_sliced_per_replan_and_clamped():
     """``reference_at(t)``: entries ``round((t - t0) / mpc.dt) ..`` + H, hand-indexed; before
     t0 the first H, past the end the last H (the batch path's clamped slice)."""

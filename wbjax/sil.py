@@ -63,10 +63,17 @@ from wbjax import rollout as R
 from wbjax.precision import x64_scope
 from wbjax.rt.can import load_mapping
 from wbjax.rt.cbf import BarrierParams
-from wbjax.rt.controller import Controller, ControllerConfig, StepInputs, config_to_dict
+from wbjax.rt.controller import (
+    MAX_TRACKS,
+    Controller,
+    ControllerConfig,
+    StepInputs,
+    config_to_dict,
+)
 from wbjax.rt.dynamics import DEFAULT_PARAMS, VehicleState, bicycle_step
 from wbjax.rt.loop import VehicleLoop, load_vehicle_config
 from wbjax.rt.messages import SENSORS, Detection, GnssFix, VehicleFeedback
+from wbjax.rt.mpc import TimedReference
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec, SensorWorld, max_index, periods
 from wbjax.rt.sil_bus import HELLO_ID, TICK_NEW_RUN, TICK_QUIT, SimPeer, tick_frame
 from wbjax.scenario_file import ScenarioFileError, ScenarioSpec
@@ -83,6 +90,9 @@ __all__ = [
     "run_and_report",
     "run_sil",
 ]
+
+_MAX_OBJECT_ID = 62
+"""The largest object id of the shipped ``wbjax`` DBC (``WBJAX_OBJECT.OBJECT_ID``)."""
 
 CSV_FIELDS = (
     "run",
@@ -125,6 +135,8 @@ class ScenarioArrays(NamedTuple):
     contact: np.ndarray | None = None  # (K,) contact distances R_v + R_o,k
     ids: tuple[int, ...] = (0,)  # the obstacles' object ids (the key of each one's draws)
     name: str | None = None  # the scenario file's name
+    reference: tuple[np.ndarray, ...] | None = None  # a file's (x, y, psi, v) on the MPC grid
+    clearance: np.ndarray | None = None  # (K,) a file's barrier margins D_k, by object id
 
 
 class JaxReference(NamedTuple):
@@ -238,26 +250,21 @@ def _jax_reference(
 
 
 def check_scenario_file(spec: ScenarioSpec) -> None:
-    """Whether the vehicle path can drive ``spec``: its MPC tracks a straight east-bound lane
-    (``rt.mpc.straight_lane``: ``y = y_ref``, heading 0) and its filter has one barrier margin
-    for every object (``ControllerConfig.barrier``).
+    """Whether the vehicle path can drive ``spec``: any road (the controller tracks the file's
+    reference, ``ControllerConfig.reference``) and any radii (one margin per object,
+    ``ControllerConfig.object_clearance``); the obstacles must fit the controller's track cap
+    (``rt.controller.MAX_TRACKS``) and the object ids of the shipped CAN mapping (``wbjax``:
+    0 .. 62 on ``WBJAX_OBJECT``).
 
     Raises:
-        ScenarioFileError: naming the file and the key (``[road] centerline``, ``[[obstacle]]
-            radius``).
+        ScenarioFileError: naming the file and the key (``[[obstacle]]``).
     """
     where = spec.path or spec.name
-    c = np.asarray(spec.centerline, float)
-    if not (np.all(c[:, 1] == c[0, 1]) and np.all(np.diff(c[:, 0]) > 0)):
+    most = min(MAX_TRACKS, _MAX_OBJECT_ID + 1)
+    if spec.n_obstacles > most:
         raise ScenarioFileError(
-            f"{where}: [road] centerline: the vehicle path's MPC tracks a straight east-bound "
-            "lane (y constant, x increasing); wbjax sil runs only such roads"
-        )
-    clear = spec.clearances()
-    if not np.all(clear == clear[0]):
-        raise ScenarioFileError(
-            f"{where}: [[obstacle]] radius: the vehicle controller has one barrier margin for "
-            f"every object; the obstacles' margins differ ({clear.tolist()} m)"
+            f"{where}: [[obstacle]]: {spec.n_obstacles} obstacles; the vehicle path takes at "
+            f"most {most} (object ids 0 .. {most - 1} on the CAN mapping's WBJAX_OBJECT)"
         )
 
 
@@ -333,6 +340,8 @@ def _jax_reference_file(spec, runs, seed, method, eps, steer_rate, sensing) -> J
         contact=f(sc.contact),
         ids=tuple(ids),
         name=spec.name,
+        reference=tuple(f(r) for r in sc.reference),
+        clearance=f(clear),
     )
     run = metrics.run
     return JaxReference(
@@ -419,13 +428,21 @@ class World:
             if wo.new[i]
         )
         fix = GnssFix(t, tuple(w.gps), float(sc.gps_std[0]))
-        fb = VehicleFeedback(t, float(state[3]), float(steering), float(state[2]))
+        fb = VehicleFeedback(t, float(state[3]), float(steering), wrapped(float(state[2])))
         return StepInputs(t, dets, fix, fb)
 
     def normals(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The JAX run's standard normals of step k's CVaR samples (``Controller(normals=)``;
         with K obstacles ``z_obs`` (K, J, 2), object i's at index i)."""
         return self.ref.noise_av[self.r, k], self.ref.noise_obs[self.r, k]
+
+
+def wrapped(heading: float) -> float:
+    """A heading as a heading sensor reports it, in ``[-pi, pi]``: ``remainder(heading, 2 pi)``
+    (exact: ``heading`` itself when already there). The plant's heading is continuous; the
+    CAN frame's ``HEADING`` covers +-3.2768 rad, and the controller moves the reading back onto
+    its reference's branch (``rt.controller.Controller.on_reference_branch``)."""
+    return heading if -math.pi <= heading <= math.pi else math.remainder(heading, 2.0 * math.pi)
 
 
 def controller_config(ref: JaxReference, seed: int = 0, *, receipt_stamps: bool = True):
@@ -448,6 +465,11 @@ def controller_config(ref: JaxReference, seed: int = 0, *, receipt_stamps: bool 
             extra["sensor_latency"] = tuple(float(x) for x in lat)
     if len(sc.ids) > ControllerConfig().max_tracks:
         extra["max_tracks"] = len(sc.ids)
+    if sc.reference is not None:  # a scenario file: its road and its obstacles' margins
+        extra["reference"] = TimedReference(*(tuple(float(x) for x in r) for r in sc.reference))
+        extra["object_clearance"] = {
+            int(i): float(d) for i, d in zip(sc.ids, sc.clearance, strict=True)
+        }
     return ControllerConfig(
         method=ref.method,
         eps=ref.eps,
@@ -773,6 +795,9 @@ def run_sil(
             bar.set_postfix(agree=f"{np.mean([x.agree for x in rows]):.3f}")
     finally:
         link.close()
+    if peer.clamps:  # a value outside its CAN signal's range reached the vehicle clamped
+        print(f"wbjax sil: warning: values clamped onto CAN signal ranges: {peer.clamps}",
+              file=sys.stderr)  # fmt: skip
     return rows
 
 

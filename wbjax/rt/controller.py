@@ -42,7 +42,9 @@ are thin callers. Per step, in order:
 5. **Nominal.** ``rt.mpc.MPC`` from ``(gps, heading, speed)`` on the straight lane
    ``y = y_ref`` at ``v_ref`` or, with ``reference`` (a curved road's, time-parameterised),
    on its window for the plan's time (``rt.mpc.timed_window``: MPC step ``j = round((t - t0)
-   / mpc.dt)``, entries ``j .. j + H - 1``, the batch path's slice),
+   / mpc.dt)``, entries ``j .. j + H - 1``, the batch path's slice; the measured heading moved
+   by a multiple of 2 pi onto the reference's unwrapped branch, :meth:`Controller.
+   on_reference_branch`),
    warm-started, ``u_prev`` the last command. It replans when the
    plan is ``mpc.dt`` old (or there is none); in between ``u_nom`` is the plan's current entry
    ``U[floor((t - t_plan) / mpc.dt)]``, so at 20 Hz with the MPC's 0.1 s grid every other step
@@ -789,6 +791,15 @@ class Controller:
         c = self.config
         return timed_window(self.timed, t, c.mpc.dt, c.mpc.horizon)
 
+    def on_reference_branch(self, heading: float, t: float) -> float:
+        """With ``reference``: the measured heading (a sensor's, e.g. in ``[-pi, pi)``) moved by
+        a multiple of 2 pi onto the branch of the reference's unwrapped heading at t,
+        ``psi_r + remainder(heading - psi_r, 2 pi)`` (``psi_r`` the first entry of the window at
+        t), so that a road that turns through more than pi is tracked without a 2 pi error in
+        the MPC's heading residual (the barrier rows use cos and sin only)."""
+        psi_r = float(self.reference_at(t).psi[0])
+        return psi_r + math.remainder(heading - psi_r, 2.0 * math.pi)
+
     def barrier_of(self, object_id: int) -> cbf.BarrierParams:
         """Object ``object_id``'s barrier: ``barrier`` with its ``object_clearance`` margin."""
         return self.barriers.get(object_id, self.config.barrier)
@@ -913,6 +924,8 @@ class Controller:
             heading = s.feedback.heading
         elif gnss_ok and s.gnss.heading is not None:
             heading = s.gnss.heading
+        if heading is not None and self.timed is not None:
+            heading = self.on_reference_branch(heading, t)
 
         why = None
         if not fb_ok:
