@@ -37,6 +37,10 @@ if _CACHE is not None:
     os.environ.setdefault("WBJAX_CACHE_DIR", _CACHE)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The CLI's export cache (wbjax.export_cache) off for the suite: a CLI run then compiles the plain
+# closed loop that the test processes compile too, and shares their entries of the cache above
+# (the export cache's own tests turn it on).
+os.environ.setdefault("WBJAX_EXPORT_CACHE", "0")
 
 import jax  # noqa: E402
 

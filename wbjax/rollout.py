@@ -60,7 +60,7 @@ import numpy as np
 from jax import lax
 from jax.typing import ArrayLike, DTypeLike
 
-from wbjax import config_types
+from wbjax import config_types, export_cache
 from wbjax import fusion as fusion_lib
 from wbjax import tracker as tracker_lib
 from wbjax.cbf import BarrierParams, barrier_row, barrier_rows
@@ -106,6 +106,7 @@ __all__ = [
     "simulate",
     "run_keys",
     "batch_simulator",
+    "stored_batch_simulator",
 ]
 
 
@@ -876,6 +877,14 @@ def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
         return jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
 
     return jax.jit(batch)
+
+
+@functools.cache
+def stored_batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
+    """:func:`batch_simulator` through the export cache (``wbjax.export_cache.forward``): inside
+    its scope a warm process calls the stored lowered program, tracing nothing; the same
+    results bit for bit. Forward evaluation only (``jax.grad`` gets the plain function)."""
+    return export_cache.forward("batch", batch_simulator(config), config)
 
 
 def n_compiled(config: RolloutConfig = DEFAULT_ROLLOUT) -> int:

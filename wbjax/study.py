@@ -111,7 +111,8 @@ def evaluate(
     # of run r in it (r mod chunk_size), as a single device, so the results are bit-identical.
     # (XLA vectorises reductions by batch shape, so a run's last bits depend on the shape.)
     chunk = max(1, min(chunk_size, n_runs)) * n_dev
-    batch = rollout.batch_simulator(config if radii is None else config._replace(path=True))
+    config = config if radii is None else config._replace(path=True)
+    batch = rollout.stored_batch_simulator(config)
     parts = []
     for start in range(first_run, first_run + n_runs, chunk):
         count = min(chunk, first_run + n_runs - start)
@@ -180,7 +181,7 @@ def record_runs(
     config = config._replace(record=True)
     base = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(list(runs)))
-    out = rollout.batch_simulator(config)(scenario, method, keys, controller)
+    out = rollout.stored_batch_simulator(config)(scenario, method, keys, controller)
     return jax.device_get(out)
 
 

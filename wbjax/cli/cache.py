@@ -2,7 +2,9 @@
 
 ``--cache-dir DIR`` (else ``$WBJAX_CACHE_DIR``, else the user's cache directory) is the cache's
 root; the executables go to ``ROOT/KEY/`` (wbjax, jax and jaxlib versions and wbjax's source
-hash). ``--no-cache`` turns it off: nothing is read or written.
+hash), and the closed loop's lowered program to ``ROOT/KEY/export/`` (:mod:`wbjax.export_cache`:
+a second run neither traces nor lowers it; ``WBJAX_EXPORT_CACHE=0`` keeps only JAX's cache).
+``--no-cache`` turns both off: nothing is read or written.
 
 Bad values: a root the user named (``--cache-dir`` or ``WBJAX_CACHE_DIR``) that is a file, lies
 under a file or under /proc, /sys, /dev, or cannot be created is an error (exit status 2, the
@@ -24,8 +26,19 @@ from wbjax import config_types as ct
 from wbjax.cache_root import ENV_VAR, user_cache_root
 from wbjax.cli import flags
 
-__all__ = ["ENV_VAR", "add_arguments", "Choice", "choose", "CacheError", "enter"]
+__all__ = [
+    "ENV_VAR",
+    "EXPORT_ENV_VAR",
+    "add_arguments",
+    "Choice",
+    "choose",
+    "CacheError",
+    "export_enabled",
+    "enter",
+]
 
+EXPORT_ENV_VAR = "WBJAX_EXPORT_CACHE"
+"""``0``, ``off``, ``false`` or ``no``: no export cache (JAX's compilation cache only)."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -79,18 +92,26 @@ def choose(args: argparse.Namespace, environ: Mapping[str, str] = os.environ) ->
     return Choice(None, "default")
 
 
+def export_enabled(environ: Mapping[str, str] = os.environ) -> bool:
+    """Whether the export cache goes with the compilation cache (``$WBJAX_EXPORT_CACHE``)."""
+    return environ.get(EXPORT_ENV_VAR, "").strip().lower() not in ("0", "off", "false", "no")
+
+
 def enter(choice: Choice, stack, command: str) -> None:
     """Enters ``wbjax.compile_cache.persistent_cache`` for ``choice`` on ``stack`` (an
-    ``ExitStack``): the keyed directory under the root, or no cache.
+    ``ExitStack``): the keyed directory under the root, or no cache; and
+    ``wbjax.export_cache.scope`` of its ``export/`` folder (off without the cache, or with
+    :func:`export_enabled` false).
 
     Raises:
         CacheError: a root the user named cannot be created (the default's failure is a
             warning, and the cache is off).
     """
-    from wbjax import compile_cache
+    from wbjax import compile_cache, export_cache
 
     if choice.source == "--no-cache":
         stack.enter_context(compile_cache.persistent_cache(None))
+        stack.enter_context(export_cache.scope(None))
         return
     root = user_cache_root() if choice.root is None else choice.root
     directory = compile_cache.keyed_dir(root)
@@ -102,3 +123,7 @@ def enter(choice: Choice, stack, command: str) -> None:
             raise CacheError(f"{choice.source}: {reason}") from None
         print(f"wbjax {command}: warning: {reason}; running without it", file=sys.stderr)
         stack.enter_context(compile_cache.persistent_cache(None))
+        stack.enter_context(export_cache.scope(None))
+        return
+    exports = directory / export_cache.SUBDIR if export_enabled() else None
+    stack.enter_context(export_cache.scope(exports))

@@ -1,0 +1,238 @@
+"""The export cache (``wbjax.export_cache``): keys, the file, the wrapper's paths and fallbacks.
+
+Checked on a small jitted function (milliseconds to compile) whose Python body counts its traces:
+the stored program gives the plain function's results bit for bit, cold and warm; a warm call
+(a fresh wrapper after ``jax.clear_caches()``: what a second process sees) traces nothing; a
+change of the static configuration or of the input shape is a new entry; a corrupt or torn entry
+warns, is traced again and rewritten; no scope, tracers (``jax.grad``) and host callbacks take
+the plain path. The closed loop itself, through the command line in fresh processes, is checked
+in ``tests/test_compile_cache.py`` (one compilation there, shared).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wbjax import export_cache, rollout
+from wbjax.export_cache import ExportCacheWarning
+
+
+class Opts(NamedTuple):
+    """A static configuration of the test function."""
+
+    power: int = 2
+    scale: float = 0.1
+
+
+TRACES = {"n": 0}
+
+
+def _function(opts: Opts):
+    @jax.jit
+    def f(x, params):
+        TRACES["n"] += 1
+        y = params.a * x**opts.power * opts.scale + params.b
+        return rollout.ObstacleMetrics(y, jnp.sum(y), None, (x > 0, params.b * 2))
+
+    return f
+
+
+class Params(NamedTuple):
+    a: jax.Array
+    b: float
+
+
+ARGS = (jnp.linspace(-1.0, 2.0, 5, dtype=jnp.float32), Params(jnp.float32(1.7), 0.3))
+
+
+def _bits(tree) -> list[tuple]:
+    leaves, treedef = jax.tree.flatten(tree)
+    return [str(treedef)] + [(np.asarray(x).dtype, np.asarray(x).tobytes()) for x in leaves]
+
+
+def _fresh(opts: Opts | None = None):
+    """A wrapper as a new process makes it: no traces or compilations in memory."""
+    opts = Opts() if opts is None else opts
+    jax.clear_caches()
+    return export_cache.forward("tiny", _function(opts), opts)
+
+
+def _entries(directory):
+    return sorted(directory.glob(f"*{export_cache.SUFFIX}"))
+
+
+# ----------------------------------------------------------------------------- the key
+
+
+def test_the_static_description_is_complete_exact_and_refuses_ids():
+    text = export_cache.describe_static(Opts(3, 0.1 + 0.2))
+    assert text == f"{__name__}.Opts(power=3, scale=0.30000000000000004)"
+    assert export_cache.describe_static(Opts(3, 0.3)) != text  # floats exactly (repr)
+    config = rollout.DEFAULT_ROLLOUT
+    described = export_cache.describe_static(config)
+    for field in rollout.RolloutConfig._fields:
+        assert f"{field}=" in described
+    wheelbase = config.params.wheelbase + 4e-16  # the next float
+    changed = [config._replace(steer_rate=0.5), config._replace(samples=(10, 9)),
+               config._replace(mpc=config.mpc._replace(horizon=11)), config._replace(path=True),
+               config._replace(params=config.params._replace(wheelbase=wheelbase))]  # fmt: skip
+    assert len({described, *map(export_cache.describe_static, changed)}) == 6
+
+    @dataclasses.dataclass(frozen=True)
+    class Frozen:
+        x: tuple = (1, math.inf, None)
+
+    assert export_cache.describe_static(Frozen()).endswith("Frozen(x=(1, inf, None,))")
+    for bad in (jnp.zeros(2), np.zeros(2), lambda: 0, object(), Opts(2, jnp.float32(1))):
+        with pytest.raises(TypeError, match="no deterministic description"):
+            export_cache.describe_static(bad)
+
+
+def test_the_key_changes_with_every_ingredient():
+    leaves, treedef = jax.tree.flatten(ARGS)
+    signature = export_cache.abstract_signature(leaves)
+    base = dict(name="tiny", static="S", treedef=str(treedef), signature=signature,
+                environment={"a": "1"})  # fmt: skip
+    python_float = "~float64[]" if jax.config.jax_enable_x64 else "~float32[]"
+    assert signature == ("float32[5]", "float32[]", python_float)  # weak, and by the x64 mode
+    key = export_cache.program_key(**base)
+    assert key == export_cache.program_key(**base) and len(key) == 64
+    changed = [
+        {"name": "other"}, {"static": "T"}, {"treedef": str(jax.tree.structure((ARGS,)))},
+        {"signature": ("float32[6]", *signature[1:])},
+        {"signature": (*signature[:2], python_float[1:])},
+        {"environment": {"a": "2"}}, {"environment": {"a": "1", "b": "1"}},
+    ]  # fmt: skip
+    keys = {export_cache.program_key(**{**base, **c}) for c in changed}
+    assert len({key, *keys}) == len(changed) + 1
+    env = export_cache._environment()
+    assert env["jax_enable_x64"] == repr(jax.config.jax_enable_x64)
+    assert env["backend"] == jax.default_backend() and env["jax"] == jax.__version__
+    path = export_cache.entry_path("/d", "tiny", key)
+    assert path.as_posix() == f"/d/tiny-{key}.wbjx"
+
+
+def test_output_structures_round_trip_and_foreign_ones_are_refused():
+    trees = [
+        rollout.ObstacleMetrics(1, 2, None, (3, [4, 5])),
+        (rollout.RunMetrics(*range(12)), np.zeros(3)),
+        rollout.KRunMetrics(rollout.RunMetrics(*range(12)), rollout.ObstacleMetrics(1, 2, 3, 4)),
+    ]
+    for tree in trees:
+        treedef = jax.tree.structure(tree)
+        assert export_cache.decode_tree(export_cache.encode_tree(treedef)) == treedef
+    with pytest.raises(TypeError, match="cannot store"):
+        export_cache.encode_tree(jax.tree.structure({"a": 1}))
+    with pytest.raises(TypeError, match="cannot store"):
+        export_cache.encode_tree(jax.tree.structure(Opts(1, 2.0)))  # not wbjax's
+    with pytest.raises(ValueError, match="not wbjax's"):
+        export_cache.decode_tree({"namedtuple": ["os", "path", []], "children": []})
+
+
+# ----------------------------------------------------------------------------- the wrapper
+
+
+def test_cold_then_warm_equal_the_plain_function_and_warm_traces_nothing(tmp_path):
+    plain = _bits(_function(Opts())(*ARGS))
+    with export_cache.scope(tmp_path) as d:
+        assert d == tmp_path
+        TRACES["n"] = 0
+        cold = _fresh()(*ARGS)
+        assert TRACES["n"] == 1  # traced once, to export
+        (entry,) = _entries(tmp_path)
+        assert entry.name.startswith("tiny-")
+        warm_call = _fresh()
+        warm = warm_call(*ARGS)
+        assert TRACES["n"] == 1  # the stored program: nothing traced
+        again = warm_call(*ARGS)  # in this process: the compiled program, nothing read
+        assert TRACES["n"] == 1
+    assert _bits(cold) == _bits(warm) == _bits(again) == plain
+    assert [p.name for p in tmp_path.iterdir()] == [entry.name]  # no temporary file left
+
+
+def test_a_new_static_option_or_shape_is_a_new_entry(tmp_path):
+    with export_cache.scope(tmp_path):
+        _fresh()(*ARGS)
+        first = _entries(tmp_path)
+        other = Opts(2, 0.25)
+        TRACES["n"] = 0
+        out = _fresh(other)(*ARGS)
+        assert TRACES["n"] == 1 and len(_entries(tmp_path)) == 2  # not the stale program
+        assert _bits(out) == _bits(_function(other)(*ARGS))
+        longer = (jnp.linspace(-1.0, 2.0, 7, dtype=jnp.float32), ARGS[1])
+        TRACES["n"] = 0
+        out = _fresh()(*longer)
+        assert TRACES["n"] == 1 and len(_entries(tmp_path)) == 3
+        assert _bits(out) == _bits(_function(Opts())(*longer))
+        weak = (ARGS[0], Params(jnp.float32(1.7), jnp.float32(0.3)))  # b no longer weak
+        _fresh()(*weak)
+        assert len(_entries(tmp_path)) == 4
+        assert set(first) < set(_entries(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "damage", [lambda b: b[:-7], lambda b: b[:40] + bytes([b[40] ^ 1]) + b[41:], lambda b: b""]
+)
+def test_a_corrupt_entry_warns_is_traced_again_and_rewritten(tmp_path, damage):
+    plain = _bits(_function(Opts())(*ARGS))
+    with export_cache.scope(tmp_path):
+        _fresh()(*ARGS)
+        (entry,) = _entries(tmp_path)
+        good = entry.read_bytes()
+        entry.write_bytes(damage(good))
+        TRACES["n"] = 0
+        with pytest.warns(ExportCacheWarning, match="cannot read"):
+            out = _fresh()(*ARGS)
+        assert TRACES["n"] == 1
+        assert _entries(tmp_path) == [entry]
+        export_cache.unpack(entry.read_bytes())  # rewritten: a good entry again
+        TRACES["n"] = 0
+        warm = _fresh()(*ARGS)
+        assert TRACES["n"] == 0
+    assert _bits(out) == _bits(warm) == plain
+
+
+def test_a_stored_module_that_does_not_load_warns_and_is_replaced(tmp_path):
+    with export_cache.scope(tmp_path):
+        _fresh()(*ARGS)
+        (entry,) = _entries(tmp_path)
+        header, _ = export_cache.unpack(entry.read_bytes())
+        forged = dict(header, out_avals=[[[3], "float32", False]] * len(header["out_avals"]))
+        # a well-formed file (its checksum right) whose module is not MLIR
+        body = export_cache.json.dumps(forged).encode() + b"\n" + b"not a module"
+        digest = export_cache.hashlib.sha256(body).hexdigest().encode()
+        entry.write_bytes(export_cache.MAGIC + digest + b"\n" + body)
+        with pytest.warns(ExportCacheWarning, match="does not load"):
+            out = _fresh()(*ARGS)
+        assert _bits(out) == _bits(_function(Opts())(*ARGS))
+        export_cache.unpack(entry.read_bytes())  # a good entry again
+
+
+def test_no_scope_tracers_and_callbacks_take_the_plain_path(tmp_path):
+    f = _fresh()
+    assert export_cache.current_directory() is None
+    assert _bits(f(*ARGS)) == _bits(_function(Opts())(*ARGS))
+    with export_cache.scope(tmp_path):
+        with export_cache.scope(None):  # --no-cache
+            f(*ARGS)
+        grad = jax.grad(lambda a: f(ARGS[0], Params(a, 0.3)).t_min_distance)(jnp.float32(1.7))
+        assert grad == pytest.approx(float(jnp.sum(ARGS[0] ** 2 * 0.1)), rel=1e-6)
+        assert not tmp_path.exists() or not _entries(tmp_path)
+
+        @jax.jit
+        def with_callback(x):
+            jax.experimental.io_callback(lambda v: None, None, x, ordered=True)
+            return (x + 1,)
+
+        g = export_cache.forward("callback", with_callback, None)
+        with pytest.warns(ExportCacheWarning, match="cannot be exported"):
+            (y,) = g(ARGS[0])
+        np.testing.assert_array_equal(y, ARGS[0] + 1)
+        assert not _entries(tmp_path)
