@@ -11,6 +11,7 @@ in ``tests/test_compile_cache.py`` (one compilation there, shared).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from typing import NamedTuple
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wbjax import export_cache, rollout
+from wbjax import compile_cache, export_cache, rollout
+from wbjax.cli import cache as cache_cli
 from wbjax.export_cache import ExportCacheWarning
 
 
@@ -236,3 +238,19 @@ def test_no_scope_tracers_and_callbacks_take_the_plain_path(tmp_path):
             (y,) = g(ARGS[0])
         np.testing.assert_array_equal(y, ARGS[0] + 1)
         assert not _entries(tmp_path)
+
+
+def test_the_command_line_scope_follows_the_cache_and_the_variable(tmp_path, monkeypatch):
+    chosen = cache_cli.Choice(tmp_path, "--cache-dir")
+    expected = compile_cache.keyed_dir(tmp_path) / export_cache.SUBDIR
+    for value, directory in (("1", expected), ("", expected), ("0", None), ("off", None)):
+        monkeypatch.setenv(cache_cli.EXPORT_ENV_VAR, value)
+        with contextlib.ExitStack() as stack:
+            cache_cli.enter(chosen, stack, "reproduce")
+            assert export_cache.current_directory() == directory
+        assert export_cache.current_directory() is None
+    monkeypatch.setenv(cache_cli.EXPORT_ENV_VAR, "1")
+    with contextlib.ExitStack() as stack:
+        cache_cli.enter(cache_cli.Choice(None, "--no-cache"), stack, "reproduce")
+        assert export_cache.current_directory() is None
+    assert not expected.exists()  # created by the first write only
