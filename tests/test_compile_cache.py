@@ -1,12 +1,14 @@
 """The command line's persistent compilation cache (``wbjax.compile_cache``, ``wbjax.cli.cache``).
 
 What is checked: a second ``wbjax reproduce`` in a fresh process compiles nothing (JAX's own
-monitoring events: every compile request is a persistent-cache hit, none is written) and gives
-the same results bit for bit; ``--no-cache`` reads and writes nothing; the key changes with each
-of the wbjax, jax and jaxlib versions and with any edit of the sources; the platform
-conventions of the default root; the flag and environment-variable precedence; bad values (exit
-status 2 naming the flag or variable; the default root failing is a warning); the CLI leaves
-JAX's settings as it found them, and importing the module changes none.
+monitoring events: every compile request is a persistent-cache hit, none is written) and, with
+the export cache (``wbjax.export_cache``), neither traces nor lowers the closed loop, and gives
+the same results bit for bit as the plain path (JAX's cache only); ``--no-cache`` reads and
+writes nothing; the key changes with each of the wbjax, jax and jaxlib versions and with any
+edit of the sources; the platform conventions of the default root; the flag and
+environment-variable precedence; bad values (exit status 2 naming the flag or variable; the
+default root failing is a warning); the CLI leaves JAX's settings as it found them, and
+importing the module changes none.
 
 Every test names its cache directory explicitly (``--cache-dir`` or ``WBJAX_CACHE_DIR`` in a
 child's environment), independent of the suite's own ``WBJAX_CACHE_DIR``.
@@ -28,7 +30,7 @@ import matplotlib
 import pandas as pd
 import pytest
 
-from wbjax import cli, compile_cache
+from wbjax import cli, compile_cache, export_cache
 from wbjax.cli import cache as cache_cli
 
 # A child that runs ``wbjax.cli.main(argv)`` and prints JAX's compilation-cache events.
@@ -39,7 +41,7 @@ _CHILD = textwrap.dedent(
     counts = collections.Counter()
     monitoring.register_event_listener(lambda event, **kw: counts.update([event]))
     monitoring.register_event_duration_secs_listener(
-        lambda event, secs, **kw: counts.update([event]))
+        lambda event, secs, **kw: counts.update([event, f"{event}:{kw.get('fun_name')}"]))
     from wbjax.cli import main
     rc = main(sys.argv[1:])
     print(json.dumps({"rc": rc, **counts}))
@@ -49,6 +51,8 @@ REQUESTS = "/jax/compilation_cache/compile_requests_use_cache"
 HITS = "/jax/compilation_cache/cache_hits"
 WRITES = "/jax/compilation_cache/cache_misses"  # recorded when an entry is written
 COMPILES = "/jax/core/compile/backend_compile_duration"  # every compile or cache load
+TRACES = "/jax/core/compile/jaxpr_trace_duration"  # ":NAME": the traces of the function NAME
+LOWERINGS = "/jax/core/compile/jaxpr_to_mlir_module_duration"  # ":jit(NAME)": its lowerings
 
 
 # XLA's backend optimisation turned down in the children (part of JAX's cache key, the same for
@@ -83,28 +87,44 @@ def _run_child(argv: list[str], env: dict[str, str]) -> dict:
 
 
 @pytest.mark.slow
-def test_second_reproduce_compiles_nothing_and_gives_the_same_bits(tmp_path):
+def test_second_reproduce_compiles_nothing_traces_nothing_and_gives_the_same_bits(tmp_path):
+    """The plain path (JAX's cache only) writes its executables; with the export cache a cold
+    run stores the lowered closed loop, and a warm one in a fresh process neither traces nor
+    lowers it and compiles nothing; the three give the same results bit for bit."""
     root = tmp_path / "cache"
     argv = ["reproduce", "--runs", "2", "--scenarios", "2", "--methods", "WB-CVaR-CBF",
             "--chunk-size", "2", "--trajectories", "0", "--no-progress",
             "--cache-dir", str(root)]  # fmt: skip
-    env = _child_env()
-    first = _run_child([*argv, "--out", str(tmp_path / "a")], env)
+    plain = _run_child([*argv, "--out", str(tmp_path / "a")], _child_env(WBJAX_EXPORT_CACHE="0"))
     (keyed,) = root.iterdir()
     assert keyed.name == compile_cache.cache_key()
     written = [p.name for p in compile_cache.entries(keyed)]
-    assert first[WRITES] == len(written) > 0  # everything compiled was written
+    assert plain[WRITES] == len(written) > 0  # everything compiled was written
     assert any(name.startswith("jit_batch-") for name in written)  # the closed loop among them
+    assert plain[f"{TRACES}:batch"] > 0 and not (keyed / export_cache.SUBDIR).exists()
 
-    second = _run_child([*argv, "--out", str(tmp_path / "b")], env)
+    env = _child_env(WBJAX_EXPORT_CACHE="1")
+    first = _run_child([*argv, "--out", str(tmp_path / "b")], env)  # cold: stores the program
+    (stored,) = (keyed / export_cache.SUBDIR).iterdir()
+    assert stored.name.startswith("batch-") and stored.suffix == export_cache.SUFFIX
+    assert first[f"{TRACES}:batch"] > 0 and first[f"{LOWERINGS}:jit(batch)"] > 0  # to export it
+    written = [p.name for p in compile_cache.entries(keyed)]
+    assert any(name.startswith("jit_call_batch-") for name in written)  # the stored program's
+    data = stored.read_bytes()
+
+    second = _run_child([*argv, "--out", str(tmp_path / "c")], env)  # warm, a fresh process
+    assert second.get(f"{TRACES}:batch", 0) == second.get(f"{LOWERINGS}:jit(batch)", 0) == 0
+    assert second[f"{LOWERINGS}:jit(call_batch)"] == 1  # the stored module, parsed
     assert second.get(WRITES, 0) == 0
     assert second[HITS] == second[REQUESTS] == second[COMPILES] > 0  # every one loaded
     assert [p.name for p in compile_cache.entries(keyed)] == written
+    assert list((keyed / export_cache.SUBDIR).iterdir()) == [stored]
+    assert stored.read_bytes() == data
     for name in ("runs.parquet", "summary.csv"):
         read = pd.read_parquet if name.endswith(".parquet") else pd.read_csv
-        pd.testing.assert_frame_equal(
-            read(tmp_path / "a" / name), read(tmp_path / "b" / name), check_exact=True
-        )
+        a = read(tmp_path / "a" / name)
+        for other in ("b", "c"):
+            pd.testing.assert_frame_equal(a, read(tmp_path / other / name), check_exact=True)
 
 
 def test_no_cache_writes_nothing_and_the_variable_moves_the_root(tmp_path):
