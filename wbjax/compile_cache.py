@@ -11,7 +11,8 @@ user's cache directory by platform convention (:func:`wbjax.cache_root.user_cach
 own source files. JAX's own key (the entry's file name) already covers the lowered program, the
 compile options, the XLA flags and the backend; the explicit ``KEY`` makes an upgrade of wbjax or
 JAX, or an edit of an editable checkout, start from an empty directory rather than trust that.
-Clearing the cache is deleting ``ROOT`` (or one ``ROOT/KEY``).
+Clearing the cache is deleting ``ROOT`` (or one ``ROOT/KEY``). ``ROOT/KEY/export/`` holds the
+lowered programs of :mod:`wbjax.export_cache` (the CLI enters both; :func:`entries` lists JAX's).
 """
 
 from __future__ import annotations
