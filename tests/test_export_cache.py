@@ -3,10 +3,12 @@
 Checked on a small jitted function (milliseconds to compile) whose Python body counts its traces:
 the stored program gives the plain function's results bit for bit, cold and warm; a warm call
 (a fresh wrapper after ``jax.clear_caches()``: what a second process sees) traces nothing; a
-change of the static configuration or of the input shape is a new entry; a corrupt or torn entry
-warns, is traced again and rewritten; no scope, tracers (``jax.grad``) and host callbacks take
-the plain path. The closed loop itself, through the command line in fresh processes, is checked
-in ``tests/test_compile_cache.py`` (one compilation there, shared).
+change of the static configuration or of the input shape is a new entry; the entry holds JAX's
+serialization of the flat program and the output structure; a corrupt or torn entry, or a
+well-formed one whose program does not load (not JAX's serialization, another program, outputs
+that do not fit), warns, is traced again and rewritten; no scope, tracers (``jax.grad``) and
+host callbacks take the plain path. The closed loop itself, through the command line in fresh
+processes, is checked in ``tests/test_compile_cache.py`` (one compilation there, shared).
 """
 
 from __future__ import annotations
@@ -201,20 +203,62 @@ def test_a_corrupt_entry_warns_is_traced_again_and_rewritten(tmp_path, damage):
     assert _bits(out) == _bits(warm) == plain
 
 
-def test_a_stored_module_that_does_not_load_warns_and_is_replaced(tmp_path):
+def _forged(header: dict, program: bytes) -> bytes:
+    """A well-formed entry (its checksum right) holding ``program``."""
+    body = export_cache.json.dumps(header).encode() + b"\n" + program
+    digest = export_cache.hashlib.sha256(body).hexdigest().encode()
+    return export_cache.MAGIC + digest + b"\n" + body
+
+
+def _other_program() -> bytes:
+    """JAX's serialization of another program: one float32[3] input, one output."""
+    return bytes(jax.export.export(jax.jit(lambda x: (x + 1,)))(jnp.zeros(3)).serialize())
+
+
+@pytest.mark.parametrize(
+    "forge",
+    [
+        lambda header: _forged(header, b"not a serialized program"),
+        lambda header: _forged(header, _other_program()),  # other inputs and outputs
+        lambda header: _forged({"out_tree": {"tuple": ["*", "*"]}}, _other_program()),
+        lambda header: _forged({"out_tree": {"namedtuple": ["os", "path", []]}}, b""),
+    ],
+)
+def test_a_stored_program_that_does_not_load_warns_and_is_replaced(tmp_path, forge):
     with export_cache.scope(tmp_path):
         _fresh()(*ARGS)
         (entry,) = _entries(tmp_path)
         header, _ = export_cache.unpack(entry.read_bytes())
-        forged = dict(header, out_avals=[[[3], "float32", False]] * len(header["out_avals"]))
-        # a well-formed file (its checksum right) whose module is not MLIR
-        body = export_cache.json.dumps(forged).encode() + b"\n" + b"not a module"
-        digest = export_cache.hashlib.sha256(body).hexdigest().encode()
-        entry.write_bytes(export_cache.MAGIC + digest + b"\n" + body)
+        entry.write_bytes(forge(header))
+        TRACES["n"] = 0
         with pytest.warns(ExportCacheWarning, match="does not load"):
             out = _fresh()(*ARGS)
+        assert TRACES["n"] == 1
         assert _bits(out) == _bits(_function(Opts())(*ARGS))
-        export_cache.unpack(entry.read_bytes())  # a good entry again
+        header, program = export_cache.unpack(entry.read_bytes())  # a good entry again
+        assert jax.export.deserialize(bytearray(program)).fun_name == "tiny"
+        TRACES["n"] = 0
+        _fresh()(*ARGS)
+        assert TRACES["n"] == 0
+
+
+def test_the_entry_is_jax_serialization_of_the_flat_program(tmp_path):
+    with export_cache.scope(tmp_path):
+        _fresh()(*ARGS)
+    (entry,) = _entries(tmp_path)
+    data = entry.read_bytes()
+    assert data.startswith(export_cache.MAGIC)
+    header, program = export_cache.unpack(data)
+    treedef = jax.tree.structure(_function(Opts())(*ARGS))
+    assert export_cache.decode_tree(header["out_tree"]) == treedef
+    exported = jax.export.deserialize(bytearray(program))
+    leaves = jax.tree.leaves(ARGS)
+    assert exported.in_tree == jax.tree.structure((tuple(leaves), {}))
+    assert exported.out_tree == jax.tree.structure((0,) * treedef.num_leaves)
+    shapes = [(a.shape, a.dtype) for a in exported.in_avals]  # weak types: in the key, not here
+    assert shapes == [(jnp.shape(x), jax.typeof(x).dtype) for x in leaves]
+    got = exported.call(*leaves)
+    assert _bits(jax.tree.unflatten(treedef, got)) == _bits(_function(Opts())(*ARGS))
 
 
 def test_no_scope_tracers_and_callbacks_take_the_plain_path(tmp_path):

@@ -14,13 +14,16 @@ the function's name, :func:`describe_static` of its static configuration, the in
 structure and abstract values (shape, dtype, weak type), the JAX settings that change tracing
 (:data:`TRACE_FLAGS`, x64 among them), the backend, its device kind and the jax/jaxlib versions.
 
-**The file.** A line ``wbjax-export 1 <sha256 of the rest>``, a JSON header (the output's pytree
-structure and abstract values, the module's kept inputs) and the serialized StableHLO module
-(``Exported.mlir_module_serialized``). The program is rebuilt as a ``jax.export.Exported`` whose
-calling convention, input structure and shardings JAX makes for the same inputs (a trivial
-function exported with them) and whose module, outputs and kept inputs are the stored ones.
-(``Exported.serialize`` needs ``flatbuffers``, which is not among wbjax's dependencies.) Written
-atomically (a temporary file, then ``os.replace``).
+**The file.** A line ``wbjax-export 2 <sha256 of the rest>``, a JSON header (the output's
+pytree structure, :func:`encode_tree`) and the program as JAX serializes it
+(``Exported.serialize()``, read back by ``jax.export.deserialize``; the ``flatbuffers``
+package). The checksum comes first because a torn flatbuffer can deserialize without error.
+The program is exported with flat inputs and flat outputs (a tuple of arrays), and the output
+NamedTuples are rebuilt from the header: JAX serializes custom pytree nodes only once each type
+is registered with ``jax.export.register_namedtuple_serialization``, a global registry that would
+have to list every output type of every wbjax program (a forgotten one is a program that cannot
+be stored) and refuses a second registration (a reloaded module); the header needs neither.
+Written atomically (a temporary file, then ``os.replace``).
 
 **Fallback.** Outside a scope (``--no-cache``), with several devices, under a transformation
 (tracer inputs: ``jax.grad``, ``vmap``), with ``jax_disable_jit``, or for inputs whose structure
@@ -50,7 +53,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import jaxlib
 import numpy as np
 from jax import export
@@ -77,7 +79,7 @@ SUBDIR = "export"
 """The export cache's folder under the compilation cache's ``ROOT/KEY/``."""
 
 SUFFIX = ".wbjx"
-MAGIC = b"wbjax-export 1 "
+MAGIC = b"wbjax-export 2 "
 
 TRACE_FLAGS = (
     "jax_enable_x64",
@@ -252,24 +254,20 @@ def _prototype(data: Any) -> Any:
     return cls(*(_prototype(c) for c in data["children"]))
 
 
-def pack(exported: export.Exported) -> bytes:
-    """The file of a program exported with flat inputs (see the module docstring)."""
+def pack(exported: export.Exported, out_tree: jax.tree_util.PyTreeDef) -> bytes:
+    """The file of a program exported with flat inputs and flat outputs whose outputs, unflattened,
+    have the structure ``out_tree`` (see the module docstring)."""
     if exported.ordered_effects or exported.unordered_effects:
         raise ValueError("a program with effects is not stored")
-    header = {
-        "fun_name": exported.fun_name,
-        "out_tree": encode_tree(exported.out_tree),
-        "out_avals": [[list(a.shape), str(a.dtype), bool(a.weak_type)] for a in exported.out_avals],
-        "module_kept_var_idx": list(exported.module_kept_var_idx),
-        "uses_global_constants": bool(exported.uses_global_constants),
-        "platforms": list(exported.platforms),
-    }
-    body = json.dumps(header).encode() + b"\n" + exported.mlir_module_serialized
+    if out_tree.num_leaves != len(exported.out_avals):
+        raise ValueError("the output structure does not fit the program's outputs")
+    header = {"out_tree": encode_tree(out_tree)}
+    body = json.dumps(header).encode() + b"\n" + bytes(exported.serialize())
     return MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body
 
 
 def unpack(data: bytes) -> tuple[dict, bytes]:
-    """``(header, module bytes)`` of a file :func:`pack` wrote.
+    """``(header, serialized program)`` of a file :func:`pack` wrote.
 
     Raises:
         ValueError: not such a file, torn, or corrupt (its checksum).
@@ -279,34 +277,10 @@ def unpack(data: bytes) -> tuple[dict, bytes]:
         raise ValueError("not a wbjax export-cache entry")
     if hashlib.sha256(body).hexdigest().encode() != first[len(MAGIC) :]:
         raise ValueError("checksum mismatch (a torn or corrupt file)")
-    header, sep, module = body.partition(b"\n")
+    header, sep, program = body.partition(b"\n")
     if not sep:
-        raise ValueError("no module")
-    return json.loads(header), module
-
-
-def _rebuild(header: dict, module: bytes, leaves: Sequence[Any]) -> export.Exported:
-    """The stored program as an ``Exported`` for flat inputs like ``leaves``: JAX's own
-    calling convention, input structure and shardings for those inputs (from exporting a
-    trivial function of them), with the stored module, outputs and kept inputs."""
-    out_avals = tuple(
-        jax.core.ShapedArray(tuple(shape), jnp.dtype(dtype), weak_type=weak)
-        for shape, dtype, weak in header["out_avals"]
-    )
-    template = export.export(
-        jax.jit(lambda *xs: tuple(jnp.zeros(a.shape, a.dtype) for a in out_avals)),
-        platforms=header["platforms"],
-    )(*leaves)
-    return dataclasses.replace(
-        template,
-        fun_name=header["fun_name"],
-        out_tree=decode_tree(header["out_tree"]),
-        out_avals=out_avals,
-        mlir_module_serialized=module,
-        module_kept_var_idx=tuple(header["module_kept_var_idx"]),
-        uses_global_constants=header["uses_global_constants"],
-        _get_vjp=None,  # forward only: a gradient raises instead of using the template's
-    )
+        raise ValueError("no program")
+    return json.loads(header), program
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -383,13 +357,21 @@ def _load_or_export(
     def plain(*flat):
         return jitted(*jax.tree.unflatten(treedef, flat))
 
-    plain.__name__ = name
+    out_trees = []
+
+    def flat_outputs(*flat):
+        outputs, out_tree = jax.tree.flatten(plain(*flat))
+        out_trees.append(out_tree)
+        return tuple(outputs)
+
+    plain.__name__ = flat_outputs.__name__ = name
     if path.exists():
         program = _compile(name, _read(name, path), leaves, path)
         if program is not None:
             return program
     try:
-        data = pack(export.export(jax.jit(plain))(*leaves))
+        exported = export.export(jax.jit(flat_outputs))(*leaves)
+        data = pack(exported, out_trees[-1])
     except Exception as e:  # noqa: BLE001 (export refuses, e.g. host callbacks)
         _warn(f"{name} cannot be exported ({type(e).__name__}: {e}); running it plain")
         return plain
@@ -413,19 +395,29 @@ def _compile(
     name: str, stored: tuple[dict, bytes] | None, leaves: Sequence[Any], path: Path
 ) -> Callable | None:
     """The stored program compiled for these inputs (JAX's persistent cache, if on, supplies
-    the executable); None, with a warning and the entry removed, if it does not load."""
+    the executable), its flat outputs unflattened to the stored structure; None, with a
+    warning and the entry removed, if it does not load."""
     if stored is None:
         return None
+    header, serialized = stored
     try:
-        program = _rebuild(*stored, leaves)
+        out_tree = decode_tree(header["out_tree"])
+        program = export.deserialize(bytearray(serialized))
+        if out_tree.num_leaves != len(program.out_avals):
+            raise ValueError("the stored output structure does not fit the program")
 
         def run(*flat):
             return program.call(*flat)
 
         run.__name__ = f"call_{name}"
-        return jax.jit(run).trace(*leaves).lower().compile()
-    except Exception as e:  # noqa: BLE001 (a module that does not parse or fit)
+        compiled = jax.jit(run).trace(*leaves).lower().compile()
+    except Exception as e:  # noqa: BLE001 (a program that does not parse or fit)
         _warn(f"the program in {path} does not load ({type(e).__name__}: {e}); tracing again")
         with contextlib.suppress(OSError):
             path.unlink()
         return None
+
+    def call(*flat):
+        return jax.tree.unflatten(out_tree, compiled(*flat))
+
+    return call
