@@ -37,7 +37,7 @@ def verdicts(spec, runs: int, seed: int, method: str, dtype: str) -> dict:
         m = rollout.method(method, eps=0.05, dtype=d)
         run = rollout.batch_simulator(rollout.RolloutConfig(timing=timing))
         metrics, _ = run(sc, m, rollout.run_keys(seed, runs), rollout.DEFAULT_CONTROLLER_PARAMS)
-        met = metrics.run
+        met = metrics  # RunMetrics: the run-level figures (success: no contact)
         return {
             "success": np.asarray(met.success).astype(bool).tolist(),
             "min_distance_m": np.asarray(met.min_distance, float).tolist(),
