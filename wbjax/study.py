@@ -36,7 +36,6 @@ import pandas as pd
 from wbjax import criticality as criticality_lib
 from wbjax import methods, metrics, outputs, rollout, scenario_build, scenarios, sensors
 from wbjax import scenario_file as scenario_files_lib
-from wbjax.figures import trajectories
 from wbjax.rt.sensors import DEFAULT_SENSING, SensingSpec
 
 __all__ = [
@@ -465,6 +464,9 @@ def reproduce(
     outputs.atomic_write(out / "summary.csv", lambda tmp: summary.to_csv(tmp, index=False))
     outputs.kill_point("runs")
     if spec.trajectories:
+        # matplotlib only when figures are drawn: its import is ~0.5 s of a warm 900-run study
+        from wbjax.figures import trajectories
+
         for cell in study:
             path = out / f"trajectories_{cell.key}.png"
             runs = range(spec.trajectories)
