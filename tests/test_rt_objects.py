@@ -22,7 +22,7 @@ import pytest
 from rt_world import STDS, World
 
 from wbjax.rt import cbf, fusion
-from wbjax.rt.can.adapter import CanAdapter
+from wbjax.rt.can.adapter import CanAdapter, object_ids
 from wbjax.rt.can.integrity import CHECKSUMS
 from wbjax.rt.can.mapping import MappingError, load_mapping
 from wbjax.rt.controller import Controller, ControllerConfig, StepInputs, config_from_dict
@@ -365,6 +365,20 @@ def _object_frame(db, sensor, object_id, counter, x=10.0, y=-3.0, std=0.2):
     raw = bytearray(msg.encode({**values, "COUNTER": counter, "CHECKSUM": 0}, strict=False))
     raw[7] = CHECKSUMS["crc8_id"](bytes(raw[:7]), msg.frame_id) & 0xFF
     return can.Message(arbitration_id=msg.frame_id, data=bytes(raw), is_extended_id=False)
+
+
+def test_object_ids_follow_the_dbc_range_of_the_object_id_signal():
+    # the shipped mapping: WBJAX_DETECTION (object 0) and WBJAX_OBJECT's OBJECT_ID [0|62]
+    mapping = load_mapping("wbjax")
+    sig = mapping.db.get_message_by_name("WBJAX_OBJECT").get_signal_by_name("OBJECT_ID")
+    assert (sig.minimum, sig.maximum) == (0, 62)
+    assert object_ids(mapping) == range(63)
+    # only the id-less detection message: object 0 alone; no detection message: none
+    plain = mapping._replace(
+        detection=tuple(m for m in mapping.detection if m.name != "WBJAX_OBJECT")
+    )
+    assert object_ids(plain) == range(1)
+    assert object_ids(load_mapping("dbw_example")) == range(0)
 
 
 def test_can_object_frames_decode_with_their_id_and_bad_ids_are_rejected():

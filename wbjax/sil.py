@@ -40,6 +40,7 @@ with ``--mcap MDIR``, each run's cycles as ROS 2 messages in ``MDIR/run_RRRR.mca
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -62,6 +63,7 @@ from wbjax import outputs, scenario_build, scenario_file, sensors
 from wbjax import rollout as R
 from wbjax.precision import x64_scope
 from wbjax.rt.can import load_mapping
+from wbjax.rt.can.adapter import object_ids
 from wbjax.rt.cbf import BarrierParams
 from wbjax.rt.controller import (
     MAX_TRACKS,
@@ -91,8 +93,12 @@ __all__ = [
     "run_sil",
 ]
 
-_MAX_OBJECT_ID = 62
-"""The largest object id of the shipped ``wbjax`` DBC (``WBJAX_OBJECT.OBJECT_ID``)."""
+
+@functools.cache
+def _object_ids() -> range:
+    """The object ids SIL's CAN mapping (the shipped ``wbjax``) carries: 0 .. 62."""
+    return object_ids(load_mapping("wbjax"))
+
 
 CSV_FIELDS = (
     "run",
@@ -260,7 +266,7 @@ def check_scenario_file(spec: ScenarioSpec) -> None:
         ScenarioFileError: naming the file and the key (``[[obstacle]]``).
     """
     where = spec.path or spec.name
-    most = min(MAX_TRACKS, _MAX_OBJECT_ID + 1)
+    most = min(MAX_TRACKS, len(_object_ids()))
     if spec.n_obstacles > most:
         raise ScenarioFileError(
             f"{where}: [[obstacle]]: {spec.n_obstacles} obstacles; the vehicle path takes at "

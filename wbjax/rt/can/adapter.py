@@ -48,7 +48,14 @@ from wbjax.rt.can.mapping import ENABLE_FIELDS, Mapping, MessageMap
 from wbjax.rt.can.signals import fit, signal_range
 from wbjax.rt.messages import LIMITS, SENSORS, Command, Detection, GnssFix, VehicleFeedback
 
-__all__ = ["CanAdapter", "MAX_SEQUENCES", "SendFailed", "send_frames", "bus_is_off"]
+__all__ = [
+    "CanAdapter",
+    "MAX_SEQUENCES",
+    "SendFailed",
+    "send_frames",
+    "bus_is_off",
+    "object_ids",
+]
 
 MAX_SEQUENCES = 4096
 """The most rolling-counter sequences remembered (``per`` signals such as an object id can make
@@ -113,19 +120,35 @@ class _Tx:
         self.steering = any(s.field in ("steer", "steering_wheel_angle") for s in mm.signals)
 
 
+def _object_id_range(mm: MessageMap) -> tuple[int, int] | None:
+    """The object ids a detection message ``mm`` accepts: the DBC range of its ``object_id``
+    signal within ``messages.LIMITS.object_id``; None when it has none (it carries object 0)."""
+    for s in mm.signals:
+        if s.field == "object_id":
+            r = signal_range(mm.dbc.get_signal_by_name(s.signal))
+            return max(math.ceil(r.lo), 0), min(math.floor(r.hi), LIMITS.object_id)
+    return None
+
+
+def object_ids(mapping: Mapping) -> range:
+    """The object ids ``0 .. n - 1`` that some detection message of ``mapping`` accepts, each
+    of them (a message without an ``object_id`` signal carries object 0); empty when object 0
+    has no message."""
+    end = 0  # ids below end are covered
+    for lo, hi in sorted(_object_id_range(mm) or (0, 0) for mm in mapping.detection):
+        if lo > end:
+            break
+        end = max(end, hi + 1)
+    return range(end)
+
+
 class _Rx:
     """A report message prepared for decoding."""
 
     def __init__(self, kind: str, mm: MessageMap) -> None:
         self.kind, self.mm, self.msg = kind, mm, mm.dbc
         self.signals = [(s, self.msg.get_signal_by_name(s.signal)) for s in mm.signals]
-        # the accepted object ids: the DBC range of the object_id signal, within messages.LIMITS
-        self.object_id: tuple[int, int] | None = None
-        for s, sig in self.signals:
-            if s.field == "object_id":
-                r = signal_range(sig)
-                lo, hi = max(math.ceil(r.lo), 0), min(math.floor(r.hi), LIMITS.object_id)
-                self.object_id = (lo, hi)
+        self.object_id = _object_id_range(mm)  # the accepted object ids (None: object 0)
         self.roles: list[tuple[str, str, int, Any]] = []  # (actuator, role, index, RoleSignal)
         self.requests: list[tuple[int, Any]] = []
 
