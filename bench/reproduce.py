@@ -25,6 +25,13 @@ tree under each sensing preset (``wbjax.rt.sensors.SENSING_PRESETS``); REV runs 
 less sensitive to the load than the wall time, and the ratios are printed for both::
 
     python bench/reproduce.py --compare main --runs 1000 --sensing iid,realistic --repeats 2
+
+``--mpc-layout scalar --mpc-tol 1e-4`` (with ``--compare``) runs this tree's children with those
+``RolloutConfig`` options (issue 20's cheaper MPC; REV runs its defaults) and writes
+``bench/results/reproduce_compare_mpc.json``::
+
+    python bench/reproduce.py --compare 89c94ea --runs 1000 --repeats 2 --mpc-layout scalar \
+        --mpc-tol 1e-4
 """
 
 from __future__ import annotations
@@ -58,11 +65,14 @@ def _scenario(k: int, sensing: str):
     return scenarios.paper_scenario(k, suite=suite)
 
 
-def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
+def child(runs: int, chunk_size: int, sensing: str = "iid", mpc: dict | None = None) -> dict:
     import jax
 
     import wbjax
     from wbjax import rollout, scenarios, study
+
+    # --mpc-layout / --mpc-tol: this tree's RolloutConfig options (issue 20); {} for REV
+    config = rollout.RolloutConfig(**mpc) if mpc else rollout.DEFAULT_ROLLOUT
 
     try:  # wbjax.methods since issue 19; an older REV names them in rollout
         from wbjax.methods import PAPER_METHODS
@@ -88,7 +98,7 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
         tc = time.perf_counter()
         study.evaluate(
             _scenario(k, sensing), rollout.method(name), n_runs=runs, chunk_size=chunk,
-            on_chunk=tick,
+            on_chunk=tick, config=config,
         )  # fmt: skip
         per_cell[f"scenario{k}/{name}"] = time.perf_counter() - tc
     wall = time.perf_counter() - t0
@@ -103,6 +113,7 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     total_runs = runs * len(cells)
     return {
         "sensing": sensing,
+        "mpc_options": mpc or {},
         "wbjax_imported_from": str(Path(wbjax.__file__).resolve().parent),
         "runs_per_cell": runs,
         "cells": len(cells),
@@ -123,13 +134,17 @@ def child(runs: int, chunk_size: int, sensing: str = "iid") -> dict:
     }
 
 
-def _run_child(runs: int, chunk_size: int, sensing: str, tree: Path | None) -> dict:
-    """One study in a fresh process; ``tree``: import wbjax from that checkout instead."""
+def _run_child(
+    runs: int, chunk_size: int, sensing: str, tree: Path | None, mpc: dict | None = None
+) -> dict:
+    """One study in a fresh process; ``tree``: import wbjax from that checkout instead;
+    ``mpc``: RolloutConfig options of this tree (``--mpc-layout``, ``--mpc-tol``)."""
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
     cmd = [sys.executable, __file__, "--child", "--runs", str(runs),
-           "--chunk-size", str(chunk_size), "--sensing", sensing]  # fmt: skip
+           "--chunk-size", str(chunk_size), "--sensing", sensing,
+           "--mpc-options", json.dumps(mpc or {})]  # fmt: skip
     load0 = os.getloadavg()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env, cwd=tree)
     if proc.returncode != 0:
@@ -146,7 +161,9 @@ def _git(*args: str) -> str:
     return done.stdout.strip()
 
 
-def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: int) -> dict:
+def compare(
+    rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: int, mpc: dict | None = None
+) -> dict:
     """REV's code against this tree's (module docstring); returns the JSON record."""
     sha = _git("rev-parse", "--verify", f"{rev}^{{commit}}")
     head = _git("rev-parse", "HEAD")
@@ -160,7 +177,7 @@ def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: 
             for label in ["rev", *sensings]:
                 r = _run_child(
                     runs, chunk_size, "iid" if label == "rev" else label,
-                    tree if label == "rev" else None,
+                    tree if label == "rev" else None, None if label == "rev" else mpc,
                 )  # fmt: skip
                 if label == "rev" and not r["wbjax_imported_from"].startswith(str(tree)):
                     raise RuntimeError(f"REV's child imported {r['wbjax_imported_from']}")
@@ -217,6 +234,7 @@ def compare(rev: str, runs: int, chunk_size: int, sensings: list[str], repeats: 
         "this_tree_dirty": dirty,
         "runs_per_cell": runs,
         "repeats": repeats,
+        "this_tree_mpc_options": mpc or {},
         "best": best,
         "least_run_cpu_s": best_cpu,
         "ratios": ratios,
@@ -248,11 +266,37 @@ def main() -> int:
         "--repeats", type=int, default=1,
         help="--compare: alternating repeats, the fastest of each kept; default: 1",
     )  # fmt: skip
+    parser.add_argument(
+        "--mpc-layout", default=None, metavar="NAME",
+        help="--compare: this tree's RolloutConfig.mpc_layout (array, scalar); default: array",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mpc-tol", type=float, default=None, metavar="TOL",
+        help="--compare: this tree's RolloutConfig.mpc_tol (early exit); default: none",
+    )  # fmt: skip
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--mpc-options", default="{}", help=argparse.SUPPRESS)
     args = parser.parse_args()  # fmt: skip
     if args.child:
-        print(json.dumps(child(args.runs[0], args.chunk_size, args.sensing)))
+        mpc = json.loads(args.mpc_options)
+        print(json.dumps(child(args.runs[0], args.chunk_size, args.sensing, mpc)))
         return 0
+    mpc = {}
+    if args.mpc_layout is not None:
+        mpc["mpc_layout"] = args.mpc_layout
+    if args.mpc_tol is not None:
+        mpc["mpc_tol"] = args.mpc_tol
+    if mpc:
+        from wbjax.mpc import check_mpc_options
+
+        try:
+            check_mpc_options(mpc.get("mpc_layout", "array"), mpc.get("mpc_tol"), "--mpc-")
+        except ValueError as e:
+            print(f"bench/reproduce.py: {e}", file=sys.stderr)
+            return 2
+        if args.compare is None:
+            print("--mpc-layout and --mpc-tol need --compare", file=sys.stderr)
+            return 2
     sensings = [s.strip() for s in args.sensing.split(",") if s.strip()]
     if args.compare is not None:
         from wbjax.rt.sensors import SENSING_PRESETS
@@ -266,7 +310,9 @@ def main() -> int:
             )
             return 2
         try:
-            record = compare(args.compare, args.runs[0], args.chunk_size, sensings, args.repeats)
+            record = compare(
+                args.compare, args.runs[0], args.chunk_size, sensings, args.repeats, mpc
+            )
         except RuntimeError as e:
             print(f"bench/reproduce.py: {e}", file=sys.stderr)
             return 1
@@ -277,7 +323,7 @@ def main() -> int:
             "python": platform.python_version(),
         }
         args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / "reproduce_compare.json"
+        path = args.out / ("reproduce_compare_mpc.json" if mpc else "reproduce_compare.json")
         path.write_text(json.dumps(record, indent=2))
         print(f"wrote {path}")
         return 0

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.typing import ArrayLike
 
+from wbjax import _scalar as sc
 from wbjax._small import inv2
 from wbjax._small import mm as _mm
 from wbjax._small import mtm as _mtm
@@ -66,6 +67,8 @@ __all__ = [
     "rollout",
     "mpc_cost",
     "solve_mpc",
+    "check_mpc_options",
+    "LAYOUTS",
 ]
 
 
@@ -264,6 +267,121 @@ def _gains(Quu: Array, Quz: Array, free: Array) -> Array:
     return K
 
 
+_A_STRUCTURE = ((1.0, 0.0, None, None), (0.0, 1.0, None, None), (0.0, 0.0, 1.0, None),
+                (0.0, 0.0, 0.0, 1.0))  # fmt: skip
+"""The RK4 step's exact zeros and ones in ``F_s``: x and y enter no derivative, psi none of v's,
+and the step adds ``psi``, ``v`` to themselves (``x' = x + ..``): the forward-mode tangents of those
+entries are exactly 0 and 1."""
+
+_B_STRUCTURE = ((None, None), (None, None), (None, None), (None, 0.0))
+"""``F_u``: the steering does not enter ``v' = v + tau a``."""
+
+
+def _box_qp2_scalar(P, q, lo, hi):
+    """:func:`_box_qp2` on entries (``wbjax._scalar``): the same candidates, objectives and
+    first-minimum choice (a chain of strict comparisons instead of ``argmin``)."""
+    det = P[0][0] * P[1][1] - P[0][1] * P[1][0]
+    inner = (-(P[1][1] * q[0] - P[0][1] * q[1]) / det, -(P[0][0] * q[1] - P[1][0] * q[0]) / det)
+    inner_ok = (inner[0] >= lo[0]) & (inner[0] <= hi[0]) & (inner[1] >= lo[1]) & (inner[1] <= hi[1])
+
+    def objective(d):
+        Pd = (d[0] * P[0][0] + d[1] * P[1][0], d[0] * P[0][1] + d[1] * P[1][1])
+        return (0.5 * Pd[0] + q[0]) * d[0] + (0.5 * Pd[1] + q[1]) * d[1]
+
+    best_obj = jnp.where(inner_ok, objective(inner), jnp.inf)
+    best_d, best_free = inner, (jnp.asarray(True), jnp.asarray(True))
+    for fixed in (0, 1):
+        other = 1 - fixed
+        for bound in (lo[fixed], hi[fixed]):
+            raw = -(q[other] + P[other][fixed] * bound) / P[other][other]
+            val = jnp.clip(raw, lo[other], hi[other])
+            d = (bound, val) if fixed == 0 else (val, bound)
+            f_other = (raw > lo[other]) & (raw < hi[other])
+            free = (jnp.asarray(False), f_other) if fixed == 0 else (f_other, jnp.asarray(False))
+            obj = objective(d)
+            take = obj < best_obj
+            best_obj = jnp.where(take, obj, best_obj)
+            best_d = tuple(jnp.where(take, a, b) for a, b in zip(d, best_d, strict=True))
+            best_free = tuple(jnp.where(take, a, b) for a, b in zip(free, best_free, strict=True))
+    return best_d, best_free
+
+
+def _backward_scalar(V, xs, R, S, quu_floor, u_min, u_max, dt, wheelbase, second_order):
+    """One DDP stage of ``solve_mpc``'s backward pass on entries (``wbjax._scalar``, the
+    ``layout="scalar"`` option): the same maths as its ``backward``, every 2x2 to 6x6 product
+    written out entry by entry, the exact zeros and ones of ``F_s``, ``F_u`` and of the rate
+    terms skipped."""
+    vs, vp, Vss, Vsp, Vpp = V
+    A, B, ls, lss, u, p, s = xs
+    A, B = sc.fill(A, _A_STRUCTURE), sc.fill(B, _B_STRUCTURE)
+    du = (u[0] - p[0], u[1] - p[1])
+    lu = tuple(2 * R[i] * u[i] + 2 * S[i] * du[i] for i in range(2))
+    Qs = sc.vadd(ls, sc.mtv(A, vs))
+    Qp = tuple(-2 * S[i] * du[i] for i in range(2))
+    Qu = sc.vadd(lu, sc.mtv(B, vs), vp)
+    VssA, VssB = sc.mm(Vss, A), sc.mm(Vss, B)
+    Qss = sc.madd(lss, sc.mtm(A, VssA))
+    Qus = sc.madd(sc.mtm(B, VssA), sc.mtm(Vsp, A))
+    Qup = sc.diag(tuple(-2 * S[i] for i in range(2)))
+    Qpp = sc.diag(tuple(2 * S[i] for i in range(2)))
+    BVsp = sc.mtm(B, Vsp)
+    Quu = sc.madd(sc.diag(tuple(2 * (R[i] + S[i]) for i in range(2))), sc.mtm(B, VssB), BVsp,
+                  sc.T(BVsp), Vpp)  # fmt: skip
+    if second_order:
+        c, sn = jnp.cos(s[2]), jnp.sin(s[2])
+        pp = dt * (-s[3] * (vs[0] * c + vs[1] * sn))
+        pv = dt * (-vs[0] * sn + vs[1] * c)
+        dv = dt * (vs[2] / (jnp.cos(u[1]) ** 2 * wheelbase))
+        Qss = tuple(list(r) for r in Qss)
+        Qss[2][2], Qss[2][3], Qss[3][2] = Qss[2][2] + pp, Qss[2][3] + pv, Qss[3][2] + pv
+        Qss = tuple(tuple(r) for r in Qss)
+        Qus = (Qus[0], (*Qus[1][:3], Qus[1][3] + dv))
+        Quu = sc.sym(Quu)
+        half_tr = 0.5 * (Quu[0][0] + Quu[1][1])
+        half_gap = jnp.sqrt(0.25 * (Quu[0][0] - Quu[1][1]) ** 2 + Quu[0][1] ** 2)
+        shift = jnp.maximum(quu_floor - (half_tr - half_gap), 0.0)
+        Quu = ((Quu[0][0] + shift, Quu[0][1]), (Quu[1][0], Quu[1][1] + shift))
+    lo = (u_min[0] - u[0], u_min[1] - u[1])
+    hi = (u_max[0] - u[0], u_max[1] - u[1])
+    d, free = _box_qp2_scalar(Quu, Qu, lo, hi)
+    Quz = tuple(Qus[i] + Qup[i] for i in range(2))  # rows (2, 6)
+    det = Quu[0][0] * Quu[1][1] - Quu[0][1] * Quu[1][0]
+    inv = ((Quu[1][1] / det, -Quu[0][1] / det), (-Quu[1][0] / det, Quu[0][0] / det))
+    K_both = sc.mscale(-1.0, sc.mm(inv, Quz))
+    both = free[0] & free[1]
+    K = tuple(
+        tuple(
+            jnp.where(both, sc.dense(K_both[i][j], det),
+                      jnp.where(free[i], sc.dense(sc.neg(Quz[i][j]), det) / Quu[i][i], 0.0))
+            for j in range(6)
+        )
+        for i in range(2)
+    )  # fmt: skip
+    Ks = tuple(r[:4] for r in K)
+    Kp = tuple(r[4:] for r in K)
+    g = sc.vadd(sc.mv(Quu, d), Qu)
+    QuuKs, QuuKp = sc.mm(Quu, Ks), sc.mm(Quu, Kp)
+    vs = sc.vadd(Qs, sc.mtv(Ks, g), sc.mtv(Qus, d))
+    vp = sc.vadd(Qp, sc.mtv(Kp, g), sc.mtv(Qup, d))
+    Vss = sc.sym(sc.madd(Qss, sc.mtm(Ks, QuuKs), sc.mtm(Ks, Qus), sc.mtm(Qus, Ks)))
+    Vsp = sc.madd(sc.mtm(Ks, QuuKp), sc.mtm(Ks, Qup), sc.mtm(Qus, Kp))
+    Vpp = sc.sym(sc.madd(Qpp, sc.mtm(Kp, QuuKp), sc.mtm(Kp, Qup), sc.mtm(Qup, Kp)))
+    dense = lambda m: jax.tree.map(lambda x: sc.dense(x, det), m)  # noqa: E731
+    return (vs, vp, dense(Vss), dense(Vsp), dense(Vpp)), (d, K)
+
+
+LAYOUTS = ("array", "scalar")
+"""``solve_mpc(layout=)``: the backward pass on (batch, m, n) arrays or on entries."""
+
+
+def check_mpc_options(layout: str, tol: float | None, prefix: str = "") -> None:
+    """Raises ValueError naming ``prefix + "layout"`` / ``prefix + "tol"`` for a bad value."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"{prefix}layout must be one of {LAYOUTS}, got {layout!r}")
+    if tol is not None and not (isinstance(tol, (int, float)) and 0 < tol < float("inf")):
+        raise ValueError(f"{prefix}tol must be None or a finite number > 0, got {tol!r}")
+
+
 def solve_mpc(
     state: VehicleState,
     reference: Reference,
@@ -276,6 +394,11 @@ def solve_mpc(
     policy: MPCPolicy | None = None,
     second_order: bool = True,
     residual: bool = True,
+    layout: str = "array",
+    tol: float | None = None,
+    line_search: tuple[float, ...] | None = None,
+    unroll: int | bool = 1,
+    unroll_iterations: int | bool | None = None,
 ) -> MPCSolution:
     """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by box-constrained iLQR.
 
@@ -321,10 +444,26 @@ def solve_mpc(
         second_order: add DDP's state-block curvature term (default; False: Gauss-Newton).
         residual: compute ``grad_norm`` (one reverse pass through the rollout); the closed
             loop passes False and gets NaN.
+        layout: ``"array"`` (default) or ``"scalar"``: the backward pass on entries
+            (``_backward_scalar``: the same maths, every product written out and the exact
+            zeros and ones of ``F_s``, ``F_u`` skipped; under vmap each entry is one (batch,)
+            array and a stage a few wide fusions): measured ~1.5x cheaper per closed-loop solve
+            (``bench/mpc_variants.py``), equal to the default to ~1e-9 in float64.
+        tol: early exit (None: the fixed count): stop after the first iteration that moves the
+            plan by less than ``tol`` (``max |U_new - U| < tol``), at most ``iterations``
+            (``lax.while_loop``; vmapped, until the batch's slowest member stops).
+        line_search: the steps alpha tried besides 0 (default ``(1, 1/4)``); measured: alpha = 1
+            alone is ~14% cheaper but leaves up to 0.09 in u0 after 4 warm iterations.
+        unroll, unroll_iterations: ``lax.scan`` / ``lax.fori_loop`` unrolling of the backward
+            and forward scans / of the iterations; measured slower (~1.3x) and far longer to
+            compile on CPU (``bench/mpc_variants.py``).
 
     Returns:
         MPCSolution; dtype follows ``U_warm``.
     """
+    check_mpc_options(layout, tol, "")
+    if line_search is not None and (not line_search or not all(0 < a for a in line_search)):
+        raise ValueError(f"line_search must hold steps > 0, got {line_search!r}")
     n_iter = config.iterations if iterations is None else iterations
     U0 = jnp.asarray(U_warm)
     dtype = U0.dtype
@@ -371,14 +510,55 @@ def solve_mpc(
             s_next = vehicle(s, u)
             return (s_next, u), (s_next, u)
 
-        _, (Xn, U) = lax.scan(body, (s0, u_prev), (U_bar, X_bar[:-1], P_bar, d, K))
+        _, (Xn, U) = lax.scan(body, (s0, u_prev), (U_bar, X_bar[:-1], P_bar, d, K), unroll=unroll)
         X = jnp.concatenate([s0[None], Xn])
         return X, U, total(X, U)
+
+    def forward_entries(U_bar, X_bar, d, K, alpha, p_bar0=u_prev):
+        """``forward`` on entries (``layout="scalar"``): the same rollout, the feedback
+        ``K_k dz`` written out."""
+        P_bar = jnp.concatenate([p_bar0[None], U_bar[:-1]])
+        lo, hi = sc.entries(u_min), sc.entries(u_max)
+
+        def body(carry, xs):
+            s, p = carry
+            u_bar, s_bar, p_bar, d_k, K_k = xs
+            dz = (*(a - b for a, b in zip(s, s_bar, strict=True)),
+                  *(a - b for a, b in zip(p, p_bar, strict=True)))  # fmt: skip
+            u = tuple(
+                jnp.clip(u_bar[i] + alpha * d_k[i] + sc.dot(K_k[i], dz), lo[i], hi[i])
+                for i in range(2)
+            )
+            s_next = tuple(
+                bicycle_step(VehicleState(*s), jnp.stack(u), config.dt, params, config.substeps)
+            )
+            return (s_next, u), (s_next, u)
+
+        xs = (sc.entries(U_bar), sc.entries(X_bar[:-1]), sc.entries(P_bar), sc.entries(d),
+              sc.matrix(K))  # fmt: skip
+        carry0 = (sc.entries(s0), sc.entries(u_prev))
+        _, (Xn, U) = lax.scan(body, carry0, xs, unroll=unroll)
+        X = jnp.concatenate([s0[None], sc.stack(Xn, U_bar[:, 0])])
+        U = sc.stack(U, U_bar[:, 0])
+        return X, U, total(X, U)
+
+    def jac_entries(X: Array, U: Array) -> tuple[Array, Array]:
+        """``jac`` with the 4 tangents that are not exact (psi, v, a, delta; the x and y columns
+        of ``F_s`` are unit vectors): ``(F_s, F_u)``, (H, 4, 4) and (H, 4, 2)."""
+        e4, e2 = jnp.eye(4, dtype=dtype), jnp.eye(2, dtype=dtype)
+        ds = jnp.stack([e4[2], e4[3], 0 * e4[0], 0 * e4[0]])
+        du = jnp.stack([0 * e2[0], 0 * e2[0], e2[0], e2[1]])
+
+        def one(s, u):
+            T = jax.vmap(lambda a, b: jax.jvp(smooth, (s, u), (a, b))[1])(ds, du)  # (4, 4)
+            return jnp.concatenate([e4[:, :2], T[:2].T], axis=1), T[2:].T
+
+        return jax.vmap(one)(X, U)
 
     track_grad = jax.vmap(jax.grad(track))
     track_hess = jax.vmap(jax.hessian(track))
     jac = jax.vmap(jax.jacfwd(smooth, argnums=(0, 1)))
-    alphas = jnp.asarray(_ALPHAS, dtype)
+    alphas = jnp.asarray(_ALPHAS if line_search is None else line_search, dtype)
     I2 = jnp.eye(2, dtype=dtype)
     quu_floor = jnp.min(R + S)  # second order: V_ss may be indefinite; Q_uu kept >= this
 
@@ -413,20 +593,48 @@ def solve_mpc(
         Vpp = Qpp + _mtm(Kp, QuuKp) + _mtm(Kp, Qup) + _mtm(Qup, Kp)
         return (vs, vp, 0.5 * (Vss + Vss.T), Vsp, 0.5 * (Vpp + Vpp.T)), (d, K)
 
+    def backward_entries(V_H, A, B, ls, lss, U, P, X):
+        """The backward scan on entries (``_backward_scalar``): (H,) arrays per entry."""
+        V = (sc.entries(V_H[0]), sc.entries(V_H[1]), sc.matrix(V_H[2]), sc.matrix(V_H[3]),
+             sc.matrix(V_H[4]))  # fmt: skip
+        xs = (sc.entries(A, _A_STRUCTURE), sc.entries(B, _B_STRUCTURE), sc.entries(ls),
+              sc.matrix(lss), sc.entries(U), sc.entries(P), sc.entries(X))  # fmt: skip
+        R_, S_ = sc.entries(R), sc.entries(S)
+
+        def stage(V, xs):
+            return _backward_scalar(V, xs, R_, S_, quu_floor, u_min, u_max, config.dt,
+                                    params.wheelbase, second_order)  # fmt: skip
+
+        _, (d, K) = lax.scan(stage, V, xs, reverse=True, unroll=unroll)
+        return sc.stack(d, U[:, 0]), sc.stack(K, U[:, 0])
+
     # the tracking cost is quadratic in the state: its Hessian is the same at every iterate
     lss_t = track_hess(jnp.zeros((H, 4), dtype), refs, c)
     lss = jnp.concatenate([jnp.zeros((1, 4, 4), dtype), lss_t[:-1]])
 
     def iteration(_, carry):
         U, X, J, _ = carry
-        A, B = jac(X[:-1], U)  # (H, 4, 4), (H, 4, 2)
+        A, B = (jac if layout == "array" else jac_entries)(X[:-1], U)  # (H, 4, 4), (H, 4, 2)
         ls_t = track_grad(X[1:], refs, c)  # (H, 4): tracking cost of s_1..s_H
         # stage k carries the tracking cost of s_k (none for s_0); s_H's is the terminal V
         ls = jnp.concatenate([jnp.zeros((1, 4), dtype), ls_t[:-1]])
         P = jnp.concatenate([u_prev[None], U[:-1]])
         z2, z42 = jnp.zeros((2,), dtype), jnp.zeros((4, 2), dtype)
         V_H = (ls_t[-1], z2, lss_t[-1], z42, jnp.zeros((2, 2), dtype))
-        _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P, X[:-1]), reverse=True)
+        if layout == "array":
+            _, (d, K) = lax.scan(
+                backward, V_H, (A, B, ls, lss, U, P, X[:-1]), reverse=True, unroll=unroll
+            )
+        else:
+            d, K = backward_entries(V_H, A, B, ls, lss, U, P, X[:-1])
+        if layout == "scalar":  # the first cheapest of the steps and the current iterate
+            Xs, Us, Js = jax.vmap(lambda a: forward_entries(U, X, d, K, a))(alphas)
+            best = (X, U, J)
+            for i in reversed(range(len(alphas))):  # reversed, <=: argmin's first minimum
+                take = Js[i] <= best[2]
+                cand = (Xs[i], Us[i], Js[i])
+                best = tuple(jnp.where(take, a, b) for a, b in zip(cand, best, strict=True))
+            return best[1], best[0], best[2], K
         Xs, Us, Js = jax.vmap(lambda a: forward(U, X, d, K, a))(alphas)
         # alpha = 0 reproduces the current iterate: kept unless a step lowers the cost
         Xs, Us, Js = (jnp.concatenate([a, b[None]]) for a, b in ((Xs, X), (Us, U), (Js, J)))
@@ -439,10 +647,27 @@ def solve_mpc(
     if policy is not None:
         pol = jax.tree.map(lambda x: jnp.asarray(x, dtype), policy)
         zero_d = jnp.zeros_like(pol.U)
-        X1, U1, J1 = forward(pol.U, pol.X, zero_d, pol.K, jnp.zeros((), dtype), pol.p0)
+        fwd = forward if layout == "array" else forward_entries
+        X1, U1, J1 = fwd(pol.U, pol.X, zero_d, pol.K, jnp.zeros((), dtype), pol.p0)
         better = J1 < J0
         U0, X0, J0 = (jnp.where(better, a, b) for a, b in ((U1, U0), (X1, X0), (J1, J0)))
-    U, X, J, K = lax.fori_loop(0, n_iter, iteration, (U0, X0, J0, K0))
+    if tol is None:
+        U, X, J, K = lax.fori_loop(0, n_iter, iteration, (U0, X0, J0, K0), unroll=unroll_iterations)
+    else:
+        tol_ = jnp.asarray(tol, dtype)
+
+        def go_on(carry):
+            i, _, step = carry
+            return (i < n_iter) & (step >= tol_)
+
+        def step_body(carry):
+            i, state_, _ = carry
+            new_state = iteration(i, state_)
+            step = jnp.max(jnp.abs(new_state[0] - state_[0]))
+            return i + 1, new_state, step
+
+        inf = jnp.asarray(jnp.inf, dtype)
+        _, (U, X, J, K), _ = lax.while_loop(go_on, step_body, (0, (U0, X0, J0, K0), inf))
 
     def cost(U: Array) -> Array:
         return mpc_cost(U, state, reference, u_prev, weights, params, config)

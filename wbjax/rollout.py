@@ -77,6 +77,7 @@ from wbjax.methods import (
 )
 from wbjax.mpc import (
     MPCSolution,
+    check_mpc_options,
     cross_track_error,
     shift_policy,
     solve_mpc,
@@ -204,6 +205,15 @@ class RolloutConfig(NamedTuple):
         path: also return the AV's path, its state (x, y, psi, v) at every step and at the end,
             (T + 1, 4) per run, for measures over the whole run (``wbjax.criticality``); not
             with ``record``. Default False: the loop without it, as before.
+        mpc_layout: how the MPC's backward pass is written (``solve_mpc(layout=)``):
+            ``"array"`` (default, today's loop bit for bit) or ``"scalar"``, the same maths on
+            entries (each 2x2..6x6 product written out, the exact zeros of the Jacobians
+            skipped): ~1.5x cheaper per solve, equal to ~1e-9 in float64 (issue 20; README,
+            "Benchmarks").
+        mpc_tol: early exit of each replan's iterations (``solve_mpc(tol=)``): stop once an
+            iteration moves the plan by less than this, ``max |U_new - U| < mpc_tol``, at most
+            ``mpc_warm_iterations`` (None, the default: always that many). In a vmapped batch the
+            loop runs until its slowest run stops.
     """
 
     timing: Timing = Timing()
@@ -216,6 +226,8 @@ class RolloutConfig(NamedTuple):
     record: bool = False
     steer_rate: float | None = None
     path: bool = False
+    mpc_layout: str = "array"
+    mpc_tol: float | None = None
 
 
 DEFAULT_ROLLOUT = RolloutConfig()
@@ -575,6 +587,7 @@ def _simulate(
     """:func:`simulate` from the carry ``carry0`` (:func:`_initial_carry`)."""
     if config.record and config.path:
         raise ValueError("RolloutConfig: record and path exclude each other")
+    check_mpc_options(config.mpc_layout, config.mpc_tol, "RolloutConfig.mpc_")
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
     u_min, u_max = input_box(params, dtype)
@@ -595,7 +608,8 @@ def _simulate(
         policy = shift_policy(previous)
         return solve_mpc(
             state, ref, policy.U, u_prev, weights, params, cfg_mpc,
-            config.mpc_warm_iterations, policy=policy, residual=False,
+            config.mpc_warm_iterations, policy=policy, residual=False, tol=config.mpc_tol,
+            layout=config.mpc_layout,
         )  # fmt: skip
 
     def make_filters(u_min, u_max):
