@@ -191,3 +191,112 @@ def test_second_order_and_gauss_newton_reach_the_same_plan(agreement):
 
     args = jnp.asarray(states[:50]), jnp.asarray(u_prev[:50])
     np.testing.assert_allclose(plans(*args, True), plans(*args, False), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- issue 20's options
+
+
+@functools.partial(jax.jit, static_argnames=("k", "layout", "tol"))
+def _batch_options(states, policy, u_prev, k=4, layout="array", tol=None):
+    """``k`` iterations from the feedback warm start ``policy`` with the given options."""
+
+    def one(s, pol, u):
+        return mpc.solve_mpc(
+            VehicleState(*s), REF, pol.U, u, W, P, CFG, k, policy=pol, layout=layout, tol=tol
+        )
+
+    return jax.vmap(one)(states, policy, u_prev)
+
+
+@pytest.fixture(scope="module")
+def next_problems(agreement):
+    """One MPC step after the agreement cases: the next states, the applied input (the plan's
+    u0 with a perturbed steering, as a safety filter's override would leave it) and the shifted
+    plan with feedback."""
+    states, _, sol, _ = agreement
+    u_applied = sol.u0.at[:, 1].add(0.05)
+
+    def next_state(s, u):
+        return jnp.stack(bicycle_step(VehicleState(*s), u, CFG.dt, P, CFG.substeps))
+
+    nxt = jax.vmap(next_state)(jnp.asarray(states), u_applied)
+    return nxt, jax.vmap(mpc.shift_policy)(sol), u_applied
+
+
+def test_scalar_layout_is_the_same_solver(agreement, next_problems):
+    """``layout="scalar"`` (the backward and forward passes on entries) against the default
+    layout, float64: cold (4 iterations from U = 0, the box active in the set) and warm with
+    feedback (4 iterations). The same maths in another rounding order: measured ~2e-9 at most
+    on closed-loop replans (the truncated iterations amplify the last bits a little), 1e-7 asked."""
+    states, u_prev, *_ = agreement
+    states, u_prev = jnp.asarray(states), jnp.asarray(u_prev)
+    zero = mpc.MPCPolicy(
+        U=jnp.zeros((len(states), H, 2)), X=jnp.zeros((len(states), H + 1, 4)),
+        K=jnp.zeros((len(states), H, 2, 6)), p0=u_prev,
+    )  # fmt: skip
+    for args in ((states, zero, u_prev), next_problems):
+        a = _batch_options(*args)
+        b = _batch_options(*args, layout="scalar")
+        np.testing.assert_allclose(b.U, a.U, atol=1e-7)
+        np.testing.assert_allclose(b.K, a.K, atol=1e-6 * np.abs(a.K).max())
+        np.testing.assert_allclose(b.cost, a.cost, rtol=1e-9)
+
+
+def test_early_exit(next_problems):
+    """``tol``: a tiny tolerance runs the fixed count (the same plans), and 1e-4 leaves u0 within
+    1e-3 of the converged plan (30 iterations) while the vmapped while loop keeps each member's
+    own stop (three members alone equal to themselves in the batch). "The same" to 1e-8:
+    the while loop, the fixed loop and another batch size compile to differently fused code
+    (other FMA contractions), and the iterations amplify those last bits (measured up to
+    6.5e-10)."""
+    nxt, policy, u_applied = next_problems
+    fixed = _batch_options(nxt, policy, u_applied)
+    np.testing.assert_allclose(
+        _batch_options(nxt, policy, u_applied, tol=1e-300).U, fixed.U, atol=1e-8
+    )
+    target = _batch_options(nxt, policy, u_applied, k=30)
+    early = _batch_options(nxt, policy, u_applied, tol=1e-4, layout="scalar")
+    assert np.abs(np.asarray(early.u0 - target.u0)).max() < 1e-3
+    full = _batch_options(nxt, policy, u_applied, layout="scalar")  # 4 iterations, all members
+    assert np.abs(np.asarray(early.U - full.U)).max() > 1e-9  # some members stopped earlier
+    for i in (0, 7, 33):  # member i alone: a batch of its copies (the same compiled solve)
+        copies = jax.tree.map(lambda x, i=i: x[jnp.full(len(nxt), i)], next_problems)
+        alone = _batch_options(*copies, tol=1e-4, layout="scalar")
+        np.testing.assert_allclose(alone.U[0], early.U[i], atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"layout": "dense"}, "layout must be one of"),
+        ({"tol": 0.0}, "tol must be None or a finite number > 0"),
+        ({"tol": float("inf")}, "tol must be"),
+        ({"tol": "1e-4"}, "tol must be"),
+        ({"line_search": ()}, "line_search must hold steps > 0"),
+    ],
+)
+def test_bad_options_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        mpc.solve_mpc(VehicleState(0.0, 0.0, 0.0, 8.0), REF, jnp.zeros((H, 2)), jnp.zeros(2), W,
+                      P, CFG, 1, **kw)  # fmt: skip
+
+
+def test_entry_products_match_numpy():
+    """``wbjax._scalar``'s products on nested entries, structural zeros and ones among them,
+    against numpy's on the dense matrices (float64 rounding)."""
+    from wbjax import _scalar as sc
+
+    rng = np.random.default_rng(3)
+    a, b, x = rng.normal(size=(4, 4)), rng.normal(size=(4, 2)), rng.normal(size=4)
+    a_st = mpc._A_STRUCTURE
+    a_dense = np.where(np.array([[c is None for c in r] for r in a_st]), a,
+                       np.array([[0.0 if c is None else c for c in r] for r in a_st]))  # fmt: skip
+    A = sc.fill(sc.entries(jnp.asarray(a), a_st), a_st)
+    B, X = sc.matrix(jnp.asarray(b)), sc.entries(jnp.asarray(x))
+    dense = lambda m: np.asarray(sc.stack(m, jnp.zeros(())))  # noqa: E731
+    np.testing.assert_allclose(dense(sc.mm(A, B)), a_dense @ b, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(dense(sc.mtm(A, B)), a_dense.T @ b, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(dense(sc.mtv(A, X)), a_dense.T @ x, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(dense(sc.mv(A, X)), a_dense @ x, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(dense(sc.sym(A)), (a_dense + a_dense.T) / 2, atol=1e-15)
+    assert sc.mm(A, B)[3][1] is B[3][1]  # a unit row and column: no product traced

@@ -157,7 +157,12 @@ def test_late_detection_gates_the_filter():
     assert np.mean(m2.success) <= np.mean(m.success)
 
 
-def test_closed_loop_mpc_accuracy(runs, scen2):
+FAST_MPC = {"layout": "scalar", "tol": 1e-4}
+"""Issue 20's cheaper MPC options (``RolloutConfig(mpc_layout="scalar", mpc_tol=1e-4)``)."""
+
+
+@pytest.mark.parametrize("options", [{}, FAST_MPC], ids=["default", "scalar-tol1e-4"])
+def test_closed_loop_mpc_accuracy(runs, scen2, options):
     """At replanning steps, u_nom (``mpc_warm_iterations`` iLQR iterations from the shifted plan
     with feedback) against the same solve run to convergence (30 iterations from the same warm
     start, same state and previous input). The chain of plans is replayed in float64 along the
@@ -167,7 +172,8 @@ def test_closed_loop_mpc_accuracy(runs, scen2):
     state term (``solve_mpc(second_order=True)``) the default 4 warm iterations reach the
     converged plan to 1e-3 also during the avoidance, the car ~8 m off the lane with the steering
     overridden (measured ~3e-4; Gauss-Newton alone: up to ~0.1 m/s^2 after 2 iterations;
-    README, "MPC")."""
+    README, "MPC"). With issue 20's options (the passes on entries, the early exit at 1e-4,
+    still at most 4 iterations) the same bar holds along the same recorded trajectory."""
     _, tr = runs[1]["WB-CVaR-CBF"]
     H, every = CFG.mpc.horizon, CFG.timing.replan_every
     ks = np.arange(0, CFG.timing.n_steps, every)
@@ -177,12 +183,12 @@ def test_closed_loop_mpc_accuracy(runs, scen2):
     u_prev = jnp.asarray(u_prev, f64)
     reference = jax.tree.map(lambda x: jnp.asarray(x, f64), scen2.reference)
 
-    def solve(state, u_p, j, previous, iterations):
+    def solve(state, u_p, j, previous, iterations, **kw):
         ref = scenarios.reference_window(reference, j, H)
         policy = mpc.shift_policy(previous)
         return mpc.solve_mpc(
             VehicleState(*state), ref, policy.U, u_p, mpc.MPCWeights(), DEFAULT_PARAMS, CFG.mpc,
-            iterations, policy=policy,
+            iterations, policy=policy, **kw,
         )  # fmt: skip
 
     @jax.jit
@@ -193,7 +199,7 @@ def test_closed_loop_mpc_accuracy(runs, scen2):
 
         def body(previous, xs):
             state, u_p, j = xs
-            warm = solve(state, u_p, j, previous, CFG.mpc_warm_iterations)
+            warm = solve(state, u_p, j, previous, CFG.mpc_warm_iterations, **options)
             converged = solve(state, u_p, j, previous, 30)
             return warm, (warm.u0, converged.u0, converged.grad_norm)
 
@@ -289,6 +295,32 @@ def test_default_steer_rate_reproduces_the_golden_runs(runs):
         np.testing.assert_array_equal(np.asarray(traj.u_safe), golden[f"{name}/u_safe"])
         np.testing.assert_array_equal(
             np.asarray(metrics.min_distance), golden[f"{name}/min_distance"]
+        )
+
+
+def test_default_mpc_options_reproduce_the_golden_runs(runs):
+    """``RolloutConfig.mpc_layout`` / ``mpc_tol`` (issue 20) default to today's MPC (``"array"``,
+    no early exit): the runs fixture's loop, bit for bit main's (the golden files of the test
+    above, made before the options existed)."""
+    assert CFG.mpc_layout == "array" and CFG.mpc_tol is None
+    assert CFG == rollout.RolloutConfig(record=True, mpc_layout="array", mpc_tol=None)
+    golden = np.load(Path(__file__).parent / "data" / "rollout_golden_4a784e6.npz")
+    metrics, traj = runs[1]["WB-CVaR-CBF"]
+    np.testing.assert_array_equal(np.asarray(traj.u_safe), golden["WB-CVaR-CBF/u_safe"])
+    np.testing.assert_array_equal(
+        np.asarray(metrics.min_distance), golden["WB-CVaR-CBF/min_distance"]
+    )
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [({"mpc_layout": "entries"}, "RolloutConfig.mpc_layout must be one of"),
+     ({"mpc_tol": -1e-4}, "RolloutConfig.mpc_tol must be None or a finite number > 0")],
+)  # fmt: skip
+def test_bad_mpc_options_are_refused(scen2, kw, match):
+    with pytest.raises(ValueError, match=match):
+        rollout.batch_simulator(rollout.RolloutConfig(**kw))(
+            scen2, rollout.method("CBF"), rollout.run_keys(0, 1), rollout.DEFAULT_CONTROLLER_PARAMS
         )
 
 
