@@ -10,7 +10,7 @@ reference window and warm start (the shifted previous plan with its feedback gai
    variants alternated), and its split: ``solve_mpc`` at 0..4 iterations (0: the warm start's
    two rollouts and costs; the slope: one iteration), the Jacobians alone (``jacfwd`` of the RK4
    map over the H stages), the line search's two forward rollouts alone; the backward scan is the
-   iteration's rest.
+   iteration's rest. Beside it, the same solve with ``layout="scalar"`` (issue 20).
 2. **Iterations to converge**: for every replan, ``solve_mpc`` at n = 0..8 iterations (float32,
    from the same warm start) against a float64 solve run to convergence (30 iterations); per
    tolerance ``tol`` on the step ``max |U_n - U_{n-1}|``, the iterations an early exit would run
@@ -160,6 +160,10 @@ def profile(batch, repeats: int) -> dict:
     variants = {
         f"solve_{n}": vm(lambda s, r, p, u, n=n: _solve(s, r, p, u, n)) for n in range(WARM + 1)
     }
+    for n in (0, WARM):  # issue 20's layout="scalar": its fixed part and its per-iteration cost
+        variants[f"scalar_solve_{n}"] = vm(
+            lambda s, r, p, u, n=n: _solve(s, r, p, u, n, layout="scalar")
+        )
     jac_one, fwd_two = stage_functions()
     variants["jacobians"] = vm(jac_one)
     variants["forward_two_alphas"] = vm(fwd_two)
@@ -177,6 +181,12 @@ def profile(batch, repeats: int) -> dict:
             "jacobians_per_iteration": med["jacobians"],
             "forward_line_search_per_iteration": med["forward_two_alphas"],
             "backward_scan_and_rest_per_iteration": backward,
+        },
+        "scalar_layout": {
+            "solve_at_warm_iterations_s": med[f"scalar_solve_{WARM}"],
+            "ratio_to_default": med[f"scalar_solve_{WARM}"] / med[f"solve_{WARM}"],
+            "warm_start_s": med["scalar_solve_0"],
+            "per_iteration_s": (med[f"scalar_solve_{WARM}"] - med["scalar_solve_0"]) / WARM,
         },
         "split_fraction_of_solve": {
             "warm_start": med["solve_0"] / med[f"solve_{WARM}"],

@@ -40,6 +40,9 @@ VARIANTS = {
     "unroll_all": {"unroll": True, "unroll_iterations": True},
     "unroll_scans_line_search_1": {"unroll": True, "line_search": (1.0,)},
     "unroll_all_line_search_1": {"unroll": True, "unroll_iterations": True, "line_search": (1.0,)},
+    "scalar": {"layout": "scalar"},
+    "scalar_line_search_1": {"layout": "scalar", "line_search": (1.0,)},
+    "scalar_tol1e-4": {"layout": "scalar", "tol": 1e-4},
 }
 
 

@@ -447,8 +447,8 @@ def solve_mpc(
         layout: ``"array"`` (default) or ``"scalar"``: the backward pass on entries
             (``_backward_scalar``: the same maths, every product written out and the exact
             zeros and ones of ``F_s``, ``F_u`` skipped; under vmap each entry is one (batch,)
-            array and a stage a few wide fusions): measured ~1.5x cheaper per closed-loop solve
-            (``bench/mpc_variants.py``), equal to the default to ~1e-9 in float64.
+            array and a stage a few wide fusions): measured ~2x cheaper per vmapped closed-loop
+            solve (``bench/mpc_variants.py``), equal to the default to ~1e-9 in float64.
         tol: early exit (None: the fixed count): stop after the first iteration that moves the
             plan by less than ``tol`` (``max |U_new - U| < tol``), at most ``iterations``
             (``lax.while_loop``; vmapped, until the batch's slowest member stops).

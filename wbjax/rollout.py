@@ -208,8 +208,8 @@ class RolloutConfig(NamedTuple):
         mpc_layout: how the MPC's backward pass is written (``solve_mpc(layout=)``):
             ``"array"`` (default, today's loop bit for bit) or ``"scalar"``, the same maths on
             entries (each 2x2..6x6 product written out, the exact zeros of the Jacobians
-            skipped): ~1.5x cheaper per solve, equal to ~1e-9 in float64 (issue 20; README,
-            "Benchmarks").
+            skipped), equal to ~1e-9 in float64; with ``mpc_tol=1e-4`` the paper study's run
+            CPU time measured x0.42 of main's (issue 20; README, "Benchmarks").
         mpc_tol: early exit of each replan's iterations (``solve_mpc(tol=)``): stop once an
             iteration moves the plan by less than this, ``max |U_new - U| < mpc_tol``, at most
             ``mpc_warm_iterations`` (None, the default: always that many). In a vmapped batch the
