@@ -66,7 +66,8 @@ def main() -> int:
     fns, compile_s, err = {}, {}, {}
     for name in names:
         kw = VARIANTS[name]
-        fn = jax.jit(jax.vmap(lambda s, r, p, u, kw=kw: _solve(s, r, p, u, WARM, **kw).u0))
+        # the whole plan, as the closed loop keeps it (U, X, K for the next replan's warm start)
+        fn = jax.jit(jax.vmap(lambda s, r, p, u, kw=kw: _solve(s, r, p, u, WARM, **kw)))
         t = time.perf_counter()
         fn = fn.lower(*batch).compile()
         compile_s[name] = time.perf_counter() - t

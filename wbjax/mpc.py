@@ -451,7 +451,8 @@ def solve_mpc(
             solve (``bench/mpc_variants.py``), equal to the default to ~1e-9 in float64.
         tol: early exit (None: the fixed count): stop after the first iteration that moves the
             plan by less than ``tol`` (``max |U_new - U| < tol``), at most ``iterations``
-            (``lax.while_loop``; vmapped, until the batch's slowest member stops).
+            (``lax.while_loop``; vmapped, until the batch's slowest member stops; forward-mode
+            derivatives, as ``wbjax.tune`` takes, go through it, reverse mode does not).
         line_search: the steps alpha tried besides 0 (default ``(1, 1/4)``); measured: alpha = 1
             alone is ~14% cheaper but leaves up to 0.09 in u0 after 4 warm iterations.
         unroll, unroll_iterations: ``lax.scan`` / ``lax.fori_loop`` unrolling of the backward

@@ -871,6 +871,25 @@ _PER_OBSTACLE_FIELDS = (
 
 
 @functools.cache
+def alias_padding(n_runs: int, itemsize: int) -> int:
+    """Extra runs (copies of the last, dropped from the results) that keep a batch's per-run
+    arrays off multiples of 4 KiB: none for a batch under 4 KiB per array, else the smallest
+    ``p >= 0`` with ``(n_runs + p) * itemsize mod 4096`` in ``[64, 4032]``.
+
+    With ``RolloutConfig.mpc_layout="scalar"`` the MPC works on hundreds of (batch,) arrays at
+    once; at 1,024, 2,048, 3,072 or 4,096 float32 runs (the study's default chunk is 2,048) they
+    alias in the L1 cache (4K aliasing) and the solve costs x0.76-0.89 of the array layout
+    instead of x0.47 (measured on ``bench/mpc_profile.py``'s problems: 1,000, 1,800, 2,056 and
+    2,400 runs x0.47-0.49, 2,040 x0.59). 2,048 float32 runs get 16 more (+0.8%).
+    """
+    if n_runs * itemsize < 4096 - 64:
+        return 0
+    p = 0
+    while not 64 <= ((n_runs + p) * itemsize) % 4096 <= 4096 - 64:
+        p += 1
+    return p
+
+
 def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     """The jitted batch ``(scenario, method, keys (B,), controller) -> RunMetrics (B,)``.
 
@@ -882,13 +901,20 @@ def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     def batch(scenario, method, keys, controller):
         carry0 = _initial_carry(scenario, config)
         axes = _carry_batch_axes(carry0)
-        n = keys.shape[0]
+        n_runs = keys.shape[0]
+        pad = 0
+        if config.mpc_layout == "scalar":  # see alias_padding
+            pad = alias_padding(n_runs, jnp.dtype(jnp.asarray(scenario.obstacle).dtype).itemsize)
+        if pad:
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+        n = n_runs + pad
         carry0 = jax.tree.map(
             lambda a, x: x if a is None else jnp.broadcast_to(x, (n, *jnp.shape(x))),
             axes, carry0, is_leaf=lambda a: a is None,
         )  # fmt: skip
         run = functools.partial(_simulate, scenario, method, config=config, controller=controller)
-        return jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
+        out = jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
+        return jax.tree.map(lambda x: x[:n_runs], out) if pad else out
 
     return jax.jit(batch)
 
