@@ -426,3 +426,16 @@ def test_batched_carry_gives_the_plain_vmaps_program(scen2):
         k: v for k, v in b.params.items() if k != "jaxpr"
     }
     assert [v.aval for v in a.invars] == [v.aval for v in b.invars]  # batched the same way
+
+
+def test_alias_padding_keeps_large_batches_off_4kib_multiples():
+    """``alias_padding`` (the scalar MPC layout's batch padding): none below 4 KiB per array or
+    away from a multiple, else the fewest runs that move ``n * itemsize mod 4096`` into
+    [64, 4032] bytes."""
+    for n, itemsize, want in ((6, 4, 0), (1000, 4, 0), (2000, 4, 0), (2048, 4, 16),
+                              (2040, 4, 24), (1024, 8, 8), (4096, 4, 16)):  # fmt: skip
+        p = rollout.alias_padding(n, itemsize)
+        assert p == want, (n, itemsize, p)
+        if p:
+            assert 64 <= ((n + p) * itemsize) % 4096 <= 4032
+            assert not 64 <= ((n + p - 1) * itemsize) % 4096 <= 4032
