@@ -870,7 +870,6 @@ _PER_OBSTACLE_FIELDS = (
 )  # fmt: skip
 
 
-@functools.cache
 def alias_padding(n_runs: int, itemsize: int) -> int:
     """Extra runs (copies of the last, dropped from the results) that keep a batch's per-run
     arrays off multiples of 4 KiB: none for a batch under 4 KiB per array, else the smallest
@@ -890,6 +889,7 @@ def alias_padding(n_runs: int, itemsize: int) -> int:
     return p
 
 
+@functools.cache
 def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     """The jitted batch ``(scenario, method, keys (B,), controller) -> RunMetrics (B,)``.
 
