@@ -8,6 +8,8 @@ largest u0 error against a float64 solve run to convergence (30 iterations) from
 start (the bar of ``test_closed_loop_mpc_accuracy``: 1e-3; the float32 rounding alone is
 ~1e-4 here). The early exit's gain depends on the batch (a vmapped while loop runs until its
 slowest member stops): time it in the closed loop (``bench/reproduce.py --compare``), not here.
+The ``scalar`` rows want a batch off multiples of 1,024 (``--batch 2000``: see
+``rollout.alias_padding``); ``bench/results/mpc_variants.json`` predates them.
 
     python bench/mpc_variants.py          # -> bench/results/mpc_variants.json
 """
@@ -66,8 +68,7 @@ def main() -> int:
     fns, compile_s, err = {}, {}, {}
     for name in names:
         kw = VARIANTS[name]
-        # the whole plan, as the closed loop keeps it (U, X, K for the next replan's warm start)
-        fn = jax.jit(jax.vmap(lambda s, r, p, u, kw=kw: _solve(s, r, p, u, WARM, **kw)))
+        fn = jax.jit(jax.vmap(lambda s, r, p, u, kw=kw: _solve(s, r, p, u, WARM, **kw).u0))
         t = time.perf_counter()
         fn = fn.lower(*batch).compile()
         compile_s[name] = time.perf_counter() - t
