@@ -77,6 +77,7 @@ from wbjax.methods import (
 )
 from wbjax.mpc import (
     MPCSolution,
+    check_mpc_options,
     cross_track_error,
     shift_policy,
     solve_mpc,
@@ -204,6 +205,15 @@ class RolloutConfig(NamedTuple):
         path: also return the AV's path, its state (x, y, psi, v) at every step and at the end,
             (T + 1, 4) per run, for measures over the whole run (``wbjax.criticality``); not
             with ``record``. Default False: the loop without it, as before.
+        mpc_layout: how the MPC's backward pass is written (``solve_mpc(layout=)``):
+            ``"array"`` (default, today's loop bit for bit) or ``"scalar"``, the same maths on
+            entries (each 2x2..6x6 product written out, the exact zeros of the Jacobians
+            skipped), equal to ~1e-9 in float64; with ``mpc_tol=1e-4`` the paper study's run
+            CPU time measured x0.42 of main's (issue 20; README, "Benchmarks").
+        mpc_tol: early exit of each replan's iterations (``solve_mpc(tol=)``): stop once an
+            iteration moves the plan by less than this, ``max |U_new - U| < mpc_tol``, at most
+            ``mpc_warm_iterations`` (None, the default: always that many). In a vmapped batch the
+            loop runs until its slowest run stops.
     """
 
     timing: Timing = Timing()
@@ -216,6 +226,8 @@ class RolloutConfig(NamedTuple):
     record: bool = False
     steer_rate: float | None = None
     path: bool = False
+    mpc_layout: str = "array"
+    mpc_tol: float | None = None
 
 
 DEFAULT_ROLLOUT = RolloutConfig()
@@ -575,6 +587,7 @@ def _simulate(
     """:func:`simulate` from the carry ``carry0`` (:func:`_initial_carry`)."""
     if config.record and config.path:
         raise ValueError("RolloutConfig: record and path exclude each other")
+    check_mpc_options(config.mpc_layout, config.mpc_tol, "RolloutConfig.mpc_")
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
     u_min, u_max = input_box(params, dtype)
@@ -595,7 +608,8 @@ def _simulate(
         policy = shift_policy(previous)
         return solve_mpc(
             state, ref, policy.U, u_prev, weights, params, cfg_mpc,
-            config.mpc_warm_iterations, policy=policy, residual=False,
+            config.mpc_warm_iterations, policy=policy, residual=False, tol=config.mpc_tol,
+            layout=config.mpc_layout,
         )  # fmt: skip
 
     def make_filters(u_min, u_max):
@@ -856,6 +870,25 @@ _PER_OBSTACLE_FIELDS = (
 )  # fmt: skip
 
 
+def alias_padding(n_runs: int, itemsize: int) -> int:
+    """Extra runs (copies of the last, dropped from the results) that keep a batch's per-run
+    arrays off multiples of 4 KiB: none for a batch under 4 KiB per array, else the smallest
+    ``p >= 0`` with ``(n_runs + p) * itemsize mod 4096`` in ``[64, 4032]``.
+
+    With ``RolloutConfig.mpc_layout="scalar"`` the MPC works on hundreds of (batch,) arrays at
+    once; at 1,024, 2,048, 3,072 or 4,096 float32 runs (the study's default chunk is 2,048) they
+    alias in the L1 cache (4K aliasing) and the solve costs x0.76-0.89 of the array layout
+    instead of x0.47 (measured on ``bench/mpc_profile.py``'s problems: 1,000, 1,800, 2,056 and
+    2,400 runs x0.47-0.49, 2,040 x0.59). 2,048 float32 runs get 16 more (+0.8%).
+    """
+    if n_runs * itemsize < 4096 - 64:
+        return 0
+    p = 0
+    while not 64 <= ((n_runs + p) * itemsize) % 4096 <= 4096 - 64:
+        p += 1
+    return p
+
+
 @functools.cache
 def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     """The jitted batch ``(scenario, method, keys (B,), controller) -> RunMetrics (B,)``.
@@ -868,13 +901,20 @@ def batch_simulator(config: RolloutConfig = DEFAULT_ROLLOUT) -> Callable:
     def batch(scenario, method, keys, controller):
         carry0 = _initial_carry(scenario, config)
         axes = _carry_batch_axes(carry0)
-        n = keys.shape[0]
+        n_runs = keys.shape[0]
+        pad = 0
+        if config.mpc_layout == "scalar":  # see alias_padding
+            pad = alias_padding(n_runs, jnp.dtype(jnp.asarray(scenario.obstacle).dtype).itemsize)
+        if pad:
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+        n = n_runs + pad
         carry0 = jax.tree.map(
             lambda a, x: x if a is None else jnp.broadcast_to(x, (n, *jnp.shape(x))),
             axes, carry0, is_leaf=lambda a: a is None,
         )  # fmt: skip
         run = functools.partial(_simulate, scenario, method, config=config, controller=controller)
-        return jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
+        out = jax.vmap(lambda k, c: run(k, carry0=c), in_axes=(0, axes))(keys, carry0)
+        return jax.tree.map(lambda x: x[:n_runs], out) if pad else out
 
     return jax.jit(batch)
 
