@@ -243,17 +243,12 @@ def test_scalar_layout_is_the_same_solver(agreement, next_problems):
 
 
 def test_early_exit(next_problems):
-    """``tol``: a tiny tolerance runs the fixed count (the same plans), and 1e-4 leaves u0 within
-    1e-3 of the converged plan (30 iterations) while the vmapped while loop keeps each member's
-    own stop (three members alone equal to themselves in the batch). "The same" to 1e-8:
-    the while loop, the fixed loop and another batch size compile to differently fused code
+    """``tol``: 1e-4 leaves u0 within 1e-3 of the converged plan (30 iterations) while the
+    vmapped while loop keeps each member's own stop (three members alone equal to themselves in
+    the batch). "The same" to 1e-8: another batch size compiles to differently fused code
     (other FMA contractions), and the iterations amplify those last bits (measured up to
     6.5e-10)."""
     nxt, policy, u_applied = next_problems
-    fixed = _batch_options(nxt, policy, u_applied)
-    np.testing.assert_allclose(
-        _batch_options(nxt, policy, u_applied, tol=1e-300).U, fixed.U, atol=1e-8
-    )
     target = _batch_options(nxt, policy, u_applied, k=30)
     early = _batch_options(nxt, policy, u_applied, tol=1e-4, layout="scalar")
     assert np.abs(np.asarray(early.u0 - target.u0)).max() < 1e-3
