@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 
@@ -68,6 +69,33 @@ def test_reproduce_flags_default_to_the_study_spec():
         assert getattr(args, field) == getattr(spec, field), field
     assert args.trajectories == spec.trajectories
     assert args.nominal_fallback is spec.nominal_fallback
+    assert args.fast_mpc is spec.fast_mpc is False
+
+
+def test_fast_mpc_reaches_every_cell_and_only_its_manifest():
+    """``--fast-mpc``: every cell's RolloutConfig gets ``rollout.FAST_MPC`` (paper scenarios and
+    scenario files alike); without it the configs and the manifest are as before the option
+    (so an old study.json still resumes)."""
+    from wbjax import rollout, study
+    from wbjax.cli import reproduce as reproduce_cli
+    from wbjax.rt.sensors import DEFAULT_SENSING
+
+    two = str(Path(rollout.__file__).parent / "data" / "scenarios" / "two-crossing.toml")
+    args = _defaults("reproduce")
+    args.fast_mpc, args.scenario_file = True, [two]
+    fast = reproduce_cli._spec(args, (2,), DEFAULT_SENSING)
+    plain = study.StudySpec(scenarios=(2,), scenario_files=(two,))
+    assert fast == study.StudySpec(scenarios=(2,), scenario_files=(two,), fast_mpc=True)
+    for cell_fast, cell_plain in zip(
+        study.study_scenarios(fast), study.study_scenarios(plain), strict=True
+    ):
+        assert cell_fast.config == cell_plain.config._replace(**rollout.FAST_MPC)
+        assert (cell_plain.config.mpc_layout, cell_plain.config.mpc_tol) == ("array", None)
+    assert "fast_mpc" not in study.spec_record(plain)
+    assert study.spec_record(fast)["fast_mpc"] is True
+    assert {k: v for k, v in study.spec_record(fast).items() if k != "fast_mpc"} == (
+        study.spec_record(plain)
+    )
 
 
 def test_crossval_and_sil_defaults_match_the_library():

@@ -232,6 +232,11 @@ class RolloutConfig(NamedTuple):
 
 DEFAULT_ROLLOUT = RolloutConfig()
 
+FAST_MPC = {"mpc_layout": "scalar", "mpc_tol": 1e-4}
+"""The cheaper MPC settings of ``RolloutConfig`` (issue 20; ``wbjax reproduce --fast-mpc``): the
+same iLQR on entries with an early exit at 1e-4 (README, "Benchmarks": x0.41 of the run time,
+the cross-validation and the closed-loop accuracy bar as the default's; not bit for bit)."""
+
 
 class ControllerParams(NamedTuple):
     """Traced controller settings shared by every method.

@@ -203,6 +203,8 @@ class StudySpec:
             each under its ``name`` (unique, not ``scenario1`` .. ``scenario3``), with its own run
             length, obstacles and sensing (the sensor processes of ``sensing`` on top, and
             ``detect_range`` instead of the file's when finite).
+        fast_mpc: the cheaper MPC settings (``rollout.FAST_MPC``) in every cell; default off
+            (the default MPC, bit for bit as before).
     """
 
     runs: int = 1000
@@ -215,6 +217,7 @@ class StudySpec:
     trajectories: int = 8
     sensing: SensingSpec = DEFAULT_SENSING
     scenario_files: tuple[str, ...] = ()
+    fast_mpc: bool = False
 
     def __post_init__(self):
         if self.runs < 1:
@@ -276,10 +279,11 @@ def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
     files' (label and key the file's ``name``; with files the paper labels are ``str(k)``, so
     that the ``scenario`` column has one type)."""
     text = bool(spec.scenario_files)
+    base = rollout.DEFAULT_ROLLOUT
+    if spec.fast_mpc:
+        base = base._replace(**rollout.FAST_MPC)
     out = [
-        StudyScenario(
-            str(k) if text else k, f"scenario{k}", study_scenario(k, spec), rollout.DEFAULT_ROLLOUT
-        )  # fmt: skip
+        StudyScenario(str(k) if text else k, f"scenario{k}", study_scenario(k, spec), base)
         for k in spec.scenarios
     ]
     for path in spec.scenario_files:
@@ -291,7 +295,7 @@ def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
             scen = scen._replace(
                 detect_range=jnp.asarray(spec.detect_range, scen.detect_range.dtype)
             )
-        config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
+        config = base._replace(timing=timing)
         radii = (file_spec.ego_radius, tuple(ob.radius for ob in file_spec.obstacles))
         names = tuple(ob.name for ob in file_spec.obstacles)
         out.append(StudyScenario(file_spec.name, file_spec.name, scen, config, radii, names))
@@ -358,6 +362,8 @@ def spec_record(spec: StudySpec) -> dict:
     }
     if not spec.scenario_files:  # the manifest of a paper study, as before scenario files
         del record["scenario_files"]
+    if not spec.fast_mpc:  # the manifest as before the option (old studies resume)
+        del record["fast_mpc"]
     return json.loads(json.dumps(record))
 
 

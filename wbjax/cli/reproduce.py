@@ -91,6 +91,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "least-violation action (the naive fallback); default: off",
     )
     p.add_argument(
+        "--fast-mpc",
+        action="store_true",
+        help="the cheaper MPC (the same iLQR written on entries, each replan stopping once "
+        "its plan moves by < 1e-4): ~0.4x the run time; minimum distances within 1e-4 m of "
+        "the default's, not bit for bit; default: off",
+    )
+    p.add_argument(
         "--chunk-size",
         type=flags.positive_int,
         default=2048,
@@ -170,6 +177,7 @@ def _spec(args: argparse.Namespace, paper: tuple[int, ...], sensing):
         trajectories=args.trajectories,
         sensing=sensing,
         scenario_files=tuple(args.scenario_file),
+        fast_mpc=args.fast_mpc,
     )
 
 
@@ -184,7 +192,8 @@ def _run(spec, args: argparse.Namespace, sensing) -> int:
     print(
         f"reproduce: scenarios {shown} x methods {list(spec.methods)}, "
         f"{spec.runs} runs per cell, seed {spec.seed}, detect_range {spec.detect_range} m; "
-        f"{sensing.describe()}; the first batch includes compiling the closed loop once (~20 s)",
+        f"{sensing.describe()}{'; the cheaper MPC (--fast-mpc)' if spec.fast_mpc else ''}; "
+        "the first batch includes compiling the closed loop once (~20 s)",
         flush=True,
     )
     t0 = time.perf_counter()
