@@ -8,7 +8,8 @@ exit, in this order: ``--no-cache`` (the behaviour before the cache), an empty c
   methods x 100 runs, no figures): ``--runs 100 --methods CBF,WB-CBF,WB-CVaR-CBF
   --trajectories 0``;
 * ``default``: ``wbjax reproduce --runs 100`` as it stands (the ``none`` rows too, and the
-  trajectory figures, which compile the recording loop as well).
+  trajectory figures, which compile the recording loop as well);
+* ``paper-fast``: ``paper`` with ``--fast-mpc`` (issue 20's cheaper MPC, ``rollout.FAST_MPC``).
 
 ``--export`` measures the export cache (``wbjax.export_cache``: the lowered closed loop stored, so
 a warm run neither traces nor lowers it) side by side with JAX's cache alone, in one cache
@@ -51,6 +52,7 @@ STUDIES = {
     "paper": ["--runs", "100", "--methods", "CBF,WB-CBF,WB-CVaR-CBF", "--trajectories", "0"],
     "default": ["--runs", "100"],
 }
+STUDIES["paper-fast"] = [*STUDIES["paper"], "--fast-mpc"]
 
 
 def _entries(root: Path) -> tuple[int, int]:

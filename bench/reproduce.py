@@ -26,9 +26,12 @@ less sensitive to the load than the wall time, and the ratios are printed for bo
 
     python bench/reproduce.py --compare main --runs 1000 --sensing iid,realistic --repeats 2
 
-``--mpc-layout scalar --mpc-tol 1e-4`` (with ``--compare``) runs this tree's children with those
-``RolloutConfig`` options (issue 20's cheaper MPC; REV runs its defaults) and writes
-``bench/results/reproduce_compare_mpc.json``::
+``--mpc-layout scalar --mpc-tol 1e-4`` runs this tree's children with those ``RolloutConfig``
+options (issue 20's cheaper MPC, ``rollout.FAST_MPC``; with ``--compare`` REV runs its defaults)
+and writes ``bench/results/reproduce_mpc.json`` (``reproduce_compare_mpc.json`` with
+``--compare``)::
+
+    python bench/reproduce.py --runs 100 10000 --mpc-layout scalar --mpc-tol 1e-4
 
     python bench/reproduce.py --compare 89c94ea --runs 1000 --repeats 2 --mpc-layout scalar \
         --mpc-tol 1e-4
@@ -134,14 +137,20 @@ def child(runs: int, chunk_size: int, sensing: str = "iid", mpc: dict | None = N
     }
 
 
+def _env_importing(tree: Path) -> dict:
+    """The environment whose ``import wbjax`` is ``tree``'s (first on ``PYTHONPATH``), whichever
+    checkout the virtual environment's install points at."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
+    return env
+
+
 def _run_child(
     runs: int, chunk_size: int, sensing: str, tree: Path | None, mpc: dict | None = None
 ) -> dict:
     """One study in a fresh process; ``tree``: import wbjax from that checkout instead;
     ``mpc``: RolloutConfig options of this tree (``--mpc-layout``, ``--mpc-tol``)."""
-    env = dict(os.environ)
-    if tree is not None:
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
+    env = _env_importing(tree or REPO)
     cmd = [sys.executable, __file__, "--child", "--runs", str(runs),
            "--chunk-size", str(chunk_size), "--sensing", sensing,
            "--mpc-options", json.dumps(mpc or {})]  # fmt: skip
@@ -268,11 +277,11 @@ def main() -> int:
     )  # fmt: skip
     parser.add_argument(
         "--mpc-layout", default=None, metavar="NAME",
-        help="--compare: this tree's RolloutConfig.mpc_layout (array, scalar); default: array",
+        help="this tree's RolloutConfig.mpc_layout (array, scalar); default: array",
     )  # fmt: skip
     parser.add_argument(
         "--mpc-tol", type=float, default=None, metavar="TOL",
-        help="--compare: this tree's RolloutConfig.mpc_tol (early exit); default: none",
+        help="this tree's RolloutConfig.mpc_tol (early exit); default: none",
     )  # fmt: skip
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--mpc-options", default="{}", help=argparse.SUPPRESS)
@@ -293,9 +302,6 @@ def main() -> int:
             check_mpc_options(mpc.get("mpc_layout", "array"), mpc.get("mpc_tol"), "--mpc-")
         except ValueError as e:
             print(f"bench/reproduce.py: {e}", file=sys.stderr)
-            return 2
-        if args.compare is None:
-            print("--mpc-layout and --mpc-tol need --compare", file=sys.stderr)
             return 2
     sensings = [s.strip() for s in args.sensing.split(",") if s.strip()]
     if args.compare is not None:
@@ -335,8 +341,8 @@ def main() -> int:
         load0 = os.getloadavg()
         proc = subprocess.run(
             [sys.executable, __file__, "--child", "--runs", str(runs),
-             "--chunk-size", str(args.chunk_size)],
-            capture_output=True, text=True, check=False,
+             "--chunk-size", str(args.chunk_size), "--mpc-options", json.dumps(mpc)],
+            capture_output=True, text=True, check=False, env=_env_importing(REPO),
         )  # fmt: skip
         if proc.returncode != 0:
             print(proc.stderr[-3000:], file=sys.stderr)
@@ -368,10 +374,11 @@ def main() -> int:
             "90000_runs_wall_s": 300,
             "peak_memory_gib": 4,
         },
+        "mpc_options": mpc,
         "results": results,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "reproduce.json"
+    path = args.out / ("reproduce_mpc.json" if mpc else "reproduce.json")
     path.write_text(json.dumps(out, indent=2))
     print(f"wrote {path}")
     return 0
