@@ -267,7 +267,6 @@ def test_early_exit(next_problems):
         ({"tol": 0.0}, "tol must be None or a finite number > 0"),
         ({"tol": float("inf")}, "tol must be"),
         ({"tol": "1e-4"}, "tol must be"),
-        ({"line_search": ()}, "line_search must hold steps > 0"),
     ],
 )
 def test_bad_options_are_refused(kw, match):

@@ -396,9 +396,6 @@ def solve_mpc(
     residual: bool = True,
     layout: str = "array",
     tol: float | None = None,
-    line_search: tuple[float, ...] | None = None,
-    unroll: int | bool = 1,
-    unroll_iterations: int | bool | None = None,
 ) -> MPCSolution:
     """Solves ``min_U J(U)`` s.t. ``u_min <= u_k <= u_max`` by box-constrained iLQR.
 
@@ -448,23 +445,16 @@ def solve_mpc(
             (``_backward_scalar``: the same maths, every product written out and the exact
             zeros and ones of ``F_s``, ``F_u`` skipped; under vmap each entry is one (batch,)
             array and a stage a few wide fusions): measured ~2x cheaper per vmapped closed-loop
-            solve (``bench/mpc_variants.py``), equal to the default to ~1e-9 in float64.
+            solve (``bench/mpc_profile.py``), equal to the default to ~1e-9 in float64.
         tol: early exit (None: the fixed count): stop after the first iteration that moves the
             plan by less than ``tol`` (``max |U_new - U| < tol``), at most ``iterations``
             (``lax.while_loop``; vmapped, until the batch's slowest member stops; forward-mode
             derivatives, as ``wbjax.tune`` takes, go through it, reverse mode does not).
-        line_search: the steps alpha tried besides 0 (default ``(1, 1/4)``); measured: alpha = 1
-            alone is ~14% cheaper but leaves up to 0.09 in u0 after 4 warm iterations.
-        unroll, unroll_iterations: ``lax.scan`` / ``lax.fori_loop`` unrolling of the backward
-            and forward scans / of the iterations; measured slower (~1.3x) and far longer to
-            compile on CPU (``bench/mpc_variants.py``).
 
     Returns:
         MPCSolution; dtype follows ``U_warm``.
     """
     check_mpc_options(layout, tol, "")
-    if line_search is not None and (not line_search or not all(0 < a for a in line_search)):
-        raise ValueError(f"line_search must hold steps > 0, got {line_search!r}")
     n_iter = config.iterations if iterations is None else iterations
     U0 = jnp.asarray(U_warm)
     dtype = U0.dtype
@@ -511,7 +501,7 @@ def solve_mpc(
             s_next = vehicle(s, u)
             return (s_next, u), (s_next, u)
 
-        _, (Xn, U) = lax.scan(body, (s0, u_prev), (U_bar, X_bar[:-1], P_bar, d, K), unroll=unroll)
+        _, (Xn, U) = lax.scan(body, (s0, u_prev), (U_bar, X_bar[:-1], P_bar, d, K))
         X = jnp.concatenate([s0[None], Xn])
         return X, U, total(X, U)
 
@@ -538,7 +528,7 @@ def solve_mpc(
         xs = (sc.entries(U_bar), sc.entries(X_bar[:-1]), sc.entries(P_bar), sc.entries(d),
               sc.matrix(K))  # fmt: skip
         carry0 = (sc.entries(s0), sc.entries(u_prev))
-        _, (Xn, U) = lax.scan(body, carry0, xs, unroll=unroll)
+        _, (Xn, U) = lax.scan(body, carry0, xs)
         X = jnp.concatenate([s0[None], sc.stack(Xn, U_bar[:, 0])])
         U = sc.stack(U, U_bar[:, 0])
         return X, U, total(X, U)
@@ -559,7 +549,7 @@ def solve_mpc(
     track_grad = jax.vmap(jax.grad(track))
     track_hess = jax.vmap(jax.hessian(track))
     jac = jax.vmap(jax.jacfwd(smooth, argnums=(0, 1)))
-    alphas = jnp.asarray(_ALPHAS if line_search is None else line_search, dtype)
+    alphas = jnp.asarray(_ALPHAS, dtype)
     I2 = jnp.eye(2, dtype=dtype)
     quu_floor = jnp.min(R + S)  # second order: V_ss may be indefinite; Q_uu kept >= this
 
@@ -606,7 +596,7 @@ def solve_mpc(
             return _backward_scalar(V, xs, R_, S_, quu_floor, u_min, u_max, config.dt,
                                     params.wheelbase, second_order)  # fmt: skip
 
-        _, (d, K) = lax.scan(stage, V, xs, reverse=True, unroll=unroll)
+        _, (d, K) = lax.scan(stage, V, xs, reverse=True)
         return sc.stack(d, U[:, 0]), sc.stack(K, U[:, 0])
 
     # the tracking cost is quadratic in the state: its Hessian is the same at every iterate
@@ -623,9 +613,7 @@ def solve_mpc(
         z2, z42 = jnp.zeros((2,), dtype), jnp.zeros((4, 2), dtype)
         V_H = (ls_t[-1], z2, lss_t[-1], z42, jnp.zeros((2, 2), dtype))
         if layout == "array":
-            _, (d, K) = lax.scan(
-                backward, V_H, (A, B, ls, lss, U, P, X[:-1]), reverse=True, unroll=unroll
-            )
+            _, (d, K) = lax.scan(backward, V_H, (A, B, ls, lss, U, P, X[:-1]), reverse=True)
         else:
             d, K = backward_entries(V_H, A, B, ls, lss, U, P, X[:-1])
         if layout == "scalar":  # the first cheapest of the steps and the current iterate
@@ -653,7 +641,7 @@ def solve_mpc(
         better = J1 < J0
         U0, X0, J0 = (jnp.where(better, a, b) for a, b in ((U1, U0), (X1, X0), (J1, J0)))
     if tol is None:
-        U, X, J, K = lax.fori_loop(0, n_iter, iteration, (U0, X0, J0, K0), unroll=unroll_iterations)
+        U, X, J, K = lax.fori_loop(0, n_iter, iteration, (U0, X0, J0, K0))
     else:
         tol_ = jnp.asarray(tol, dtype)
 
