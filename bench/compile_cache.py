@@ -31,7 +31,6 @@ for bit. Prints a table and writes ``bench/results/compile_cache.json``::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
@@ -43,6 +42,7 @@ import time
 from pathlib import Path
 
 import pandas as pd
+from _results import write
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -161,9 +161,7 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, record)
 
 
 if __name__ == "__main__":

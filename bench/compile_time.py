@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import json
 import os
 import platform
 import time
@@ -40,6 +39,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from _results import write
 
 from wbjax import fusion as fusion_lib
 from wbjax import rollout, scenarios
@@ -231,9 +231,7 @@ def main() -> None:
             f"lower {a.get('lower_s', 0):6.3f} compile {a.get('compile_s', 0):6.3f} s, "
             f"{a.get('jaxpr_eqns', 0)} eqns"
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, result)
 
 
 if __name__ == "__main__":

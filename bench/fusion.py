@@ -15,7 +15,6 @@ Writes ``bench/results/fusion.json`` (with machine info). Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -23,6 +22,7 @@ import statistics
 import time
 
 import jax
+from _results import write
 
 jax.config.update("jax_enable_x64", True)
 
@@ -142,10 +142,8 @@ def main() -> None:
             f"{'numpy':6} {'newton':12} {'float64':8} {1:8d} {'-':>10} {r['problems_per_s']:12.4g}"
             f"   ({r['us_per_problem']:.0f} us/problem, {label})"
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "fusion", "quick": args.quick, "machine": machine_info(), "rows": rows}
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, result)
 
 
 if __name__ == "__main__":

@@ -36,10 +36,8 @@ Checked at every cycle (a violation is counted and the first few described):
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
 import uuid
@@ -292,14 +290,10 @@ def main() -> None:
     args = p.parse_args()
     load0 = os.getloadavg()
     res = fuzz(args.frames, args.seed)
-    res.update(
-        command=" ".join(["bench/fuzz_vehicle.py", *sys.argv[1:]]),
-        load_average_start=load0,
-        load_average_end=os.getloadavg(),
-        machine={"platform": platform.platform(), "cpu_count": os.cpu_count()},
-    )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=2) + "\n")
+    from _results import stamp, write  # (bench/ is on the path when run as a script)
+
+    res.update(stamp(load0))
+    write(args.out, res)
     print(
         f"{res['frames']:,} frames ({res['frames_per_s']:,.0f} frames/s, {res['seconds']:.0f} s), "
         f"{res['cycles']:,} control cycles in {res['episodes']} episodes, "

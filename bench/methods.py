@@ -14,13 +14,13 @@ and the filter's own cost, the time above the MPC alone (``none``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import time
 from pathlib import Path
+
+from _results import machine, stamp, write
 
 HERE = Path(__file__).resolve().parent
 
@@ -82,26 +82,14 @@ def main() -> int:
               f"{r['median_s_per_1000_runs']:>9.2f} {r['rollout_steps_per_s']:>16,.0f} "
               f"{r['filter_s_per_1000_runs_above_mpc_alone']:>16.2f}")  # fmt: skip
     out = {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "scenario": args.scenario,
         "runs": args.runs,
         "repeats": args.repeats,
         "compile_and_first_run_s": compile_s,
-        "load_average_start": load0,
-        "load_average_end": os.getloadavg(),
-        "machine": {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
-            "python": platform.python_version(),
-            "jax": jax.__version__,
-            "devices": [str(d) for d in jax.local_devices()],
-        },
+        "machine": machine(jax=jax.__version__, devices=[str(d) for d in jax.local_devices()]),
         "methods": rows,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "methods.json"
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+    write(args.out / "methods.json", stamp(load0, **out))
     return 0
 
 

@@ -14,13 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 import pandas as pd
+from _results import stamp, write
 
 from wbjax import crossval, rollout
 from wbjax.precision import x64_scope
@@ -72,10 +72,7 @@ def main() -> int:
     worst_nom = df.groupby(["scenario", "mpc_warm_iterations"]).max_du_nom.max()
     print(worst_nom.to_string())
     out = {
-        "command": "python bench/mpc_crossval.py " + " ".join(sys.argv[1:]),
         "jax": jax.__version__,
-        "load_average_start": load0,
-        "load_average_end": os.getloadavg(),
         "wall_s": time.perf_counter() - t0,
         "control_tol": crossval.CONTROL_TOL,
         "variants": {k: dict(v) for k, v in VARIANTS.items()},
@@ -83,9 +80,7 @@ def main() -> int:
         "worst_du_nom": {f"{k[0]}/{k[1]}": float(v) for k, v in worst_nom.items()},
         "worst_du_safe_by_variant": df.groupby("mpc_warm_iterations").max_du_safe.max().to_dict(),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write(args.out, stamp(load0, **out))
     return 0
 
 

@@ -25,15 +25,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _results import stamp, write
 from jax import lax
 
 from wbjax import mpc, rollout, scenarios
@@ -259,19 +258,8 @@ def main() -> int:
             f"{v['u0_error_max']:.1e}"
         )
     print(json.dumps(conv["u0_error_vs_converged_float64_by_iterations"], indent=1))
-    out = {
-        "command": "python bench/mpc_profile.py " + " ".join(sys.argv[1:]),
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-        "load_average_start": load0,
-        "load_average_end": os.getloadavg(),
-        "runs": args.runs,
-        "replans_per_run": n_replans,
-        "profile": prof,
-        "convergence": conv,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write(args.out, stamp(load0, runs=args.runs, replans_per_run=n_replans, profile=prof,
+                          convergence=conv))  # fmt: skip
     return 0
 
 

@@ -14,11 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _results import stamp, write
 
 from wbjax import metrics, rollout, study
 
@@ -66,9 +66,6 @@ def main() -> int:
         f"same success {100 * same_success:.2f}% of {len(old)} runs"
     )
     out = {
-        "command": "python bench/mpc_study_diff.py " + " ".join(sys.argv[1:]),
-        "load_average_start": load0,
-        "load_average_end": os.getloadavg(),
         "runs_per_cell": args.runs,
         "fast_options": FAST,
         "max_abs_d_mdp_m": float(both.d_mdp_m.max()),
@@ -77,9 +74,7 @@ def main() -> int:
         "same_success_fraction": same_success,
         "cells": json.loads(both.to_json(orient="records")),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    write(args.out, stamp(load0, **out))
     return 0
 
 

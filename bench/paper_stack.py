@@ -36,8 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shlex
 import subprocess
 import sys
 import time
@@ -46,6 +44,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _results import command, git_commit, machine, write
 
 from wbjax import rollout
 from wbjax.reference.closed_loop import run_noise, scenario_numpy, simulate_reference
@@ -58,32 +57,18 @@ from wbjax.scenarios import paper_scenario
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _git_commit() -> str:
-    try:
-        here = Path(__file__).resolve().parent
-        run = lambda *a: subprocess.run(a, capture_output=True, text=True, cwd=here, timeout=10)  # noqa: E731
-        commit = run("git", "rev-parse", "--short", "HEAD").stdout.strip()
-        dirty = run("git", "status", "--porcelain", "--", "../wbjax").stdout.strip()
-        return commit + (" (wbjax/ modified)" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return ""
-
-
 def machine_info() -> dict:
     import casadi
     import osqp
 
-    return {
-        "git_commit": _git_commit(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "numpy": np.__version__,
-        "casadi": casadi.__version__,
-        "osqp": osqp.__version__,
-    }
+    return machine(
+        git_commit=git_commit(),
+        jax=jax.__version__,
+        jax_backend=jax.default_backend(),
+        numpy=np.__version__,
+        casadi=casadi.__version__,
+        osqp=osqp.__version__,
+    )
 
 
 # ----------------------------------------------------------------------------- JAX batch
@@ -256,7 +241,7 @@ def main() -> None:
 
     load_start = os.getloadavg()
     out = {
-        "command": shlex.join([".venv/bin/python", "bench/paper_stack.py", *sys.argv[1:]]),
+        "command": command(),
         "machine": machine_info(),
         "load_average_start": load_start,
         "scenario": args.scenario,
@@ -296,10 +281,7 @@ def main() -> None:
     out["load_average_end"] = os.getloadavg()
     for name, value in ratios.items():
         print(f"{name:32s} {value:10.1f}x")
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "paper_stack.json"
-    path.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {path}")
+    write(args.out / "paper_stack.json", out)
 
 
 if __name__ == "__main__":

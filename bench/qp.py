@@ -42,12 +42,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import gc
-import json
 import os
 import platform
-import shlex
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -57,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 import osqp
 from _instances import MIXES, Pool, closed_loop_pool, mix_steps, shares
+from _results import git_commit, machine, stamp, write
 
 from wbjax import cvar_qp
 from wbjax.reference.cvar_qp import solve_ipopt
@@ -72,31 +69,18 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def machine_info() -> dict:
     """Platform, CPU count, library versions and the git commit of the tree."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "jax": jax.__version__,
-        "jaxlib": _version("jaxlib"),
-        "jax_backend": jax.default_backend(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "numpy": np.__version__,
-        "osqp": osqp.__version__,
-        "casadi": casadi.__version__,
-        "git_commit": commit,
-    }
+    return machine(
+        processor=platform.processor() or platform.machine(),
+        cpu_affinity=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        jax=jax.__version__,
+        jaxlib=_version("jaxlib"),
+        jax_backend=jax.default_backend(),
+        jax_devices=[str(d) for d in jax.devices()],
+        numpy=np.__version__,
+        osqp=osqp.__version__,
+        casadi=casadi.__version__,
+        git_commit=git_commit(),
+    )
 
 
 def _version(package: str) -> str | None:
@@ -444,12 +428,9 @@ def main(argv=None) -> dict:
         jax.config.update("jax_enable_x64", True)
         rows += bench_jax(pool, args.f64_batch, jnp.float64, args.repeats, log)
 
-    result = {
-        "command": shlex.join([sys.executable, *sys.argv]),
+    result = stamp(load_start, **{
         "started_utc": started,
         "elapsed_s": time.perf_counter() - t_all,
-        "load_average_start": load_start,
-        "load_average_end": list(os.getloadavg()),
         "machine": machine_info(),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "pool": {
@@ -459,7 +440,7 @@ def main(argv=None) -> dict:
         },
         "jax": rows,
         "one_at_a_time": one,
-    }
+    })  # fmt: skip
     if "ipopt" in one:
         ip = one["ipopt"]["solves_per_s"]
         result["ratios_vs_ipopt"] = {
@@ -469,9 +450,7 @@ def main(argv=None) -> dict:
                 for r in rows
             },
         }
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "qp.json"
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    path = write(args.out / "qp.json", result, say=False)
     print_report(result)
     print(f"\nwrote {path} ({result['elapsed_s']:.0f} s)")
     return result

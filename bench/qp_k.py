@@ -40,16 +40,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
-import shlex
-import sys
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _results import stamp, write
 from qp import histogram, machine_info
 
 from wbjax import cvar_qp, gauss_cbf
@@ -231,18 +229,15 @@ def main(argv: list[str] | None = None) -> int:
                            if r["solver"] == name and r["category"] == c and r["ratio_to_K1"])
         for name in ("cvar", "gauss", "rt") for c in CATEGORIES
     }  # fmt: skip
-    result = {
-        "command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]),
+    result = stamp(load_start, **{
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "load_average_start": load_start,
-        "load_average_end": os.getloadavg(),
         "machine": machine_info(),
         "config": {"batch": a.batch, "scenes": a.scenes, "repeats": a.repeats,
                    "rounds": a.rounds, "eps": EPS, "samples": [10, 10], "dtype": "float32"},
         "category_shares": shares,
         "rows": rows,
         "linear": linear,
-    }  # fmt: skip
+    })  # fmt: skip
     print(f"filters against K: us per solve, median over {a.repeats * a.rounds} timed batches "
           f"of {a.batch} (float32; rt: one numpy solve at a time), ratio to K = 1 in brackets; "
           f"load {load_start[0]:.1f} -> {result['load_average_end'][0]:.1f}")  # fmt: skip
@@ -260,10 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     print("  category shares of the scenes:", shares)
     print("  no more than linear in K (ratio <= K):", linear)
-    a.out.mkdir(parents=True, exist_ok=True)
-    path = a.out / "qp_k.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(f"wrote {path}")
+    write(a.out / "qp_k.json", result, indent=1)
     return 0
 
 

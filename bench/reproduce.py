@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import shutil
 import subprocess
@@ -47,6 +46,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _results import command, machine, write
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -316,16 +317,9 @@ def main() -> int:
         except RuntimeError as e:
             print(f"bench/reproduce.py: {e}", file=sys.stderr)
             return 1
-        record["command"] = " ".join([Path(sys.executable).name, *sys.argv])
-        record["machine"] = {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
-            "python": platform.python_version(),
-        }
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / ("reproduce_compare_mpc.json" if mpc else "reproduce_compare.json")
-        path.write_text(json.dumps(record, indent=2))
-        print(f"wrote {path}")
+        record.update(command=command(), machine=machine())
+        name = "reproduce_compare_mpc.json" if mpc else "reproduce_compare.json"
+        write(args.out / name, record)
         return 0
     if sensings != ["iid"]:
         print("--sensing other than iid needs --compare (reproduce.json is iid)", file=sys.stderr)
@@ -356,13 +350,8 @@ def main() -> int:
     import jax
 
     out = {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "machine": {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
-            "python": platform.python_version(),
-            "jax": jax.__version__,
-        },
+        "command": command(),
+        "machine": machine(jax=jax.__version__),
         "targets": {
             "paper_study_900_runs_wall_s": 30,
             "90000_runs_wall_s": 300,
@@ -370,10 +359,7 @@ def main() -> int:
         },
         "results": results,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "reproduce.json"
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+    write(args.out / "reproduce.json", out)
     return 0
 
 

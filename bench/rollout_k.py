@@ -18,15 +18,14 @@ sensitive to other jobs on the machine than wall time) per run, and their ratio 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+from _results import machine, stamp, write
 
 from wbjax import rollout, scenario_build, scenario_file
 
@@ -145,20 +144,12 @@ def main(argv=None) -> int:
         "batch": args.batch,
         "repeats": args.repeats,
         "steps": args.steps,
-        "load_average_start": load_start,
-        "load_average_end": load_end,
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "jax": jax.__version__,
-            "devices": [str(d) for d in jax.devices()],
-        },
+        "load_average_end": list(load_end),
+        "machine": machine(jax=jax.__version__, devices=[str(d) for d in jax.devices()]),
         "raw_wall_s_per_run": {f"{k}/{m}": wall[(k, m)] for k, m in cells},
         "raw_cpu_s_per_run": {f"{k}/{m}": cpu[(k, m)] for k, m in cells},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, stamp(load_start, **result))
     return 0 if all(np.isfinite([r["cpu_ms_per_run"] for r in rows])) else 1
 
 

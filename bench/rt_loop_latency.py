@@ -21,7 +21,6 @@ Prints median / p99 / max in ms and writes ``bench/results/rt_loop_latency.json`
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -29,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _results import write
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
@@ -117,9 +117,7 @@ def main() -> None:
                 f"{name:18s} median {v['median_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  "
                 f"max {v['max_ms']:7.3f} ms  (n={v['n']}) {extra or ''}"
             )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, out)
 
 
 if __name__ == "__main__":

@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _results import stamp, write
 
 HERE = Path(__file__).resolve().parent
 
@@ -95,17 +96,7 @@ def main() -> int:
         b = pd.read_parquet(tmp / "out2" / "results.parquet")
         pd.testing.assert_frame_equal(a, b, check_exact=True)
         print("results identical in both modes")
-    result = {
-        "modes": rows,
-        "results_identical": True,
-        "load_average_start": load0,
-        "load_average_end": os.getloadavg(),
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-    }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "sweep.json").write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out / 'sweep.json'}")
+    write(args.out / "sweep.json", stamp(load0, modes=rows, results_identical=True))
     return 0
 
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import json
 import os
 import platform
 import sys
@@ -47,6 +46,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+from _results import write
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
@@ -249,9 +249,7 @@ def main() -> None:
         f"(load average {load_start[0]:.2f} at the start, {out['machine']['load_avg'][0]:.2f} "
         f"at the end, on {os.cpu_count()} CPUs)"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, out)
     if logdir is not None:
         logdir.cleanup()
 

@@ -26,6 +26,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _results import write
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -152,9 +154,7 @@ def main() -> None:
     finally:
         for tree in trees.values():
             _git("worktree", "remove", "--force", str(tree))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write(args.out, res)
 
 
 if __name__ == "__main__":
