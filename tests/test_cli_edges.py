@@ -98,6 +98,20 @@ def test_fast_mpc_reaches_every_cell_and_only_its_manifest():
     )
 
 
+def test_fast_mpc_is_one_flag_off_by_default_in_every_command():
+    """``--fast-mpc``: the same flag, off by default, with the same help text (before its
+    default) in reproduce, sweep, tune and crossval."""
+    from wbjax.cli import flags
+
+    for name in ("reproduce", "sweep", "tune", "crossval"):
+        parser = argparse.ArgumentParser()
+        cli.COMMANDS[name].add_arguments(parser)
+        (action,) = [a for a in parser._actions if "--fast-mpc" in a.option_strings]
+        assert action.nargs == 0 and action.const is True, name  # store_true
+        assert action.help.startswith(flags.FAST_MPC_HELP + "; "), name
+        assert _defaults(name).fast_mpc is False, name
+
+
 def test_crossval_and_sil_defaults_match_the_library():
     from wbjax import crossval
     from wbjax.cli import crossval as crossval_cli

@@ -12,6 +12,7 @@ test shares one compiled batch simulator.
 from __future__ import annotations
 
 import argparse
+import json
 
 import jax
 import jax.numpy as jnp
@@ -147,3 +148,56 @@ def test_reference_refuses_a_filter_it_does_not_implement() -> None:
     assert list(choices) == list(closed_loop.REFERENCE_METHODS)
     with pytest.raises(ValueError, match="no 'gauss' filter"):
         closed_loop._method_parts(rollout.method("WB-Gauss-CBF"))
+
+
+class _Stop(Exception):
+    """Raised by the stubs below once they have what the test needs (nothing compiled)."""
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_crossval_fast_mpc_reaches_the_jax_config_and_only_its_manifest(tmp_path, monkeypatch,
+                                                                         flag):  # fmt: skip
+    """``wbjax crossval --fast-mpc``: the JAX path's RolloutConfig is the default one with
+    ``rollout.FAST_MPC`` and crossval.json's config records it (written before the runs);
+    without the flag the config and the manifest are as before the option. The batch simulator
+    is stubbed (stops at its config)."""
+    seen = []
+
+    def fake_simulator(config):
+        seen.append(config)
+        raise _Stop
+
+    monkeypatch.setattr(rollout, "batch_simulator", fake_simulator)
+    parser = argparse.ArgumentParser()
+    crossval_cli.add_arguments(parser)
+    args = parser.parse_args(
+        ["--runs", "2", "--steps", str(N_STEPS), "--no-progress", "--out", str(tmp_path)]
+        + (["--fast-mpc"] if flag else [])
+    )
+    with pytest.raises(_Stop):
+        crossval_cli.run(args)
+    default = rollout.RolloutConfig(timing=Timing(n_steps=N_STEPS), record=True)
+    assert seen == [default._replace(**rollout.FAST_MPC) if flag else default]
+    config = json.loads((tmp_path / "crossval.json").read_text())["config"]
+    assert config.get("fast_mpc", "absent") == (True if flag else "absent")
+    assert (config["scenario"], config["runs"], config["n_steps"]) == (2, 2, N_STEPS)
+
+
+def test_crossval_fast_mpc_reaches_the_float32_subprocess(monkeypatch, tmp_path):
+    """The float32 batch (a subprocess) gets ``fast_mpc`` through its argv, both ways."""
+    calls, runs = [], []
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        raise _Stop
+
+    monkeypatch.setattr(crossval.subprocess, "run", fake_run)
+    for fast in (False, True):
+        with pytest.raises(_Stop):
+            crossval._jax_runs_float32(2, "WB-CVaR-CBF", 0, 2, 4, N_STEPS, None, fast)
+    monkeypatch.setattr(crossval, "jax_runs", lambda *a: runs.append(a) or ({}, {}))
+    for cmd in calls:
+        crossval._float32_worker([*cmd[3:-1], str(tmp_path / "f32.npz")])
+    assert [cmd[-2] for cmd in calls] == ["0", "1"]
+    assert [r[-1] for r in runs] == [False, True]
+    assert runs[0][:-1] == (2, "WB-CVaR-CBF", 0, 2, 4, N_STEPS, crossval.DEFAULT_SENSING)

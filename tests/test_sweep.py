@@ -130,6 +130,8 @@ def test_grid_validation_names_the_fault(extra, match):
         ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1.5\n', "runs: expected an integer"),
         ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1\nseed = true\n', "seed"),
         ('[sweep]\nscenarios = [2]\nmethods = ["CBF"]\nruns = 1\nworkers = 2\n', "unknown key"),
+        (BASE + "fast_mpc = 1\n", r"\[sweep\] fast_mpc: expected true or false, got 1"),
+        (BASE + 'fast_mpc = "yes"\n', r"\[sweep\] fast_mpc: expected true or false"),
         ("[grid]\neps = [0.1]\n", r"missing the \[sweep\] table"),
     ],
 )
@@ -463,3 +465,54 @@ def test_cli_bad_scenario_files_exit_2_naming_file_and_key(tmp_path, capsys, fil
     err = capsys.readouterr().err
     assert all(n in err for n in needles), err
     assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- the cheaper MPC
+
+
+def test_fast_mpc_key_reaches_every_cell_config_and_only_its_manifest(tmp_path):
+    """``[sweep] fast_mpc = true``: every cell's RolloutConfig (paper and scenario-file cells)
+    is the default one with ``rollout.FAST_MPC``; without the key (or ``false``) the configs
+    and ``sweep.json``'s config are as before the option (old sweeps resume)."""
+    two = REPO / "wbjax" / "data" / "scenarios" / "two-crossing.toml"
+    text = f'[sweep]\nscenarios = [2]\nscenario_files = ["{two}"]\nmethods = ["CBF"]\nruns = 2\n'
+    plain, off, fast = (_parse(text + extra) for extra in ("", "fast_mpc = false\n",
+                                                           "fast_mpc = true\n"))  # fmt: skip
+    assert (plain.fast_mpc, off.fast_mpc, fast.fast_mpc) == (False, False, True)
+    assert plain == off and plain.to_json() == off.to_json()
+    assert "fast_mpc" not in plain.to_json() and fast.to_json()["fast_mpc"] is True
+    assert {k: v for k, v in fast.to_json().items() if k != "fast_mpc"} == plain.to_json()
+    cells = sweep_config.cells(plain)
+    assert cells == sweep_config.cells(fast) and len(cells) == 2
+    for cell in cells:
+        default = sweep.build_cell(cell, plain.n_steps)[2]
+        assert (default.mpc_layout, default.mpc_tol) == ("array", None)
+        assert sweep.build_cell(cell, plain.n_steps, fast_mpc=False)[2] == default
+        assert sweep.build_cell(cell, fast.n_steps, fast.fast_mpc)[2] == (
+            default._replace(**rollout.FAST_MPC)
+        )
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_cli_fast_mpc_reaches_the_cells_and_the_manifest(tmp_path, monkeypatch, flag):
+    """``wbjax sweep --fast-mpc`` turns the option on whatever the file says (here ``false``):
+    each cell's run gets it and builds its config with ``rollout.FAST_MPC``; ``sweep.json``
+    records it. Without the flag nothing changes (run_cell stubbed: no compilation)."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(BASE + "fast_mpc = false\n[grid]\neps = [0.05, 0.2]\n")
+    summary = {c: 1.0 for c in metrics.SUMMARY_COLUMNS if c not in ("scenario", "method")}
+    seen = []
+
+    def fake_run_cell(cell, runs, seed, chunk_size, n_steps, x64=None, fast_mpc=False,
+                      on_chunk=None):  # fmt: skip
+        seen.append(sweep.build_cell(cell, n_steps, fast_mpc)[2])
+        return {**cell, **summary, sweep.DEGENERATE_KEY: None}
+
+    monkeypatch.setattr(sweep, "run_cell", fake_run_cell)
+    out = tmp_path / "o"
+    argv = ["sweep", str(cfg), "--out", str(out), "--no-progress", "--no-plots", "--no-cache"]
+    assert cli.main(argv + (["--fast-mpc"] if flag else [])) == 0
+    default = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=120), samples=(10, 10))
+    assert seen == [default._replace(**rollout.FAST_MPC) if flag else default] * 2
+    config = json.loads((out / "sweep.json").read_text())["config"]
+    assert config.get("fast_mpc", "absent") == (True if flag else "absent")

@@ -323,3 +323,38 @@ def test_cli_bad_scenario_file_exits_2_naming_it(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "--scenario-file" in err and str(path) in err and needle in err
         assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- the cheaper MPC
+
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_cli_fast_mpc_reaches_the_config_and_only_its_record(tmp_path, monkeypatch, flag):
+    """``wbjax tune --fast-mpc``: the spec's config (training and held-out runs) is the default
+    one with ``rollout.FAST_MPC``, and tune.json's spec records it; without the flag the config
+    and the record are as before the option (old tunings resume). run_and_report stubbed: no
+    compilation."""
+    seen = []
+    monkeypatch.setattr(tune, "run_and_report", lambda spec, out, **kw: seen.append(spec))
+    argv = ["tune", *TINY, "--out", str(tmp_path / "t"), "--no-cache"]
+    with contextlib.redirect_stdout(io.StringIO()) as buf:
+        assert cli.main(argv + (["--fast-mpc"] if flag else [])) == 0
+    (spec,) = seen
+    assert spec.fast_mpc is flag and ("--fast-mpc" in buf.getvalue()) is flag
+    plain = dataclasses.replace(spec, fast_mpc=False)
+    assert tune.setup(plain)[2] == CONFIG
+    assert tune.setup(spec)[2] == (CONFIG._replace(**rollout.FAST_MPC) if flag else CONFIG)
+    record, before = tune._spec_record(spec), tune._spec_record(plain)
+    assert record.get("fast_mpc", "absent") == (True if flag else "absent")
+    assert {k: v for k, v in record.items() if k != "fast_mpc"} == before
+    if flag:  # a fast tuning is another tuning: resuming it without the flag is refused
+        (tmp_path / "t").mkdir()
+        (tmp_path / "t" / "tune.json").write_text(json.dumps({"spec": record}))
+        with pytest.raises(ConfigError, match="different tuning"):
+            tune.check_out(plain, tmp_path / "t", resume=True)
+        assert tune.check_out(spec, tmp_path / "t", resume=True) is not None
+
+
+def test_fast_mpc_spec_is_a_bool():
+    with pytest.raises(ValueError, match="fast_mpc must be True or False"):
+        tune.TuneSpec(fast_mpc=1)

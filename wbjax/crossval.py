@@ -72,12 +72,19 @@ _CSV_NAME = "crossval.csv"
 # ----------------------------------------------------------------------------- the two paths
 
 
-def _setup(scenario, method: str, dtype: str, n_steps: int, sensing=None):
+def _setup(scenario, method: str, dtype: str, n_steps: int, sensing=None, fast_mpc=False):
     """(scenario, method, config) of a run of ``n_steps`` steps in ``dtype``; ``sensing`` a
     ``wbjax.rt.sensors.SensingSpec`` (default: the paper's i.i.d. model). ``scenario``: the
     paper's 1, 2 or 3, or a ``wbjax.scenario_file.ScenarioSpec`` (the K-obstacle form,
-    ``scenario_build.to_scenario(multi=True)``, cut to ``n_steps`` steps)."""
+    ``scenario_build.to_scenario(multi=True)``, cut to ``n_steps`` steps). ``fast_mpc``: the
+    config with ``rollout.FAST_MPC`` (the JAX path's MPC; the reference ignores them)."""
 
+    sc, m, config = _setup_default(scenario, method, dtype, n_steps, sensing)
+    return sc, m, config._replace(**rollout.FAST_MPC) if fast_mpc else config
+
+
+def _setup_default(scenario, method: str, dtype: str, n_steps: int, sensing=None):
+    """:func:`_setup` with the default MPC."""
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     if isinstance(scenario, ScenarioSpec):
         spec = dataclasses.replace(scenario, steps=n_steps)
@@ -105,10 +112,12 @@ def jax_runs(
     mpc_warm_iterations: int = 4,
     n_steps: int = 120,
     sensing=None,
+    fast_mpc: bool = False,
 ) -> tuple[dict, dict]:
     """The batch path's runs ``0 .. runs - 1`` of ``run_keys(seed)``, in this process's dtype.
 
-    float64 when JAX's x64 mode is on (the scenario is built in float64), float32 otherwise.
+    float64 when JAX's x64 mode is on (the scenario is built in float64), float32 otherwise;
+    the cheaper MPC (``rollout.FAST_MPC``) with ``fast_mpc``.
 
     Returns:
         (metrics, trajectory): dicts of numpy arrays with a leading run axis, the fields of
@@ -116,7 +125,7 @@ def jax_runs(
     """
 
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
-    sc, m, config = _setup(scenario, method, dtype, n_steps, sensing)
+    sc, m, config = _setup(scenario, method, dtype, n_steps, sensing, fast_mpc)
     config = config._replace(record=True, mpc_warm_iterations=mpc_warm_iterations)
     keys = rollout.run_keys(seed, runs)
     metrics, traj = rollout.batch_simulator(config)(sc, m, keys, rollout.DEFAULT_CONTROLLER_PARAMS)
@@ -128,19 +137,20 @@ def jax_runs(
 
 
 def _float32_worker(argv: list[str]) -> None:
-    """Subprocess entry: ``scenario method seed runs warm n_steps sensing.json out.npz``, x64 off
-    (float32)."""
-    scenario, method, seed, runs, warm, n_steps, sensing, out = argv
+    """Subprocess entry: ``scenario method seed runs warm n_steps sensing.json fast out.npz``
+    (``fast``: 1 for ``fast_mpc``, else 0), x64 off (float32)."""
+    scenario, method, seed, runs, warm, n_steps, sensing, fast, out = argv
     spec = SensingSpec.from_json(json.loads(sensing))
     scenario = int(scenario) if scenario.isdigit() else scenario_file.load(scenario)
-    metrics, traj = jax_runs(scenario, method, int(seed), int(runs), int(warm), int(n_steps), spec)
+    metrics, traj = jax_runs(scenario, method, int(seed), int(runs), int(warm), int(n_steps), spec,
+                             fast == "1")  # fmt: skip
     np.savez(
         out, **{f"m_{k}": v for k, v in metrics.items()}, **{f"t_{k}": v for k, v in traj.items()}
     )
 
 
 def _jax_runs_float32(
-    scenario, method, seed, runs, warm, n_steps, sensing=None
+    scenario, method, seed, runs, warm, n_steps, sensing=None, fast_mpc=False
 ) -> tuple[dict, dict]:
     """:func:`jax_runs` in float32: in a subprocess with ``JAX_ENABLE_X64=0``."""
     sensing = json.dumps((sensing or DEFAULT_SENSING).to_json())
@@ -150,7 +160,8 @@ def _jax_runs_float32(
             "import sys; from wbjax.crossval import _float32_worker; _float32_worker(sys.argv[1:])"
         )
         which = scenario.path if isinstance(scenario, ScenarioSpec) else scenario
-        args = [str(x) for x in (which, method, seed, runs, warm, n_steps, sensing, out)]
+        fast = int(fast_mpc)
+        args = [str(x) for x in (which, method, seed, runs, warm, n_steps, sensing, fast, out)]
         env = {**os.environ, "JAX_ENABLE_X64": "0"}
         done = subprocess.run(
             [sys.executable, "-c", code, *args], env=env, capture_output=True, text=True
@@ -237,6 +248,7 @@ def crossval(
     n_steps: int | None = 120,
     progress: bool = True,
     sensing=None,
+    fast_mpc: bool = False,
 ):
     """Cross-validate ``runs`` runs (see the module docstring), in a JAX x64 scope.
 
@@ -258,6 +270,8 @@ def crossval(
         progress: show a tqdm bar over the reference runs.
         sensing: the sensor processes, a ``wbjax.rt.sensors.SensingSpec`` (default: i.i.d.);
             both paths see the same processes on the same draws.
+        fast_mpc: the JAX path with the cheaper MPC settings (``rollout.FAST_MPC``); default
+            off (the default MPC, bit for bit as before).
 
     Returns:
         A pandas DataFrame, one row per (run, dtype, warm iteration count).
@@ -266,10 +280,12 @@ def crossval(
     bad = sorted(set(dtypes) - {"float64", "float32"})
     if bad:
         raise ValueError(f"dtypes must be float64 and/or float32, got {bad}")
+    if not isinstance(fast_mpc, bool):
+        raise ValueError(f"fast_mpc must be True or False, got {fast_mpc!r}")
     n_steps = steps_of(scenario, n_steps)
     with x64_scope(True):
         return _crossval(scenario, method, runs, seed, warm_iterations, dtypes, diverge_m,
-                         n_steps, progress, sensing)  # fmt: skip
+                         n_steps, progress, sensing, fast_mpc)  # fmt: skip
 
 
 def steps_of(scenario: int | ScenarioSpec, n_steps: int | None) -> int:
@@ -291,9 +307,10 @@ def steps_of(scenario: int | ScenarioSpec, n_steps: int | None) -> int:
 
 
 def _crossval(
-    scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress, sensing
-):
-    sc, m, config = _setup(scenario, method, "float64", n_steps, sensing)
+    scenario, method, runs, seed, warm_iterations, dtypes, diverge_m, n_steps, progress, sensing,
+    fast_mpc,
+):  # fmt: skip
+    sc, m, config = _setup(scenario, method, "float64", n_steps, sensing)  # (the reference's)
     label = scenario.name if isinstance(scenario, ScenarioSpec) else scenario
     keys = rollout.run_keys(seed, runs)
     batches = {}
@@ -302,10 +319,12 @@ def _crossval(
             t0 = time.perf_counter()
             if dtype == "float64":
                 batches[dtype, warm] = jax_runs(
-                    scenario, method, seed, runs, warm, n_steps, sensing
+                    scenario, method, seed, runs, warm, n_steps, sensing, fast_mpc
                 )
             else:
-                batch = _jax_runs_float32(scenario, method, seed, runs, warm, n_steps, sensing)
+                batch = _jax_runs_float32(
+                    scenario, method, seed, runs, warm, n_steps, sensing, fast_mpc
+                )
                 batches[dtype, warm] = batch
             batches[dtype, warm] += (time.perf_counter() - t0,)
     rows = []
@@ -444,6 +463,7 @@ def cross_validate(
     force: bool = False,
     sensing: SensingSpec = DEFAULT_SENSING,
     scenario_files: tuple[str, ...] = (),
+    fast_mpc: bool = False,
 ):
     """``wbjax crossval``: ``out/crossval.json`` first (the configuration, ``complete:
     false``), :func:`crossval`, then ``out/crossval.csv`` and ``out/crossval.json`` (the summary
@@ -451,7 +471,9 @@ def cross_validate(
     summary frame. ``out`` must be empty or missing unless ``force``.
 
     ``scenario_files`` run after the paper ``scenario`` (None: none), each under its ``name``
-    (the ``scenario`` column), ``n_steps`` steps (None: the file's; 120 for the paper's)."""
+    (the ``scenario`` column), ``n_steps`` steps (None: the file's; 120 for the paper's).
+    ``fast_mpc``: the JAX path's cheaper MPC (:func:`crossval`), in the configuration only when
+    on (``crossval.json`` as before the option otherwise)."""
     out = Path(out)
     specs = load_scenario_files(scenario_files, n_steps, sensing) if scenario_files else []
     if scenario is None and not specs:
@@ -461,6 +483,8 @@ def cross_validate(
                   diverge_m=diverge_m, n_steps=n_steps, sensing=sensing.to_json())  # fmt: skip
     if scenario_files:
         config["scenario_files"] = [str(p) for p in scenario_files]
+    if fast_mpc:
+        config["fast_mpc"] = True
     check_out(out, config, force=force)
     outputs.start(out, "crossval.json", {"config": config, "complete": False}, force=force)
     t0 = time.perf_counter()
@@ -476,6 +500,7 @@ def cross_validate(
             n_steps=n_steps,
             progress=progress,
             sensing=sensing,
+            fast_mpc=fast_mpc,
         )
         for case in ([] if scenario is None else [scenario]) + specs
     ]

@@ -82,16 +82,23 @@ def pending_cells(spec: SweepSpec, out: str | Path) -> list[dict]:
     return [c for c in cells(spec) if not _cell_file(Path(out), c).exists()]
 
 
-def build_cell(cell: dict, n_steps: int = 120):
+def _config(timing, cell: dict, fast_mpc: bool):
+    """A cell's ``RolloutConfig``: its samples; ``rollout.FAST_MPC`` with ``fast_mpc``."""
+    config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
+    return config._replace(**rollout.FAST_MPC) if fast_mpc else config
+
+
+def build_cell(cell: dict, n_steps: int = 120, fast_mpc: bool = False):
     """``(scenario, method, config)`` of a cell: the paper scenario with the cell's sensors,
-    speeds, detection range and gains; ``rollout.method`` with its weights and eps. A cell of
-    a scenario file (``scenario_file``): :func:`build_file_cell`."""
+    speeds, detection range and gains; ``rollout.method`` with its weights and eps; the cheaper
+    MPC (``rollout.FAST_MPC``) with ``fast_mpc``. A cell of a scenario file
+    (``scenario_file``): :func:`build_file_cell`."""
     if cell.get("scenario_file"):
-        return build_file_cell(cell)
+        return build_file_cell(cell, fast_mpc)
     k = cell["scenario"]
     k = int(k) if isinstance(k, str) else k  # a paper cell of a sweep with scenario files
     timing = scenarios.Timing(n_steps=n_steps)
-    config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
+    config = _config(timing, cell, fast_mpc)
     suite = sensors.make_suite(
         sigma_gps=cell["sigma_gps"],
         mu_gps=0.0,
@@ -119,14 +126,15 @@ def build_cell(cell: dict, n_steps: int = 120):
     return scen, method, config
 
 
-def build_file_cell(cell: dict):
+def build_file_cell(cell: dict, fast_mpc: bool = False):
     """``(scenario, method, config)`` of a scenario file's cell: the file's scenario
     (``scenario_build.to_scenario``: its road, K obstacles, run length, barrier margins) with
     the cell's sensor noise, V2X dropout and sensor processes (the file's biases and LiDAR and
-    camera dropouts kept), detection range and class-K gains; its samples; its method."""
+    camera dropouts kept), detection range and class-K gains; its samples (and
+    ``rollout.FAST_MPC`` with ``fast_mpc``); its method."""
     spec = scenario_file.load(cell["scenario_file"])
     scen, timing = scenario_build.to_scenario(spec)
-    config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
+    config = _config(timing, cell, fast_mpc)
     base = scen.suite
     dropout = base.dropout.at[2].set(cell["v2x_dropout"])
     suite = sensors.make_suite(
@@ -160,6 +168,7 @@ def run_cell(
     chunk_size: int,
     n_steps: int,
     x64: bool | None = None,
+    fast_mpc: bool = False,
     on_chunk: Callable[[int], None] | None = None,
 ) -> dict:
     """One cell's summary row: its parameters and ``metrics.summarize``'s columns, and under
@@ -168,10 +177,10 @@ def run_cell(
 
     Runs on a Dask worker as well as in the driver (``x64``: JAX's x64 mode of the driver; the
     cell runs in a scope of that mode, so that every process runs the same program and none has
-    its global setting changed).
+    its global setting changed). ``fast_mpc``: the sweep's ``fast_mpc`` (:func:`build_cell`).
     """
     with x64_scope(x64):
-        scen, method, config = build_cell(cell, n_steps)
+        scen, method, config = build_cell(cell, n_steps, fast_mpc)
         frame = study.evaluate(
             scen, method, n_runs=runs, seed=seed, config=config, chunk_size=chunk_size,
             on_chunk=on_chunk,
@@ -269,7 +278,7 @@ def run_sweep(
             on_cell(row)
         outputs.kill_point("sweep-cell")  # (the crash tests: WBJAX_KILL_AT=sweep-cell:N)
 
-    args = (spec.runs, spec.seed, spec.chunk_size, spec.n_steps, x64)
+    args = (spec.runs, spec.seed, spec.chunk_size, spec.n_steps, x64, spec.fast_mpc)
     if client is None:
         for cell in pending:
             finish(cell, run_cell(cell, *args, on_chunk=progress))
@@ -342,7 +351,8 @@ def run_and_report(
     print(
         f"sweep {source}: {n_cells} cells ({n_scen} scenarios x "
         f"{len(spec.methods)} methods x {n_cells // (n_scen * len(spec.methods))} "
-        f"grid points), {spec.runs} runs per cell, seed {spec.seed}; compiles the closed loop "
+        f"grid points), {spec.runs} runs per cell, seed {spec.seed}"
+        f"{'; the cheaper MPC (fast_mpc)' if spec.fast_mpc else ''}; compiles the closed loop "
         f"{len(samples)} time(s) per process (~20 s each) -> {out}",
         flush=True,
     )

@@ -8,7 +8,8 @@ A sweep is a TOML file (documented with examples in ``sweeps/README.md``)::
     methods = ["WB-CVaR-CBF", "WB-Gauss-CBF"]
     runs = 1000                          # runs per cell
     seed = 0                             # optional (0); run r's key is fold_in(PRNGKey(seed), r)
-    # optional: chunk_size = 2048 (runs per compiled call), n_steps = 120 (control steps per run)
+    # optional: chunk_size = 2048 (runs per compiled call), n_steps = 120 (control steps per run),
+    # fast_mpc = true (the cheaper MPC, rollout.FAST_MPC; default false: the default MPC)
 
     [grid]                               # any of GRID_KEYS; the grid is the Cartesian product
     eps = [0.01, 0.05, 0.1]
@@ -101,7 +102,9 @@ DEFAULTS: dict[str, Any] = {
 }
 """Values of the axes a grid leaves out; the sensor axes default to the scenario's preset."""
 
-_SWEEP_KEYS = {"scenarios", "methods", "runs", "seed", "chunk_size", "n_steps", "scenario_files"}
+_SWEEP_KEYS = {
+    "scenarios", "methods", "runs", "seed", "chunk_size", "n_steps", "scenario_files", "fast_mpc"
+}  # fmt: skip
 
 PARAM_COLUMNS = (
     "cell",
@@ -236,6 +239,9 @@ class SweepSpec:
         n_steps: control steps per run of the paper scenarios (120: their 6 s).
         scenario_files: scenario files (paths, as resolved against the sweep file's folder),
             each a scenario of the sweep after the paper's (module docstring).
+        fast_mpc: the cheaper MPC settings (``rollout.FAST_MPC``) in every cell; default off
+            (the default MPC, bit for bit as before). ``wbjax sweep --fast-mpc`` turns it on
+            whatever the file says.
     """
 
     scenarios: tuple[int, ...]
@@ -246,6 +252,7 @@ class SweepSpec:
     chunk_size: int = 2048
     n_steps: int = 120
     scenario_files: tuple[str, ...] = ()
+    fast_mpc: bool = False
 
     def to_json(self) -> dict:
         """A JSON-able dict (inf as the string "inf"), for sweep.json and resume checks."""
@@ -258,6 +265,8 @@ class SweepSpec:
         d = dataclasses.asdict(self)
         if not self.scenario_files:  # a paper sweep's manifest, as before scenario files
             del d["scenario_files"]
+        if not self.fast_mpc:  # the manifest as before the option (old sweeps resume)
+            del d["fast_mpc"]
         d["grid"] = {k: enc(vs) for k, vs in self.grid}
         return {k: enc(v) if k != "grid" else v for k, v in d.items()}
 
@@ -336,6 +345,9 @@ def parse_config(data: dict, base: str | Path | None = None) -> SweepSpec:
             raise ConfigError(f"[grid] {key}: repeated values in {values}")
         grid.append((key, parsed))
     n_steps = _int("sweep", "n_steps", sw.get("n_steps", 120), 2)
+    fast_mpc = sw.get("fast_mpc", False)
+    if not isinstance(fast_mpc, bool):
+        raise ConfigError(f"[sweep] fast_mpc: expected true or false, got {fast_mpc!r}")
     length = n_steps * CONTROL_DT
     for key, values in grid:
         if key.startswith("latency_") and scen and max(values) >= length:
@@ -362,6 +374,7 @@ def parse_config(data: dict, base: str | Path | None = None) -> SweepSpec:
         chunk_size=_int("sweep", "chunk_size", sw.get("chunk_size", 2048), 1),
         n_steps=n_steps,
         scenario_files=files,
+        fast_mpc=fast_mpc,
     )
 
 

@@ -308,6 +308,9 @@ class TuneSpec:
             paper's ``scenario`` (then unused): its road, K obstacles, sensing (the processes of
             ``sensing`` on top) and dt; its ``steps``, at most ``n_steps``; ``detect_range``
             replaces the file's when finite. None (the default): the paper's scenario.
+        fast_mpc: the cheaper MPC settings (``rollout.FAST_MPC``) in the training and held-out
+            runs (its early exit is a ``lax.while_loop``: the forward-mode gradient goes through
+            it); default off (the default MPC, bit for bit as before).
     """
 
     scenario: int = 3
@@ -328,6 +331,7 @@ class TuneSpec:
     chunk_size: int = 500
     sensing: SensingSpec = DEFAULT_SENSING
     scenario_file: str | None = None
+    fast_mpc: bool = False
 
     def __post_init__(self):
         try:
@@ -367,6 +371,8 @@ class TuneSpec:
             raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if not isinstance(self.sensing, SensingSpec):
             raise ValueError(f"sensing must be a SensingSpec, got {self.sensing!r}")
+        if not isinstance(self.fast_mpc, bool):
+            raise ValueError(f"fast_mpc must be True or False, got {self.fast_mpc!r}")
         if self.scenario_file is None:
             self.sensing.check_run(self.n_steps, 0.05)
             return
@@ -391,11 +397,19 @@ def _optimizer(spec: TuneSpec):
 
 
 def setup(spec: TuneSpec):
-    """``(scenario, method, config)`` of the spec, in its dtype."""
+    """``(scenario, method, config)`` of the spec, in its dtype (and the cheaper MPC,
+    ``rollout.FAST_MPC``, with ``spec.fast_mpc``)."""
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     if spec.scenario_file is not None:
-        return _setup_file(spec, dtype)
+        scenario, method, config = _setup_file(spec, dtype)
+    else:
+        scenario, method, config = _setup_paper(spec, dtype)
+    return scenario, method, config._replace(**rollout.FAST_MPC) if spec.fast_mpc else config
+
+
+def _setup_paper(spec: TuneSpec, dtype):
+    """:func:`setup` of the paper's ``spec.scenario``."""
     config = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=spec.n_steps))
     suite = None
     if not spec.sensing.is_default:
@@ -526,6 +540,8 @@ def _spec_record(spec: TuneSpec) -> dict:
     }
     if spec.scenario_file is None:  # the record of a paper tuning, as before scenario files
         del record["scenario_file"]
+    if not spec.fast_mpc:  # the record as before the option (old tunings resume)
+        del record["fast_mpc"]
     return json.loads(json.dumps(record))
 
 

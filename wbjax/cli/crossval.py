@@ -109,6 +109,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="M",
         help="position difference (m) that counts as diverged; default: %(default)s",
     )
+    p.add_argument(
+        "--fast-mpc",
+        action="store_true",
+        help=flags.FAST_MPC_HELP + "; on the JAX path (the reference MPC is IPOPT-converged); "
+        "default: off",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
     sensing_flags.add_arguments(p)
     p.add_argument(
@@ -147,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"wbjax crossval: error: --scenario-file: {e}", file=sys.stderr)
         return 2
 
-    print(f"crossval: {sensing.describe()}", flush=True)
+    fast = "; the cheaper MPC (--fast-mpc) on the JAX path" if args.fast_mpc else ""
+    print(f"crossval: {sensing.describe()}{fast}", flush=True)
 
     try:
         crossval.cross_validate(
@@ -165,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
             force=args.force,
             sensing=sensing,
             scenario_files=files,
+            fast_mpc=args.fast_mpc,
         )
     except ConfigError as e:
         print(f"wbjax crossval: error: --out: {e}", file=sys.stderr)

@@ -37,12 +37,21 @@ __all__ = [
     "port",
     "address",
     "SEED_HELP",
+    "FAST_MPC_HELP",
 ]
 
 T = TypeVar("T")
 
 SEED_HELP = "an integer in [0, 2^32)"
 """How every ``--seed`` help text states the range (``wbjax.config_types.SEED_RANGE``)."""
+
+FAST_MPC_HELP = (
+    "the cheaper MPC (the same iLQR written on entries, each replan stopping once its plan "
+    "moves by < 1e-4): ~0.4x the run time; minimum distances within 1e-4 m of the default's, "
+    "not bit for bit"
+)
+"""The help text of ``--fast-mpc`` (``rollout.FAST_MPC``) in reproduce, sweep, tune and crossval,
+before its default."""
 
 
 def flag(check: Callable[[str], T], name: str | None = None) -> Callable[[str], T]:

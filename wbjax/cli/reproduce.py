@@ -93,9 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--fast-mpc",
         action="store_true",
-        help="the cheaper MPC (the same iLQR written on entries, each replan stopping once "
-        "its plan moves by < 1e-4): ~0.4x the run time; minimum distances within 1e-4 m of "
-        "the default's, not bit for bit; default: off",
+        help=flags.FAST_MPC_HELP + "; default: off",
     )
     p.add_argument(
         "--chunk-size",

@@ -71,6 +71,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="runs per cell, overriding the file's [sweep] runs; default: the file's",
     )
+    p.add_argument(
+        "--fast-mpc",
+        action="store_true",
+        help=flags.FAST_MPC_HELP + "; on whatever the file says; default: the file's "
+        "[sweep] fast_mpc (off when absent)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the figures; default: off")
     p.add_argument("--no-progress", action="store_true", help="no progress bar; default: off")
 
@@ -87,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         spec = load_config(args.config)
         if args.runs is not None:
             spec = dataclasses.replace(spec, runs=args.runs)
+        if args.fast_mpc:  # on whatever the file says (as --runs overrides its runs)
+            spec = dataclasses.replace(spec, fast_mpc=True)
         check_out(spec, out, resume=args.resume, force=args.force)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -54,6 +54,7 @@ DEFAULTS = dict(
     dtype="float32",
     chunk_size=500,
     scenario_file=None,
+    fast_mpc=False,
 )
 
 
@@ -235,6 +236,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="B",
         help="held-out runs per compiled call; default: %(default)s",
     )
+    p.add_argument(
+        "--fast-mpc",
+        action="store_true",
+        default=d["fast_mpc"],
+        help=flags.FAST_MPC_HELP + "; default: off",
+    )
     p.add_argument("--out", type=flags.out_dir, default=Path("out/tune"), metavar="DIR",
                    help="output directory, created if missing; default: %(default)s")  # fmt: skip
     sensing_flags.add_arguments(p)
@@ -275,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"wbjax tune: error: --out: {e}", file=sys.stderr)
         return 2
-    print(f"tune: {sensing.describe()}")
+    print(f"tune: {sensing.describe()}{'; the cheaper MPC (--fast-mpc)' if spec.fast_mpc else ''}")
     tune.run_and_report(spec, args.out, argv=sys.argv, resume=args.resume, force=args.force)
     return 0
 
@@ -300,4 +307,5 @@ def _spec(tune, args: argparse.Namespace, sensing):
         chunk_size=args.chunk_size,
         sensing=sensing,
         scenario_file=args.scenario_file,
+        fast_mpc=args.fast_mpc,
     )
