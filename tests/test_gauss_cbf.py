@@ -333,3 +333,62 @@ class _Ref(NamedTuple):
 def _c_numpy(u, mean, cov, kappa):
     g = np.array([u[0], u[1], 1.0])
     return float(mean @ g - kappa * np.sqrt(max(g @ cov @ g, 0.0)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The batching rule (issue 20): under vmap each member runs its own Kelley steps, maximiser and
+# polish (gauss_cbf._searcher). Its results are main's bits: every QPSolution field of main's
+# code before the rule (tests/data/make_gauss_k_golden.py, main at 2a8f8d9) on random and
+# adversarial instances with K = 3 and 9 (float64; K = 9 in float32 and with one Kelley step
+# too), batched (jit(vmap), the rule) and one at a time (jit); the plain vmap (compact=False)
+# gives them as well, and a member's result does not depend on the rest of its batch (the rule
+# gathers members in chunks).
+
+GAUSS_K = np.load(Path(__file__).parent / "data" / "gauss_k_golden.npz")
+FIELDS = ("u", "gamma", "cvar", "feasible", "converged", "iters", "residual")
+
+
+def _solve_k(options=gauss_cbf.DEFAULT_GAUSS):
+    def one(m, c, u, e, a):
+        return gauss_cbf.solve_gaussian_cvar(m, c, u, e, LO, HI, active=a, options=options)
+
+    return one
+
+
+_RULE = jax.jit(jax.vmap(_solve_k()))
+_PLAIN = jax.jit(jax.vmap(_solve_k(gauss_cbf.GaussOptions(compact=False))))
+_RULE_SHORT = jax.jit(jax.vmap(_solve_k(SHORT)))
+_ONE = jax.jit(_solve_k())
+
+
+def _golden_k(k, dtype):
+    args = [jnp.asarray(GAUSS_K[f"k{k}_in_{f}"], dtype) for f in ("mean", "cov", "u", "eps")]
+    return (*args, jnp.asarray(GAUSS_K[f"k{k}_in_active"]))
+
+
+def _assert_golden(sol, k, tag, rows=slice(None)):
+    for f in FIELDS:
+        got = np.asarray(getattr(sol, f))
+        np.testing.assert_array_equal(got, GAUSS_K[f"k{k}_{tag}_{f}"][rows], err_msg=f"K={k} {f}")
+
+
+@pytest.mark.parametrize("k", [3, 9])
+def test_batching_rule_gives_mains_bits(k):
+    args = _golden_k(k, jnp.float64)
+    sol = jax.device_get(_RULE(*args))
+    _assert_golden(sol, k, "64")
+    # the rule's paths are exercised: safe u_nom (no step), members pending after its two
+    # batch-wide steps, infeasible ones (the maximiser)
+    iters, feasible = np.asarray(sol.iters), np.asarray(sol.feasible)
+    assert np.sum(iters == 0) >= 3 and np.sum(iters > 2) >= 3 and np.sum(~feasible) >= 3
+    # each member's result does not depend on where it stands in its batch
+    rev = jax.device_get(_RULE(*(x[::-1] for x in args)))
+    _assert_golden(rev, k, "64", slice(None, None, -1))
+    for j, i in enumerate(range(0, len(args[0]), 7)):  # main's bits one at a time (jit alone)
+        _assert_golden(jax.device_get(_ONE(*(x[i] for x in args))), k, "one64", j)
+    if k == 9:
+        _assert_golden(jax.device_get(_RULE(*_golden_k(k, jnp.float32))), k, "32")
+        _assert_golden(jax.device_get(_PLAIN(*args)), k, "64")
+        short = jax.device_get(_RULE_SHORT(*args))  # Kelley stops short: the polish's path
+        _assert_golden(short, k, "short64")
+        assert np.sum(np.asarray(short.feasible) & (np.asarray(short.iters) == 1)) >= 10

@@ -645,31 +645,43 @@ def _searcher(options: SolverOptions, with_warm: bool):
 
 def _compacted(phase, prob, state, pending, options: SolverOptions, batch: int):
     """Run ``phase`` only on the batch members where ``pending``, gathered in chunks."""
+    return _on_pending(lambda p, s: phase(p, s, options), pending, (prob, state), state, batch)
+
+
+def _on_pending(f, pending: Array, args, out, batch: int):
+    """``out`` (a pytree of (B, ...) arrays) with ``f(*member_args)`` written into the members
+    where ``pending`` (B,), computed for those members only.
+
+    The pending members are gathered ``ceil(B / 16)`` at a time (a ``while_loop`` over chunks,
+    none when nothing is pending), ``f`` is vmapped over each chunk and its results scattered
+    back; every leaf of ``args`` has the batch axis first. Each member's result is what ``f``
+    gives it alone, so ``out`` where pending equals ``vmap(f)(*args)`` there; only the cost
+    changes (the number of pending members, not the batch).
+    """
     chunk = max(1, -(-batch // 16))
 
     def more(carry):
         return jnp.any(carry[1])
 
     def run_chunk(carry):
-        state, pending = carry
+        out, pending = carry
         # Unused slots point past the end (index `batch`): gathers clamp them to a real member
         # (solved and thrown away), scatters drop them. A fill index inside the batch would
         # duplicate it, and a scatter with duplicate indices may keep either write: the member
         # could stay pending forever (seen: a hang with many infeasible steps).
         idx = jnp.nonzero(pending, size=chunk, fill_value=batch)[0]
-        sub_prob = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), prob)
-        sub_state = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), state)
-        sub_state = jax.vmap(lambda p, s: phase(p, s, options))(sub_prob, sub_state)
+        sub = jax.tree.map(lambda x: x.at[idx].get(mode="clip"), args)
+        new = jax.vmap(f)(*sub)
 
-        def put(full, sub):
-            return full.at[idx].set(sub, mode="drop")
+        def put(full, part):
+            return full.at[idx].set(part, mode="drop")
 
-        state = jax.tree.map(put, state, sub_state)
+        out = jax.tree.map(put, out, new)
         pending = pending.at[idx].set(False, mode="drop")
-        return state, pending
+        return out, pending
 
-    state, _ = jax.lax.while_loop(more, run_chunk, (state, pending))
-    return state
+    out, _ = jax.lax.while_loop(more, run_chunk, (out, pending))
+    return out
 
 
 def _final_one(A, b, n, last, u, eps):

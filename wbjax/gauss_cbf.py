@@ -30,10 +30,21 @@ model is an outer approximation, so a projection satisfying ``c >= -tol`` is opt
 certificate) and the loop stops there; a safe ``u_nom`` costs one evaluation of ``c``. Kelley
 converges only linearly on the curved boundary, so where it stops short of the certificate a
 few Newton steps on the KKT conditions finish the solve.
+
+**Batches.** Under ``vmap`` a ``while_loop`` runs until its slowest member stops, and every
+member computes every part of every step: with K constraints the least-violation maximiser
+enumerates O((cuts + K)^3) candidates (6,949 at K = 27) at each step even where the projection
+found its point, and members that have stopped still project. With ``GaussOptions.compact`` (the
+default) the projection is computed only for the members still stepping and the maximiser only
+for those whose box ∩ cuts is empty (:func:`_unless`: gathered members); the results are the
+plain vmap's bit for bit. The constraint evaluations and the Newton polish stay batch-wide (their
+floating-point sums are ordered by XLA according to the batch's shape, so gathering would change
+their last bits).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -47,6 +58,7 @@ from wbjax.cvar_qp import (
     _defining,
     _maximize_model,
     _maximize_table,
+    _on_pending,
     _per_constraint,
     _project,
     _projection_table,
@@ -75,11 +87,17 @@ class GaussOptions(NamedTuple):
         cuts: size of the cut memory; once full the oldest cut is overwritten (any cut set is a
             valid outer model, so the certificate stays exact).
         rtol: relative feasibility tolerance; ``None`` picks 1e-6 for float32, 1e-9 for float64.
+        compact: under ``vmap``, compute each step's projection only for the members still
+            stepping and its least-violation maximiser only for those whose projection found
+            box ∩ cuts empty (:func:`_unless`; the same results bit for bit). False: the plain
+            vmap, in which every member computes both at every step until the slowest member
+            stops (the reference of the tests and benchmarks).
     """
 
     iters: int = 16
     cuts: int = 6
     rtol: float | None = None
+    compact: bool = True
 
 
 DEFAULT_GAUSS = GaussOptions()
@@ -286,6 +304,168 @@ def _tol_c(mean, cov, u_scale, rtol):
     return rtol * (1.0 + jnp.abs(mean[2]) + (jnp.max(jnp.abs(mean[:2])) + spread) * u_scale)
 
 
+class _Problem(NamedTuple):
+    """One instance as the Kelley loop sees it (every leaf an array: a batch is a pytree)."""
+
+    mean: Array  # (K, 3)
+    cov: Array  # (K, 3, 3)
+    u_nom: Array  # (2,)
+    kappa: Array  # the CVaR factor of eps
+    active: Array  # (K,) bool
+    u_min: Array
+    u_max: Array
+    tol_u: Array
+    tol_c: Array
+
+
+def _at(prob: _Problem, u: Array):
+    """Every constraint at u: values (K,), tangent cuts (K, 2), (K,)."""
+    return _per_constraint(lambda m, c: _constraint(u, m, c, prob.kappa), prob.mean, prob.cov)
+
+
+def _holds(prob: _Problem, value: Array) -> Array:
+    return ~prob.active | (value >= -prob.tol_c)
+
+
+def _start(prob: _Problem, memory: int) -> _State:
+    """The state before the first step: no cuts, at ``u_nom`` clipped to the box (done if safe)."""
+    dtype = prob.u_nom.dtype
+    u_box = jnp.clip(prob.u_nom, prob.u_min, prob.u_max)
+    value0, cut_g0, cut_h0 = _at(prob, u_box)
+    return _State(
+        g=jnp.zeros((memory, 2), dtype),
+        h=jnp.zeros((memory,), dtype),
+        used=jnp.zeros((memory,), bool),
+        u=u_box,
+        cut_g=cut_g0,
+        cut_h=cut_h0,
+        value=value0,
+        slot=jnp.zeros((), jnp.int32),
+        empty=jnp.asarray(False),
+        done=jnp.all(_holds(prob, value0)),
+        it=jnp.zeros((), jnp.int32),
+        stamp=jnp.zeros((memory,), jnp.int32),
+        protect=jnp.full((4,), memory),
+        model=jnp.asarray(jnp.inf, dtype),
+        best_u=u_box,
+        best=jnp.asarray(-jnp.inf, dtype),
+    )
+
+
+@functools.cache
+def _unless(f):
+    """``f(*args)`` where not ``skip``, zeros where ``skip``: ``_unless(f)(skip, *args)``.
+
+    Under ``vmap`` ``f`` is computed only for the members that do not skip (gathered in chunks,
+    ``cvar_qp._on_pending``), each on its own data as alone; a plain vmap computes it for
+    every member. For the parts of a Kelley step that are dear and whose bits do not depend on
+    the batch's shape (the projection and the maximiser: elementwise operations, comparisons,
+    min / max / argmin, no floating-point sums; checked bit for bit by the tests). The
+    constraint evaluation is not one of them (XLA's sum over Sigma g is ordered by the shape).
+    """
+
+    @jax.custom_batching.custom_vmap
+    def lazy(skip, *args):
+        out = f(*args)
+        return jax.tree.map(lambda x: jnp.where(skip, jnp.zeros_like(x), x), out)
+
+    @lazy.def_vmap
+    def _batched(axis_size, in_batched, skip, *args):
+        skip, *args = _broadcast(axis_size, in_batched, (skip, *args))
+        shapes = jax.eval_shape(f, *(x[0] for x in args))
+        zeros = jax.tree.map(lambda s: jnp.zeros((axis_size, *s.shape), s.dtype), shapes)
+        out = _on_pending(f, ~skip, tuple(args), zeros, axis_size)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return lazy
+
+
+def _broadcast(axis_size: int, in_batched, args):
+    """``args`` with every unbatched leaf broadcast to the batch (a batching rule's inputs)."""
+    return jax.tree.map(
+        lambda x, bt: x if bt else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+        args, type(args)(in_batched),
+    )  # fmt: skip
+
+
+def _step(prob: _Problem, st: _State, limit: int, compact: bool) -> _State:
+    """One Kelley step (module doc): the cuts, the projection (or the maximiser), the next cuts.
+
+    ``compact``: the projection and the maximiser through :func:`_unless`, skipped for a member
+    that has stopped (a batched ``while_loop`` computes its step and throws it away) and the
+    maximiser also where the projection found its point (it is used only where box ∩ cuts is
+    empty); the kept values are the same.
+    """
+    n_con, memory = prob.mean.shape[0], st.g.shape[0]
+    projection_rows = jnp.asarray(_projection_table(memory))
+    maximize_rows = jnp.asarray(_maximize_table(memory))
+    u_nom, u_min, u_max, tol_u, tol_c = prob.u_nom, prob.u_min, prob.u_max, prob.tol_u, prob.tol_c
+    active = prob.active
+    all_ok = jnp.all(_holds(prob, st.value))
+    if n_con == 1:  # the one-constraint rule: the tangent cut at every step
+        keep = active & (~_holds(prob, st.value) | all_ok)
+    else:  # the violated constraints' cuts; least violation: those below the model at u
+        below = active & (st.model - st.value > tol_c)
+        keep = jnp.where(st.empty, below, active & (~_holds(prob, st.value) | all_ok))
+    idx, stamp = cut_slots(keep, st.slot, st.stamp, st.used, st.protect, memory)
+    g = st.g.at[idx].set(st.cut_g, mode="drop")
+    h = st.h.at[idx].set(st.cut_h, mode="drop")
+    used = st.used.at[idx].set(True, mode="drop")
+    args = (u_nom, g, h, used, u_min, u_max, tol_u)
+    if compact:
+        stopped = ~_running(st, limit)
+        p, found, best_p = _unless(_project)(stopped, *args)
+        q, best_q = _unless(_maximize_model)(stopped | found, *args)
+    else:
+        p, found, best_p = _project(*args)
+        q, best_q = _maximize_model(*args)
+    u = jnp.where(found, p, q)
+    protect = jnp.where(found, _defining(projection_rows[best_p]), _defining(maximize_rows[best_q]))
+    value, cut_g, cut_h = _at(prob, u)  # the certificate and the next cuts
+    done = found & jnp.all(_holds(prob, value))
+    model = jnp.min(jnp.where(used, g @ u + h, jnp.inf))
+    smallest = jnp.min(jnp.where(active, value, jnp.inf))
+    if n_con > 1:  # least violation: stop on its certificate (model at u = min_k c_k(u))
+        done = done | (~found & (model - smallest <= tol_c))
+    better = ~found & (smallest > st.best)
+    return _State(
+        g, h, used, u, cut_g, cut_h, value, st.slot + jnp.sum(keep, dtype=jnp.int32),
+        ~found, done, st.it + 1, stamp, protect, model, jnp.where(better, u, st.best_u),
+        jnp.where(better, smallest, st.best),
+    )  # fmt: skip
+
+
+def _running(st: _State, limit: int) -> Array:
+    return (st.it < limit) & ~st.done
+
+
+def _search(prob: _Problem, start: _State, iters: int, compact: bool) -> tuple[_State, Array]:
+    """Kelley from ``start`` (at most ``iters`` steps), then the Newton polish where it stopped
+    short of the certificate on a feasible problem; the final state and the answer."""
+    st = jax.lax.while_loop(
+        lambda s: _running(s, iters), lambda s: _step(prob, s, iters, compact), start
+    )
+    if prob.mean.shape[0] > 1:  # least violation: the best iterate (Kelley's need not improve)
+        st = st._replace(u=jnp.where(st.empty, st.best_u, st.u))
+    kelley = jnp.clip(st.u, prob.u_min, prob.u_max)
+    k_args = (prob.kappa, prob.u_min, prob.u_max, prob.tol_u, prob.tol_c)
+
+    # The Newton polish only where Kelley stopped short of the certificate on a feasible
+    # problem (it keeps an infeasible one's point): a while_loop that runs at most once, so a
+    # batch in which every member is done skips it.
+    def polish(carry):
+        u, _ = carry
+        if prob.mean.shape[0] == 1:
+            return _polish(u, prob.u_nom, prob.mean[0], prob.cov[0], *k_args, st.empty), True
+        kappa, u_min, u_max, tol_u, tol_c = k_args
+        u = _polish_k(u, prob.u_nom, prob.mean, prob.cov, kappa, prob.active, u_min, u_max,
+                      tol_u, tol_c)  # fmt: skip
+        return jnp.where(st.empty, carry[0], u), True
+
+    u, _ = jax.lax.while_loop(lambda carry: ~carry[1], polish, (kelley, st.done | st.empty))
+    return st, u
+
+
 def solve_gaussian_cvar(
     mean: Array,
     cov: Array,
@@ -303,6 +483,9 @@ def solve_gaussian_cvar(
     tangent cut of every violated constraint at each step (one shared cut memory of
     ``wbjax.cvar_qp.cut_memory`` cuts), the certificate is that every active ``c_k >= -tol`` at
     a projection, and an infeasible problem returns the box point maximising ``min_k c_k``.
+    Under ``vmap`` each Kelley step projects (and maximises) only for the members that need it
+    (``options.compact``, :func:`_unless`): the same results bit for bit, at a fraction of the
+    cost.
 
     Args:
         mean: (3,) mean of ``(a_0, a_1, b)``; cov: (3, 3) its covariance (PSD). Or (K, 3) and
@@ -337,90 +520,13 @@ def solve_gaussian_cvar(
         jnp.where(active, _per_constraint(lambda m, c: _tol_c(m, c, u_scale, rtol), mean, cov), 0.0)
     )
     memory = cut_memory(CutOptions(cuts=options.cuts), n_con)
-    projection_rows = jnp.asarray(_projection_table(memory))
-    maximize_rows = jnp.asarray(_maximize_table(memory))
-
-    def at(u):
-        """Every constraint at u: values (K,), tangent cuts (K, 2), (K,)."""
-        return _per_constraint(lambda m, c: _constraint(u, m, c, kappa), mean, cov)
-
-    def holds(value):
-        return ~active | (value >= -tol_c)
-
-    def step(st: _State) -> _State:
-        all_ok = jnp.all(holds(st.value))
-        if n_con == 1:  # the one-constraint rule: the tangent cut at every step
-            keep = active & (~holds(st.value) | all_ok)
-        else:  # the violated constraints' cuts; least violation: those below the model at u
-            below = active & (st.model - st.value > tol_c)
-            keep = jnp.where(st.empty, below, active & (~holds(st.value) | all_ok))
-        idx, stamp = cut_slots(keep, st.slot, st.stamp, st.used, st.protect, memory)
-        g = st.g.at[idx].set(st.cut_g, mode="drop")
-        h = st.h.at[idx].set(st.cut_h, mode="drop")
-        used = st.used.at[idx].set(True, mode="drop")
-        p, found, best_p = _project(u_nom, g, h, used, u_min, u_max, tol_u)
-        q, best_q = _maximize_model(u_nom, g, h, used, u_min, u_max, tol_u)
-        u = jnp.where(found, p, q)
-        protect = jnp.where(
-            found, _defining(projection_rows[best_p]), _defining(maximize_rows[best_q])
-        )
-        value, cut_g, cut_h = at(u)  # the certificate and the next cuts
-        done = found & jnp.all(holds(value))
-        model = jnp.min(jnp.where(used, g @ u + h, jnp.inf))
-        smallest = jnp.min(jnp.where(active, value, jnp.inf))
-        if n_con > 1:  # least violation: stop on its certificate (model at u = min_k c_k(u))
-            done = done | (~found & (model - smallest <= tol_c))
-        better = ~found & (smallest > st.best)
-        return _State(
-            g, h, used, u, cut_g, cut_h, value, st.slot + jnp.sum(keep, dtype=jnp.int32),
-            ~found, done, st.it + 1, stamp, protect, model, jnp.where(better, u, st.best_u),
-            jnp.where(better, smallest, st.best),
-        )  # fmt: skip
-
-    def running(st: _State) -> Array:
-        return (st.it < options.iters) & ~st.done
+    prob = _Problem(mean, cov, u_nom, kappa, active, u_min, u_max, tol_u, tol_c)
 
     # Early exit: the box projection of u_nom is the answer whenever it is safe (most control
-    # steps), and Kelley stops at the first projection that is feasible. Under vmap a while_loop
-    # runs until every member stops, so a batch far from the obstacle costs one evaluation of c.
-    u_box = jnp.clip(u_nom, u_min, u_max)
-    value0, cut_g0, cut_h0 = at(u_box)
-    start = _State(
-        g=jnp.zeros((memory, 2), dtype),
-        h=jnp.zeros((memory,), dtype),
-        used=jnp.zeros((memory,), bool),
-        u=u_box,
-        cut_g=cut_g0,
-        cut_h=cut_h0,
-        value=value0,
-        slot=jnp.zeros((), jnp.int32),
-        empty=jnp.asarray(False),
-        done=jnp.all(holds(value0)),
-        it=jnp.zeros((), jnp.int32),
-        stamp=jnp.zeros((memory,), jnp.int32),
-        protect=jnp.full((4,), memory),
-        model=jnp.asarray(jnp.inf, dtype),
-        best_u=u_box,
-        best=jnp.asarray(-jnp.inf, dtype),
-    )
-    st = jax.lax.while_loop(running, step, start)
-    if n_con > 1:  # least violation: the best iterate (Kelley's iterates need not improve)
-        st = st._replace(u=jnp.where(st.empty, st.best_u, st.u))
-    kelley = jnp.clip(st.u, u_min, u_max)
-
-    # The Newton polish only where Kelley stopped short of the certificate on a feasible
-    # problem (it keeps an infeasible one's point): a while_loop that runs at most once, so a
-    # batch in which every member is done skips it.
-    def polish(carry):
-        u, _ = carry
-        if n_con == 1:
-            args = (mean[0], cov[0], kappa, u_min, u_max, tol_u, tol_c, st.empty)
-            return _polish(u, u_nom, *args), True
-        u = _polish_k(u, u_nom, mean, cov, kappa, active, u_min, u_max, tol_u, tol_c)
-        return jnp.where(st.empty, carry[0], u), True
-
-    u, _ = jax.lax.while_loop(lambda carry: ~carry[1], polish, (kelley, st.done | st.empty))
-    values, _, _ = at(u)
+    # steps), and Kelley stops at the first projection that is feasible. Under a plain vmap a
+    # while_loop runs until every member stops (the batching rule runs each member's own steps).
+    st, u = _search(prob, _start(prob, memory), options.iters, options.compact)
+    values, _, _ = _at(prob, u)
     g3 = jnp.concatenate([u, jnp.ones((1,), dtype)])
 
     def var_one(m, c):
