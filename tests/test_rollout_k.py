@@ -161,6 +161,22 @@ def test_obstacle_order_does_not_matter(k2):
             assert np.max(np.abs(t.u_safe - k2["hidden", name][1].u_safe)) > 1e-2
 
 
+def test_gauss_k2_loop_gives_mains_bits(k2):
+    """The K = 2 WB-Gauss-CBF loop (both obstacles, and swapped) gives main's bits for every
+    field, through the Gaussian filter's batching rule (tests/data/make_gauss_k_golden.py, main
+    at 2a8f8d9, before the rule)."""
+    golden = np.load(Path(__file__).parent / "data" / "gauss_k_golden.npz")
+    for case in ("both", "swapped"):
+        m, tr = k2[case, "WB-Gauss-CBF"]
+        parts = {"run": m.run, "obstacles": m.obstacles, "traj": tr}
+        keys = [key for key in golden.files if key.startswith(f"loop/{case}/")]
+        assert len(keys) >= 25  # every RunMetrics, per-obstacle and Trajectory field
+        for key in keys:
+            _, _, part, field = key.split("/")
+            got = np.asarray(getattr(parts[part], field))
+            np.testing.assert_array_equal(got, golden[key], err_msg=f"{case} {part} {field}")
+
+
 def test_one_compilation_per_k(k1, k2, compiled_before):
     """Every method, sensing model, visibility and obstacle order ran through two compilations:
     one per K."""
