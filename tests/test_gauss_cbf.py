@@ -336,13 +336,14 @@ def _c_numpy(u, mean, cov, kappa):
 
 
 # ---------------------------------------------------------------------------------------------
-# The batching rule (issue 20): under vmap each member runs its own Kelley steps, maximiser and
-# polish (gauss_cbf._searcher). Its results are main's bits: every QPSolution field of main's
-# code before the rule (tests/data/make_gauss_k_golden.py, main at 2a8f8d9) on random and
-# adversarial instances with K = 3 and 9 (float64; K = 9 in float32 and with one Kelley step
-# too), batched (jit(vmap), the rule) and one at a time (jit); the plain vmap (compact=False)
-# gives them as well, and a member's result does not depend on the rest of its batch (the rule
-# gathers members in chunks).
+# The compact steps (issue 20): under vmap a Kelley step projects only for the members still
+# stepping and maximises only where box ∩ cuts is empty (gauss_cbf._unless). The results are
+# main's bits: every QPSolution field of main's code before the change
+# (tests/data/make_gauss_k_golden.py, main at 2a8f8d9) on random and adversarial instances with
+# K = 3 and 9 (float64; K = 9 in float32 too), batched (jit(vmap)) and one at a time (jit); a
+# member's result does not depend on where it stands in its batch (the compact steps gather
+# members in chunks). bench/gauss_k.py also checks the compact steps against the plain vmap
+# (compact=False) bit for bit on its batches (K = 3, 9, 27).
 
 GAUSS_K = np.load(Path(__file__).parent / "data" / "gauss_k_golden.npz")
 FIELDS = ("u", "gamma", "cvar", "feasible", "converged", "iters", "residual")
@@ -356,8 +357,6 @@ def _solve_k(options=gauss_cbf.DEFAULT_GAUSS):
 
 
 _RULE = jax.jit(jax.vmap(_solve_k()))
-_PLAIN = jax.jit(jax.vmap(_solve_k(gauss_cbf.GaussOptions(compact=False))))
-_RULE_SHORT = jax.jit(jax.vmap(_solve_k(SHORT)))
 _ONE = jax.jit(_solve_k())
 
 
@@ -373,12 +372,12 @@ def _assert_golden(sol, k, tag, rows=slice(None)):
 
 
 @pytest.mark.parametrize("k", [3, 9])
-def test_batching_rule_gives_mains_bits(k):
+def test_compact_steps_give_mains_bits(k):
     args = _golden_k(k, jnp.float64)
     sol = jax.device_get(_RULE(*args))
     _assert_golden(sol, k, "64")
-    # the rule's paths are exercised: safe u_nom (no step), members pending after its two
-    # batch-wide steps, infeasible ones (the maximiser)
+    # the paths are exercised: safe u_nom (no step), members still stepping after others
+    # stopped, infeasible ones (the maximiser)
     iters, feasible = np.asarray(sol.iters), np.asarray(sol.feasible)
     assert np.sum(iters == 0) >= 3 and np.sum(iters > 2) >= 3 and np.sum(~feasible) >= 3
     # each member's result does not depend on where it stands in its batch
@@ -388,7 +387,3 @@ def test_batching_rule_gives_mains_bits(k):
         _assert_golden(jax.device_get(_ONE(*(x[i] for x in args))), k, "one64", j)
     if k == 9:
         _assert_golden(jax.device_get(_RULE(*_golden_k(k, jnp.float32))), k, "32")
-        _assert_golden(jax.device_get(_PLAIN(*args)), k, "64")
-        short = jax.device_get(_RULE_SHORT(*args))  # Kelley stops short: the polish's path
-        _assert_golden(short, k, "short64")
-        assert np.sum(np.asarray(short.feasible) & (np.asarray(short.iters) == 1)) >= 10

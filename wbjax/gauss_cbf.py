@@ -377,7 +377,22 @@ def _unless(f):
         out = _on_pending(f, ~skip, tuple(args), zeros, axis_size)
         return out, jax.tree.map(lambda _: True, out)
 
-    return lazy
+    # Forward mode: f's own derivative, masked alike (custom_vmap's jvp fails under vmap).
+    @jax.custom_jvp
+    def unless(skip, *args):
+        return lazy(skip, *args)
+
+    @unless.defjvp
+    def _jvp(primals, tangents):
+        skip, *args = primals
+        out, d_out = jax.jvp(f, tuple(args), tuple(tangents[1:]))
+
+        def mask(x):
+            return x if x.dtype == jax.dtypes.float0 else jnp.where(skip, jnp.zeros_like(x), x)
+
+        return jax.tree.map(mask, out), jax.tree.map(mask, d_out)
+
+    return unless
 
 
 def _broadcast(axis_size: int, in_batched, args):
