@@ -204,7 +204,7 @@ def flensburg_row(a) -> dict:
     row = {
         "runs": a.flensburg, "steps": int(timing.n_steps), "K": int(scen.obstacle.shape[1]),
         "bit_for_bit": _same(out["rule"], out["plain"]),
-        "success_rate": float(np.mean(metrics.run.success)),
+        "success_rate": float(np.mean(getattr(metrics, "run", metrics).success)),
     }  # fmt: skip
     for name in ("rule", "plain"):
         wall, cpu = times[name]
