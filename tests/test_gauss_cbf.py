@@ -383,7 +383,7 @@ def test_compact_steps_give_mains_bits(k):
     # each member's result does not depend on where it stands in its batch
     rev = jax.device_get(_RULE(*(x[::-1] for x in args)))
     _assert_golden(rev, k, "64", slice(None, None, -1))
-    for j, i in enumerate(range(0, len(args[0]), 7)):  # main's bits one at a time (jit alone)
-        _assert_golden(jax.device_get(_ONE(*(x[i] for x in args))), k, "one64", j)
-    if k == 9:
+    if k == 9:  # main's bits one at a time (jit alone; one K: it is one more compilation)
+        for j, i in enumerate(range(0, len(args[0]), 7)):
+            _assert_golden(jax.device_get(_ONE(*(x[i] for x in args))), k, "one64", j)
         _assert_golden(jax.device_get(_RULE(*_golden_k(k, jnp.float32))), k, "32")
