@@ -33,10 +33,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
-import json
 import os
-import shlex
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -44,19 +41,17 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _results import command, write
 from qp import machine_info
+from qp_k import SIGMA_GPS, SIGMA_OBS, gauss_moments  # the same scenes' noise
 
 from wbjax import gauss_cbf, rollout, scenario_build, scenario_file
-from wbjax.precision import x64_scope
-from wbjax.rt import cbf as rt_cbf
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 KS = (3, 9, 27)
 U_MIN, U_MAX = np.array([-6.0, -0.5]), np.array([3.0, 0.5])
-PARAMS = rt_cbf.BarrierParams()
 EPS = 0.05
-SIGMA_GPS, SIGMA_OBS = 0.5, 0.2
 FLENSBURG = HERE.parent / "tests" / "data" / "commonroad" / "DEU_Flensburg-10_1_T-1.xml"
 PLAIN = gauss_cbf.GaussOptions(compact=False)
 
@@ -79,24 +74,6 @@ def scenes(batch: int, seed: int = 0) -> dict:
     return dict(obstacle=obstacle, velocity=velocity, ego=ego, u_nom=u_nom)
 
 
-def moments(data: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Row moments (B, K, 3), (B, K, 3, 3) of every obstacle (float64, in JAX's 64-bit scope)."""
-    with x64_scope():
-        jparams = rt_cbf.BarrierParams(*(jnp.asarray(x, jnp.float64) for x in PARAMS))
-        std = jnp.full(2, SIGMA_GPS, jnp.float64)
-        cov = jnp.eye(2, dtype=jnp.float64) * SIGMA_OBS**2
-
-        def one(o, v_o, ego, u_nom):
-            return gauss_cbf.barrier_moments(jnp.zeros(2), std, o, cov, ego[0], ego[1], v_o,
-                                             jparams, jnp.asarray(2.7), u_nom[1])  # fmt: skip
-
-        per_scene = jax.vmap(one, in_axes=(0, 0, None, None))
-        m, c = jax.jit(jax.vmap(per_scene))(
-            *(jnp.asarray(data[f], jnp.float64) for f in ("obstacle", "velocity", "ego", "u_nom"))
-        )
-        return np.asarray(m), np.asarray(c)
-
-
 def _timed(fn, args) -> tuple[float, float]:
     t0, c0 = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn(*args))
@@ -115,7 +92,7 @@ def _same(a, b) -> bool:
 
 def solver_rows(a) -> list[dict]:
     data = scenes(a.batch)
-    M, C = moments(data)
+    M, C = gauss_moments(data)
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     lo, hi, u = f32(U_MIN), f32(U_MAX), f32(data["u_nom"])
 
@@ -252,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     load_end = os.getloadavg()
     print(f"load average {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end")
     result = {
-        "command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]),
+        "command": command(),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "load_average_start": load_start,
         "load_average_end": load_end,
@@ -262,9 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         "solver": rows,
         "flensburg": loop,
     }  # fmt: skip
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {a.out}")
+    write(a.out, result, indent=1)
     ok = all(r["bit_for_bit"] for r in rows) and (loop is None or loop["bit_for_bit"])
     return 0 if ok else 1
 
