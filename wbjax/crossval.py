@@ -79,12 +79,6 @@ def _setup(scenario, method: str, dtype: str, n_steps: int, sensing=None, fast_m
     ``scenario_build.to_scenario(multi=True)``, cut to ``n_steps`` steps). ``fast_mpc``: the
     config with ``rollout.FAST_MPC`` (the JAX path's MPC; the reference ignores them)."""
 
-    sc, m, config = _setup_default(scenario, method, dtype, n_steps, sensing)
-    return sc, m, config._replace(**rollout.FAST_MPC) if fast_mpc else config
-
-
-def _setup_default(scenario, method: str, dtype: str, n_steps: int, sensing=None):
-    """:func:`_setup` with the default MPC."""
     dt = jnp.float64 if dtype == "float64" else jnp.float32
     if isinstance(scenario, ScenarioSpec):
         spec = dataclasses.replace(scenario, steps=n_steps)
@@ -92,10 +86,10 @@ def _setup_default(scenario, method: str, dtype: str, n_steps: int, sensing=None
         if sensing is not None and not sensing.is_default:
             sensing.check_run(timing.n_steps, timing.dt)
             sc = sc._replace(suite=sensors.with_sensing(sc.suite, sensing))
-        config = rollout.RolloutConfig(timing=timing)
+        config = rollout.with_fast_mpc(rollout.RolloutConfig(timing=timing), fast_mpc)
         return sc, rollout.method(method, dtype=dt), config
     timing = Timing(n_steps=n_steps)
-    config = rollout.RolloutConfig(timing=timing)
+    config = rollout.with_fast_mpc(rollout.RolloutConfig(timing=timing), fast_mpc)
     suite = None
     if sensing is not None and not sensing.is_default:
         sensing.check_run(timing.n_steps, timing.dt)

@@ -238,6 +238,12 @@ same iLQR on entries with an early exit at 1e-4 (README, "Benchmarks": x0.41 of 
 the cross-validation and the closed-loop accuracy bar as the default's; not bit for bit)."""
 
 
+def with_fast_mpc(config: RolloutConfig, on: bool = True) -> RolloutConfig:
+    """``config`` with the cheaper MPC settings (:data:`FAST_MPC`) when ``on``, else itself (the
+    ``--fast-mpc`` of every command)."""
+    return config._replace(**FAST_MPC) if on else config
+
+
 class ControllerParams(NamedTuple):
     """Traced controller settings shared by every method.
 

@@ -279,9 +279,7 @@ def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
     files' (label and key the file's ``name``; with files the paper labels are ``str(k)``, so
     that the ``scenario`` column has one type)."""
     text = bool(spec.scenario_files)
-    base = rollout.DEFAULT_ROLLOUT
-    if spec.fast_mpc:
-        base = base._replace(**rollout.FAST_MPC)
+    base = rollout.with_fast_mpc(rollout.DEFAULT_ROLLOUT, spec.fast_mpc)
     out = [
         StudyScenario(str(k) if text else k, f"scenario{k}", study_scenario(k, spec), base)
         for k in spec.scenarios

@@ -85,7 +85,7 @@ def pending_cells(spec: SweepSpec, out: str | Path) -> list[dict]:
 def _config(timing, cell: dict, fast_mpc: bool):
     """A cell's ``RolloutConfig``: its samples; ``rollout.FAST_MPC`` with ``fast_mpc``."""
     config = rollout.RolloutConfig(timing=timing, samples=(cell["samples_i"], cell["samples_j"]))
-    return config._replace(**rollout.FAST_MPC) if fast_mpc else config
+    return rollout.with_fast_mpc(config, fast_mpc)
 
 
 def build_cell(cell: dict, n_steps: int = 120, fast_mpc: bool = False):

@@ -405,7 +405,7 @@ def setup(spec: TuneSpec):
         scenario, method, config = _setup_file(spec, dtype)
     else:
         scenario, method, config = _setup_paper(spec, dtype)
-    return scenario, method, config._replace(**rollout.FAST_MPC) if spec.fast_mpc else config
+    return scenario, method, rollout.with_fast_mpc(config, spec.fast_mpc)
 
 
 def _setup_paper(spec: TuneSpec, dtype):
