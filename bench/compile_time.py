@@ -17,6 +17,7 @@ Stage compile times do not add up to the loop's: XLA optimises the loop as one p
 
     python bench/compile_time.py                    # -> bench/results/compile_time.json
     python bench/compile_time.py --batch 100 --no-stages
+    python bench/compile_time.py --no-stages --filters none,point,cvar   # the paper study's loop
 
 ``--trace-only`` stops after lowering (no XLA): with ``PYTHONPATH`` pointing at another
 checkout (a ``git worktree`` of an older commit; run from outside this tree), the trace of two
@@ -154,13 +155,13 @@ def _count_eqns(jaxpr) -> int:
     return n
 
 
-def measure(batch: int, stages: bool, trace_only: bool = False) -> dict:
+def measure(batch: int, stages: bool, trace_only: bool = False, filters=None) -> dict:
     scenario = scenarios.paper_scenario(2)
     method = rollout.method("WB-CVaR-CBF")
     keys = rollout.run_keys(0, batch)
     controller = rollout.DEFAULT_CONTROLLER_PARAMS
     jax.block_until_ready(keys)
-    fn = rollout.batch_simulator()
+    fn = rollout.batch_simulator(rollout.DEFAULT_ROLLOUT._replace(filters=filters))
     records: dict = {}
     load0 = os.getloadavg()
     t0 = time.perf_counter()
@@ -206,9 +207,21 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=100, help="runs per batch; default: 100")
     ap.add_argument("--no-stages", action="store_true", help="the whole loop only")
     ap.add_argument("--trace-only", action="store_true", help="trace and lower, no XLA, no stages")
+    ap.add_argument(
+        "--filters", default=None, metavar="NAME,...",
+        help="RolloutConfig.filters, the filters compiled (e.g. none,point,cvar: the paper "
+        "study's); default: all",
+    )  # fmt: skip
     ap.add_argument("--out", type=Path, default=HERE / "results" / "compile_time.json")
     args = ap.parse_args()
-    result = measure(args.batch, not (args.no_stages or args.trace_only), args.trace_only)
+    filters = None if args.filters is None else tuple(args.filters.split(","))
+    if filters is not None:
+        try:
+            rollout.check_filters(filters)
+        except ValueError as e:
+            ap.error(f"--filters: {e}")
+    result = measure(args.batch, not (args.no_stages or args.trace_only), args.trace_only, filters)
+    result["filters"] = filters
     result["wbjax_imported_from"] = str(Path(rollout.__file__).resolve().parent)
     result.update(
         machine=platform.machine(),

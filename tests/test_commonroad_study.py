@@ -285,7 +285,8 @@ def test_paper_cells_get_no_criticality_columns():
     """The paper's scenarios keep their outputs: no radii, so no path and no new columns."""
     cells = study.study_scenarios(study.StudySpec(runs=1, scenarios=(2,)))
     assert cells[0].radii is None
-    assert cells[0].config == rollout.DEFAULT_ROLLOUT and not cells[0].config.path
+    assert cells[0].config._replace(filters=None) == rollout.DEFAULT_ROLLOUT
+    assert not cells[0].config.path
     frame = pd.DataFrame(
         {"scenario": [2], "method": ["CBF"], "success": [True], "min_distance": [6.0],
          "infeasible_steps": [0], "active_steps": [1], "max_decel": [1.0], "max_lateral": [0.5],

@@ -312,6 +312,36 @@ def test_default_mpc_options_reproduce_the_golden_runs(runs):
     )
 
 
+def test_compiled_filters_give_the_full_loops_bits(scen2, runs):
+    """``RolloutConfig.filters`` (issue 20) compiles only some filters (the others' branches a
+    stub): the methods it compiles give the full loop's runs bit for bit (every field), one
+    outside it is refused at the edge (``check_compiled``) and gets NaN, infeasible steps in the
+    loop itself; None (the default) is the full loop (the golden tests above)."""
+    assert CFG.filters is None
+    config = CFG._replace(filters=rollout.filters_of(("CBF", "WB-CBF", "WB-CVaR-CBF")))
+    assert config.filters == ("none", "point", "cvar")
+    pruned = rollout.batch_simulator(config)
+    keys, out = runs
+    for name in ("none", "CBF", "WB-CBF", "WB-CVaR-CBF"):
+        rollout.check_compiled(rollout.method(name), config)
+        got = jax.device_get(pruned(scen2, rollout.method(name), keys,
+                                    rollout.DEFAULT_CONTROLLER_PARAMS))  # fmt: skip
+        _assert_tree_equal(got, out[name])
+    gauss = rollout.method("WB-Gauss-CBF")
+    with pytest.raises(ValueError, match="'gauss' is not compiled in RolloutConfig.filters"):
+        rollout.check_compiled(gauss, config)
+    metrics, traj = jax.device_get(pruned(scen2, gauss, keys, rollout.DEFAULT_CONTROLLER_PARAMS))
+    assert np.all(metrics.infeasible_steps == metrics.filter_steps)
+    assert np.all(metrics.filter_steps > 0) and np.isnan(traj.u_safe).any()
+
+
+@pytest.mark.parametrize("filters", [("point", "cvar"), ("none", "none"), ["none"], ("none", "x")])
+def test_bad_filters_are_refused(scen2, filters):
+    with pytest.raises(ValueError, match="RolloutConfig.filters must be None or a tuple"):
+        rollout.simulate(scen2, rollout.method("none"), rollout.run_keys(0, 1)[0],
+                         CFG._replace(filters=filters))  # fmt: skip
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [({"mpc_layout": "entries"}, "RolloutConfig.mpc_layout must be one of"),

@@ -43,7 +43,8 @@ for bit.
 Methods are data (:class:`Method`: integer codes for the fusion rule and the filter, the sensor
 weights, eps and the hold flag), not static arguments: every method runs through the same
 compiled function (``lax.switch`` on the codes, which stays a real branch as long as the method
-is the same for the whole batch). Common random numbers: all randomness of run r comes from its
+is the same for the whole batch; ``RolloutConfig.filters`` compiles only the filters a study
+uses, the others' branches a stub). Common random numbers: all randomness of run r comes from its
 key through :func:`step_noise`, the same for every method, so run r of every method sees the same
 sensor draws and samples.
 """
@@ -214,6 +215,13 @@ class RolloutConfig(NamedTuple):
             iteration moves the plan by less than this, ``max |U_new - U| < mpc_tol``, at most
             ``mpc_warm_iterations`` (None, the default: always that many). In a vmapped batch the
             loop runs until its slowest run stops.
+        filters: the :data:`FILTERS` compiled into the loop (None, the default: all four, as
+            before). The others' ``lax.switch`` branches become a stub, which takes most of the
+            program's XLA time off a study that does not run them (the Gaussian-CVaR QP alone is
+            ~16% of it); the compiled branches are the same computations, so their results are
+            the full loop's bit for bit. A method whose filter is not compiled gets NaN inputs
+            and counts every filter step infeasible: pass only such methods as
+            :func:`check_compiled` accepts (``study.evaluate`` checks).
     """
 
     timing: Timing = Timing()
@@ -228,9 +236,48 @@ class RolloutConfig(NamedTuple):
     path: bool = False
     mpc_layout: str = "array"
     mpc_tol: float | None = None
+    filters: tuple[str, ...] | None = None
 
 
 DEFAULT_ROLLOUT = RolloutConfig()
+
+
+def filters_of(method_names) -> tuple[str, ...]:
+    """The :data:`FILTERS` the methods ``method_names`` use, ``"none"`` included, in the
+    :data:`FILTERS` order: a study's ``RolloutConfig.filters``."""
+    used = {"none", *(METHODS[name][1] for name in method_names)}
+    return tuple(f for f in FILTERS if f in used)
+
+
+def check_filters(filters) -> None:
+    """``RolloutConfig.filters``: None or distinct :data:`FILTERS` names, ``"none"`` among them
+    (ValueError naming the field otherwise)."""
+    if filters is None:
+        return
+    if (
+        not isinstance(filters, tuple)
+        or not set(filters) <= set(FILTERS)
+        or len(set(filters)) != len(filters)
+        or "none" not in filters
+    ):
+        raise ValueError(
+            f"RolloutConfig.filters must be None or a tuple of distinct names from {FILTERS} "
+            f"with 'none' among them, got {filters!r}"
+        )
+
+
+def check_compiled(method: Method, config: RolloutConfig) -> None:
+    """ValueError unless ``method``'s filter (a concrete :class:`Method`) is compiled into the
+    loop of ``config`` (``RolloutConfig.filters``)."""
+    if config.filters is None:
+        return
+    name = FILTERS[int(np.asarray(method.filter))]
+    if name not in config.filters:
+        raise ValueError(
+            f"the method's filter {name!r} is not compiled in RolloutConfig.filters="
+            f"{config.filters}"
+        )
+
 
 FAST_MPC = {"mpc_layout": "scalar", "mpc_tol": 1e-4}
 """The cheaper MPC settings of ``RolloutConfig`` (issue 20; ``wbjax reproduce --fast-mpc``): the
@@ -599,6 +646,7 @@ def _simulate(
     if config.record and config.path:
         raise ValueError("RolloutConfig: record and path exclude each other")
     check_mpc_options(config.mpc_layout, config.mpc_tol, "RolloutConfig.mpc_")
+    check_filters(config.filters)
     timing, cfg_mpc, params = config.timing, config.mpc, config.params
     dtype = jnp.asarray(scenario.obstacle).dtype
     u_min, u_max = input_box(params, dtype)
@@ -688,7 +736,12 @@ def _simulate(
                                           active=active)  # fmt: skip
             return sol.u, sol.feasible
 
-        return [filt_none, filt_point, filt_cvar, filt_gauss]
+        def not_compiled(u_nom, *_):  # a filter outside RolloutConfig.filters
+            return jnp.full_like(u_nom, jnp.nan), jnp.asarray(False)
+
+        compiled = FILTERS if config.filters is None else config.filters
+        branches = dict(none=filt_none, point=filt_point, cvar=filt_cvar, gauss=filt_gauss)
+        return [branches[f] if f in compiled else not_compiled for f in FILTERS]
 
     filters = make_filters(u_min, u_max)
 

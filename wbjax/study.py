@@ -105,6 +105,7 @@ def evaluate(
         raise ValueError(f"n_runs must be >= 1, got {n_runs}")
     if config.record:
         raise ValueError("evaluate() summarises runs; use record_runs() for trajectories")
+    rollout.check_compiled(method, config)
     sharding, n_dev = _device_sharding()
     # Each device gets chunk_size runs: the same per-device batch shape, and the same position
     # of run r in it (r mod chunk_size), as a single device, so the results are bit-identical.
@@ -177,6 +178,7 @@ def record_runs(
 ) -> tuple[rollout.RunMetrics, rollout.Trajectory]:
     """Full trajectories of the given run indices (same keys, hence the same runs as evaluate);
     for a K-obstacle scenario the metrics are ``rollout.KRunMetrics``."""
+    rollout.check_compiled(method, config)
     config = config._replace(record=True)
     base = jax.random.PRNGKey(seed)
     keys = jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(list(runs)))
@@ -279,7 +281,11 @@ def study_scenarios(spec: StudySpec) -> list[StudyScenario]:
     files' (label and key the file's ``name``; with files the paper labels are ``str(k)``, so
     that the ``scenario`` column has one type)."""
     text = bool(spec.scenario_files)
-    base = rollout.with_fast_mpc(rollout.DEFAULT_ROLLOUT, spec.fast_mpc)
+    # only the filters of the study's methods are compiled (the others' branches a stub: ~3 s
+    # less XLA for a study without the Gaussian filter; the same bits)
+    base = rollout.with_fast_mpc(
+        rollout.DEFAULT_ROLLOUT._replace(filters=rollout.filters_of(spec.methods)), spec.fast_mpc
+    )
     out = [
         StudyScenario(str(k) if text else k, f"scenario{k}", study_scenario(k, spec), base)
         for k in spec.scenarios
@@ -471,6 +477,7 @@ def reproduce(
         # matplotlib only when figures are drawn: its import is ~0.5 s of a warm 900-run study
         from wbjax.figures import trajectories
 
+        compared = rollout.filters_of((*spec.methods, *trajectories.COMPARED))
         for cell in study:
             path = out / f"trajectories_{cell.key}.png"
             runs = range(spec.trajectories)
@@ -482,7 +489,7 @@ def reproduce(
                     rollout.method(name),
                     runs,
                     seed=spec.seed,
-                    config=cell.config,
+                    config=cell.config._replace(filters=compared),
                     controller=controller,
                 )  # fmt: skip
                 for name in trajectories.COMPARED
