@@ -567,6 +567,7 @@ class Controller:
         w = np.asarray(config.weights, float)
         self.weights = w / w.sum()
         self.normals = normals
+        self._lag = dict(zip(msgs.SENSORS, self.config.sensor_latency, strict=True))  # (s)
         self.state = ControllerState(0, {}, None, None, (0.0, 0.0), {})
         self.track_max_age = (
             config.max_age + config.track_timeout
@@ -605,7 +606,8 @@ class Controller:
                 rejected[key] = rejected.get(key, 0) + 1
             return reason is None
 
-        lag = dict(zip(msgs.SENSORS, self.config.sensor_latency, strict=True))
+        lag = self._lag
+        touched: dict[int, dict[str, Detection]] = {}  # this step's copies of the objects' dicts
         for d in inputs.detections:
             if not ok(d):
                 continue
@@ -613,18 +615,22 @@ class Controller:
                 d = Detection(
                     d.sensor, d.stamp - lag[d.sensor], d.position, d.covariance, d.object_id
                 )
-            o = objects.get(d.object_id)
-            if o is None:
-                if len(objects) >= self.config.max_tracks:
-                    rejected["Detection.track_cap"] = rejected.get("Detection.track_cap", 0) + 1
-                    refused += 1
-                    continue
-                o = ObjectState({})
-            dets = o.detections
-            if d.sensor not in dets or d.stamp >= dets[d.sensor].stamp:
-                objects[d.object_id] = o._replace(detections={**dets, d.sensor: d})
-            else:
+            dets = touched.get(d.object_id)
+            if dets is None:
+                o = objects.get(d.object_id)
+                if o is None:
+                    if len(objects) >= self.config.max_tracks:
+                        key = "Detection.track_cap"
+                        rejected[key] = rejected.get(key, 0) + 1
+                        refused += 1
+                        continue
+                    o = ObjectState({})
                 objects[d.object_id] = o
+                dets = touched[d.object_id] = dict(o.detections)
+            if d.sensor not in dets or d.stamp >= dets[d.sensor].stamp:
+                dets[d.sensor] = d
+        for i, dets in touched.items():
+            objects[i] = objects[i]._replace(detections=dets)
         if inputs.gnss is not None and ok(inputs.gnss):
             if gnss is None or inputs.gnss.stamp >= gnss.stamp:
                 gnss = inputs.gnss
@@ -641,10 +647,9 @@ class Controller:
 
     def _present(self, obj: ObjectState, t: float) -> tuple[bool, bool, bool]:
         """Step 2: which sensors have a fresh detection of ``obj`` (at most ``max_age`` old)."""
-        dets = obj.detections
-        return tuple(
-            name in dets and self._fresh(dets[name].stamp, t, self.config.max_age)
-            for name in msgs.SENSORS
+        dets, tol, max_age = obj.detections, self.config.future_tolerance, self.config.max_age
+        return tuple(  # (the ``_fresh`` test written out: this runs per object and step)
+            [name in dets and -tol <= t - dets[name].stamp <= max_age for name in msgs.SENSORS]
         )
 
     def _clock_fault(self, inputs: StepInputs, t: float) -> str | None:
@@ -900,7 +905,10 @@ class Controller:
         s, refused = self._absorb(inputs)
         k = s.k
         objects, seen = self._objects(s, t)
-        present = tuple(any(p[j] for p in seen.values()) for j in range(len(msgs.SENSORS)))
+        if len(seen) == 1:  # (the common case: one object)
+            present = next(iter(seen.values()))
+        else:
+            present = tuple(any(p[j] for p in seen.values()) for j in range(len(msgs.SENSORS)))
         timings: dict[str, float] = {}
         rec = dict(
             k=k,

@@ -65,13 +65,22 @@ class InvalidMessage(ValueError):
 
 
 def _float(name: str, x: Any) -> float:
+    if type(x) is float:  # (the fast paths here: every message of every cycle comes through)
+        return x
     try:
         return float(x)
     except (TypeError, ValueError):
         raise InvalidMessage("bad_type", f"{name} must be a number, got {x!r}") from None
 
 
+def _is_vec2(x: Any) -> bool:
+    """``x`` is already a tuple of two Python floats (then the conversion is the identity)."""
+    return type(x) is tuple and len(x) == 2 and type(x[0]) is float and type(x[1]) is float
+
+
 def _vec2(name: str, x: Any) -> tuple[float, float]:
+    if _is_vec2(x):
+        return x
     try:
         seq = [float(c) for c in x]
     except (TypeError, ValueError):
@@ -84,6 +93,8 @@ def _vec2(name: str, x: Any) -> tuple[float, float]:
 def _object_id(x: Any) -> Any:
     """An integer (numpy's too) as an int; an integral finite float as its int; other numbers
     (and bools) kept, to be rejected by :func:`reject_reason`."""
+    if type(x) is int:  # (the common case first: the ABC checks below are slow)
+        return x
     if isinstance(x, bool):
         return x
     if isinstance(x, numbers.Integral):
@@ -95,6 +106,8 @@ def _object_id(x: Any) -> Any:
 
 
 def _mat2(name: str, x: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    if type(x) is tuple and len(x) == 2 and _is_vec2(x[0]) and _is_vec2(x[1]):
+        return x
     try:
         rows = [list(r) for r in x]
     except TypeError:
@@ -210,7 +223,10 @@ class Command:
 
 
 def _finite(*xs: float | None) -> bool:
-    return all(x is None or math.isfinite(x) for x in xs)
+    for x in xs:  # (a loop, not all(...): this runs for every message of every cycle)
+        if x is not None and not math.isfinite(x):
+            return False
+    return True
 
 
 def _check_position(p: tuple[float, float], lim: Limits) -> str | None:
