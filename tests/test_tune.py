@@ -19,6 +19,7 @@ import contextlib
 import dataclasses
 import io
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +32,10 @@ from wbjax.config_types import ConfigError
 
 N_STEPS = 30
 RUNS = 4
-CONFIG = rollout.RolloutConfig(timing=scenarios.Timing(n_steps=N_STEPS))
+# the loop tune.setup compiles for WB-CVaR-CBF: its filter only (test_only_the_tuned_filter_...)
+CONFIG = rollout.RolloutConfig(
+    timing=scenarios.Timing(n_steps=N_STEPS), filters=rollout.filters_of(("WB-CVaR-CBF",))
+)
 POOR = (0.1, 0.1, 0.8)
 H_FD = 1e-5
 TINY = ["--horizon", str(N_STEPS), "--runs-per-step", str(RUNS), "--held-out", str(RUNS)]
@@ -68,6 +72,23 @@ def _objective(raw, scenario, method, keys) -> float:
     fn = tune.run_figures(CONFIG)
     terms, _ = fn(raw, scenario, method, keys, rollout.DEFAULT_CONTROLLER_PARAMS, tune.DEFAULT_LOSS)
     return float(np.sum(np.mean(np.asarray(terms), axis=0)))
+
+
+def test_only_the_tuned_filter_is_compiled_with_the_full_loops_bits(problem, gradient):
+    """``tune.setup`` compiles only the tuned method's filter (``RolloutConfig.filters``, issue
+    20): the forward and the gradient pass give the full loop's bits in every leaf (golden
+    outputs of the full loop, ``tests/data/make_tune_golden.py``, main at 209d0f9)."""
+    spec = tune.TuneSpec(n_steps=N_STEPS, dtype="float64")
+    assert tune.setup(spec)[2] == CONFIG and CONFIG.filters == ("none", "cvar")
+    assert tune.setup(dataclasses.replace(spec, method="WB-CBF"))[2].filters == ("none", "point")
+    golden = np.load(Path(__file__).parent / "data" / "tune_golden.npz")
+    fn = tune.run_figures(CONFIG)
+    forward = fn(*problem, rollout.DEFAULT_CONTROLLER_PARAMS, tune.DEFAULT_LOSS)
+    for part, out in (("grad", gradient), ("fwd", jax.device_get(forward))):
+        leaves = jax.tree.leaves(out)
+        assert len(leaves) == len([k for k in golden.files if k.startswith(part + "/")])
+        for i, x in enumerate(leaves):
+            np.testing.assert_array_equal(np.asarray(x), golden[f"{part}/{i}"], err_msg=part)
 
 
 def test_knobs_round_trip():

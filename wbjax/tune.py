@@ -398,13 +398,16 @@ def _optimizer(spec: TuneSpec):
 
 def setup(spec: TuneSpec):
     """``(scenario, method, config)`` of the spec, in its dtype (and the cheaper MPC,
-    ``rollout.FAST_MPC``, with ``spec.fast_mpc``)."""
+    ``rollout.FAST_MPC``, with ``spec.fast_mpc``). The loop compiles only the tuned method's
+    filter (``RolloutConfig.filters``): the same bits as the full loop, the forward and the
+    gradient pass compiled in about half the time."""
 
     dtype = jnp.float64 if spec.dtype == "float64" else jnp.float32
     if spec.scenario_file is not None:
         scenario, method, config = _setup_file(spec, dtype)
     else:
         scenario, method, config = _setup_paper(spec, dtype)
+    config = config._replace(filters=rollout.filters_of((spec.method,)))
     return scenario, method, rollout.with_fast_mpc(config, spec.fast_mpc)
 
 
