@@ -217,7 +217,11 @@ def test_reproduce_runs_a_scenario_file_with_two_obstacles(tmp_path):
     assert meta["spec"]["scenario_files"] == [str(path)] and meta["spec"]["scenarios"] == []
     spec = scenario_file.load(path)
     scen, timing = scenario_build.to_scenario(spec)
-    config = rollout.DEFAULT_ROLLOUT._replace(timing=timing)
+    # the loop the study compiled (its methods' filters only: the full loop's bits, tested in
+    # test_rollout), so that this evaluate reuses the study's compilation
+    config = rollout.DEFAULT_ROLLOUT._replace(
+        timing=timing, filters=rollout.filters_of(("none", "WB-CVaR-CBF"))
+    )
     again = study.evaluate(scen, rollout.method("WB-CVaR-CBF"), n_runs=2, seed=0, config=config)
     mine = runs[runs["method"] == "WB-CVaR-CBF"].drop(columns=["scenario", "method"])
     # a scenario file's runs also have the criticality columns (issue 16), the others unchanged
