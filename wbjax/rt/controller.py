@@ -647,9 +647,9 @@ class Controller:
 
     def _present(self, obj: ObjectState, t: float) -> tuple[bool, bool, bool]:
         """Step 2: which sensors have a fresh detection of ``obj`` (at most ``max_age`` old)."""
-        dets, tol, max_age = obj.detections, self.config.future_tolerance, self.config.max_age
-        return tuple(  # (the ``_fresh`` test written out: this runs per object and step)
-            [name in dets and -tol <= t - dets[name].stamp <= max_age for name in msgs.SENSORS]
+        dets, max_age = obj.detections, self.config.max_age
+        return tuple(
+            [name in dets and self._fresh(dets[name].stamp, t, max_age) for name in msgs.SENSORS]
         )
 
     def _clock_fault(self, inputs: StepInputs, t: float) -> str | None:
